@@ -1,0 +1,5 @@
+import sys
+
+from coplan.cli import main
+
+sys.exit(main())

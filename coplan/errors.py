@@ -1,0 +1,70 @@
+"""Exception types raised by coplan.
+
+Every error names what was expected and what was received, and where the input came
+from (file, row, field) when it came from a file. Catch ``CoplanError`` to catch them all.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class CoplanError(Exception):
+    """Base class of every error coplan raises on purpose."""
+
+
+class ConfigError(CoplanError, ValueError):
+    """A configuration value is out of range or inconsistent."""
+
+
+class ShapeError(CoplanError, ValueError):
+    """An array has the wrong shape, dtype or non-finite values (raised by ``validate()``)."""
+
+
+class DataFormatError(CoplanError, ValueError):
+    """A data file does not follow the V2X-Seq TFD format.
+
+    Attributes:
+        path: the offending file, or None when the data did not come from a file.
+        row: 1-based line number in the file (the header is line 1), or None.
+        field: the column or JSON key at fault, or None.
+    """
+
+    def __init__(self, message: str, *, path: str | Path | None = None,
+                 row: int | None = None, field: str | None = None):
+        self.path = None if path is None else Path(path)
+        self.row = row
+        self.field = field
+        where = []
+        if path is not None:
+            where.append(str(path))
+        if row is not None:
+            where.append(f"line {row}")
+        if field is not None:
+            where.append(f"field {field!r}")
+        prefix = ", ".join(where)
+        super().__init__(f"{prefix}: {message}" if prefix else message)
+
+
+class LayoutError(CoplanError, FileNotFoundError):
+    """A dataset folder does not have the V2X-Seq TFD layout (or the split asked for is absent)."""
+
+
+class MapError(DataFormatError):
+    """An HD-map JSON file is malformed (bad point strings, lanes with < 2 points, missing keys)."""
+
+
+class CorruptSceneError(CoplanError):
+    """A scene that cannot give valid samples (no AV, no TARGET_AGENT, AV far from every agent)."""
+
+    def __init__(self, message: str, *, scene_id: str, reason: str):
+        self.scene_id = scene_id
+        self.reason = reason
+        super().__init__(f"scene {scene_id}: {message}")
+
+
+class CacheError(CoplanError):
+    """A preprocessing cache entry is unreadable or does not belong to the current config/code."""
+
+
+class SolverError(CoplanError):
+    """A solver failed in a way the caller asked not to be hidden behind a fallback."""

@@ -1,0 +1,1041 @@
+"""Reader and writer of V2X-Seq TFD trajectory and traffic-light CSV files, and the dataset layout.
+
+The tables this module returns follow ``coplan.data.schema`` exactly:
+
+* a *trajectory table* has the columns ``schema.TRAJECTORY_COLUMNS`` (plus
+  ``schema.COOPERATIVE_EXTRA_COLUMNS`` for the cooperative view) and ``line``; one row per
+  object per frame, in file order, with a ``RangeIndex``. Dtypes: ``city``, ``id``,
+  ``intersect_id`` and the cooperative extras are ``object`` str; ``timestamp`` [s Unix],
+  ``x``, ``y``, ``z``, ``length``, ``width``, ``height`` [m], ``theta`` [rad, as written],
+  ``v_x``, ``v_y`` [m/s] are float64; ``type``, ``sub_type``, ``tag`` are int8 codes of
+  ``AgentType``, ``SubType``, ``Tag``; ``line`` is int64 (1-based file line, header = 1; -1
+  for rows that did not come from a file).
+* a *traffic-light table* has ``schema.TRAFFIC_LIGHT_COLUMNS`` and ``line``: ``city``,
+  ``direction``, ``lane_id``, ``intersect_id`` object str; ``timestamp`` [s], ``x``, ``y`` [m]
+  float64; ``color_i`` int8 ``LightColor`` codes (UNKNOWN for an empty cell); ``remain_i``
+  float64 [s] (NaN for an empty cell).
+
+Reading is vectorised. Files without quote characters go through pandas' C parser with
+typed columns; anything that parser rejects, and every file with quoted fields, goes
+through an exact tokenizer (the ``csv`` module) that keeps the line of every record, so
+that each ``DataFormatError`` names the file, the 1-based line and the field. Both paths
+reach the same result on the same file (property-tested in tests/coplan/test_parsers_fuzz.py).
+
+Dataset layout (``TFDDataset``)::
+
+    <root>/cooperative-vehicle-infrastructure/
+        vehicle-trajectories/<split>/data/<scene>.csv        layout "data"
+        vehicle-trajectories/<split>/<scene>.csv             layout "flat"
+        infrastructure-trajectories/<split>/[data/]<scene>.csv
+        cooperative-trajectories/<split>/[data/]<scene>.csv  (optional)
+        traffic-light/<split>/[data/]<scene>.csv             (optional)
+    <root>/maps/<city>_hdmap<N>.json
+
+Example::
+
+    ds = TFDDataset("/data/V2X-Seq-TFD")
+    frag = ds.load(ds.scene_ids("val")[0], "val")   # Fragment, validated
+    hdmap = ds.hdmap(frag.intersect_id)              # HDMap, parsed once per dataset
+"""
+from __future__ import annotations
+
+import codecs
+import csv
+import io
+import logging
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Mapping
+
+import numpy as np
+import pandas as pd
+
+from coplan.data import schema
+from coplan.data.hdmap import HDMap, read_hdmap
+from coplan.errors import ConfigError, DataFormatError, LayoutError
+from coplan.types import LightColor, Tag
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "Fragment",
+    "TFDDataset",
+    "as_traffic_light_table",
+    "as_trajectory_table",
+    "read_traffic_light_csv",
+    "read_trajectory_csv",
+    "tables_equal",
+    "write_fragment",
+    "write_traffic_light_csv",
+    "write_trajectory_csv",
+]
+
+# ------------------------------------------------------------------------ column specs
+_FLOAT = "float"  # finite float64, required
+_FLOAT_OPT = "float_opt"  # float64, empty cell (or 'nan') -> NaN, +-inf rejected
+_STR = "str"  # str, may be empty
+_STR_REQ = "str_req"  # non-empty str
+_ENUM = "enum"  # upper-case name -> int8 code, matched case-insensitively
+
+
+@dataclass(frozen=True)
+class _Col:
+    """How one CSV column is read and written."""
+
+    name: str
+    kind: str
+    codes: Mapping[str, int] | None = None  # _ENUM: name -> code
+    empty_code: int | None = None  # _ENUM: code of an empty cell (None: empty is an error)
+
+    @property
+    def is_text(self) -> bool:
+        return self.kind in (_STR, _STR_REQ)
+
+
+def _trajectory_spec(cooperative: bool) -> tuple[_Col, ...]:
+    enums = {"type": schema.TYPE_CODES, "sub_type": schema.SUB_TYPE_CODES, "tag": schema.TAG_CODES}
+    cols = []
+    for name in schema.TRAJECTORY_COLUMNS:
+        if name in schema.TRAJECTORY_FLOAT_COLUMNS:
+            cols.append(_Col(name, _FLOAT))
+        elif name in enums:
+            cols.append(_Col(name, _ENUM, enums[name]))
+        else:  # city, id, intersect_id
+            cols.append(_Col(name, _STR_REQ))
+    if cooperative:
+        cols.extend(_Col(name, _STR) for name in schema.COOPERATIVE_EXTRA_COLUMNS)
+    return tuple(cols)
+
+
+def _traffic_light_spec() -> tuple[_Col, ...]:
+    cols = []
+    for name in schema.TRAFFIC_LIGHT_COLUMNS:
+        if name in ("timestamp", "x", "y"):
+            cols.append(_Col(name, _FLOAT))
+        elif name.startswith("color_"):
+            cols.append(_Col(name, _ENUM, schema.LIGHT_CODES, empty_code=int(LightColor.UNKNOWN)))
+        elif name.startswith("remain_"):
+            cols.append(_Col(name, _FLOAT_OPT))
+        elif name in ("city", "intersect_id"):
+            cols.append(_Col(name, _STR_REQ))
+        else:  # direction, lane_id
+            cols.append(_Col(name, _STR))
+    return tuple(cols)
+
+
+_TRAJECTORY_SPEC = _trajectory_spec(cooperative=False)
+_COOPERATIVE_SPEC = _trajectory_spec(cooperative=True)
+_TRAFFIC_LIGHT_SPEC = _traffic_light_spec()
+
+_NON_FINITE_WORDS = frozenset(
+    s + w for s in ("", "+", "-") for w in ("nan", "inf", "infinity", "nan(ind)", "1.#inf", "1.#ind"))
+
+
+def _names_by_code(codes: Mapping[str, int]) -> np.ndarray:
+    """Object array ``names[code] -> name`` (codes are small non-negative ints)."""
+    out = np.full(max(codes.values()) + 1, None, dtype=object)
+    for name, code in codes.items():
+        out[code] = name
+    return out
+
+
+# ------------------------------------------------------------------------------ errors
+def _err(msg: str, path: Path | None, row: int | None = None, fld: str | None = None) -> DataFormatError:
+    return DataFormatError(msg, path=path, row=row, field=fld)
+
+
+def _fmt_names(names) -> str:
+    return ", ".join(repr(n) for n in names)
+
+
+# ---------------------------------------------------------------------------- tokenize
+def _read_raw(path: Path, what: str, columns: tuple[str, ...]) -> bytes:
+    """Bytes of ``path`` without a UTF-8 BOM; DataFormatError for a 0-byte or blank file."""
+    raw = path.read_bytes()
+    if not raw:
+        raise _err(f"{what} file is empty (0 bytes); expected a header line "
+                   f"{','.join(columns)} and data rows", path)
+    if raw.startswith(codecs.BOM_UTF8):
+        raw = raw[len(codecs.BOM_UTF8):]
+    if raw.isspace():
+        raise _err(f"{what} file is empty (only whitespace); expected a header line "
+                   f"{','.join(columns)} and data rows", path)
+    return raw
+
+
+def _decode(raw: bytes, path: Path) -> str:
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise _err(f"not valid UTF-8 text (byte {exc.object[exc.start:exc.start + 1]!r} "
+                   f"at offset {exc.start}): {exc.reason}", path, line) from None
+
+
+def _parse_header(raw: bytes, spec: tuple[_Col, ...], path: Path, what: str) -> list[str]:
+    """Column names of line 1 (whitespace stripped), checked against ``spec``."""
+    first = raw.split(b"\n", 1)[0].rstrip(b"\r")
+    text = _decode(first, path)
+    expected = [c.name for c in spec]
+    if not text.strip():
+        raise _err(f"line 1 is blank; expected the header {','.join(expected)}", path, 1)
+    try:
+        names = [n.strip() for n in next(csv.reader([text]))]
+    except csv.Error as exc:
+        raise _err(f"malformed header: {exc}", path, 1) from None
+    seen, dupes = set(), []
+    for n in names:
+        if n in seen and n not in dupes:
+            dupes.append(n)
+        seen.add(n)
+    missing = [n for n in expected if n not in seen]
+    extra = [n for n in names if n not in expected]
+    problems = []
+    if missing:
+        problems.append(f"missing column(s) {_fmt_names(missing)}")
+    if extra:
+        hint = (" (an unnamed column: was the file written with its index?)" if "" in extra else "")
+        problems.append(f"unexpected column(s) {_fmt_names(extra)}{hint}")
+    if dupes:
+        problems.append(f"duplicated column(s) {_fmt_names(dupes)}")
+    if problems:
+        if what == "trajectory" and not missing and set(extra) <= set(schema.COOPERATIVE_EXTRA_COLUMNS):
+            problems.append("this looks like a cooperative-view file: read it with cooperative=True")
+        raise _err(f"bad {what} header: {'; '.join(problems)}; expected the columns "
+                   f"{','.join(expected)} (any order)", path, 1, (missing or extra or dupes)[0])
+    return names
+
+
+def _tokenize_fast(raw: bytes, header: list[str], spec: tuple[_Col, ...]
+                   ) -> tuple[dict[str, np.ndarray], np.ndarray] | None:
+    """Typed read through pandas' C parser; None when the exact path must decide.
+
+    Returns float64 arrays for ``_FLOAT`` columns and object arrays of str for the others,
+    and the file line of every row. Only used for files without quote characters or
+    stray carriage returns, where every physical line is one record.
+    """
+    if b'"' in raw:
+        return None
+    if b"\r" in raw:
+        raw = raw.replace(b"\r\n", b"\n")
+        if b"\r" in raw:
+            return None
+    kinds = {c.name: c.kind for c in spec}
+    dtypes = {n: (np.float64 if kinds[n] == _FLOAT else object) for n in header}
+    try:
+        df = pd.read_csv(io.BytesIO(raw), header=0, names=header, dtype=dtypes, na_filter=False,
+                         skip_blank_lines=False, engine="c", low_memory=False, encoding="utf-8")
+    except (ValueError, OverflowError, pd.errors.EmptyDataError):  # ParserError, UnicodeDecodeError
+        return None
+    n = len(df)
+    if not isinstance(df.index, pd.RangeIndex) or list(df.columns) != header:
+        return None  # pandas took a column as index (a row with one field too many)
+    last = df[header[-1]]
+    if n and last.dtype == object and (last.to_numpy() == "").any():
+        # pandas pads a short row with '' cells; a padded row always ends in ''. Every row
+        # has at most len(header) fields (else ParserError), so the comma total decides.
+        if raw.count(b",") != (len(header) - 1) * (n + 1):
+            return None
+    columns = {name: df[name].to_numpy() for name in header}
+    return columns, np.arange(2, n + 2, dtype=np.int64)
+
+
+def _tokenize_exact(raw: bytes, header: list[str], path: Path
+                    ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Exact tokenizer: object arrays of str per column and the first file line of each record.
+
+    Blank (whitespace-only) lines are skipped; quoted fields may span lines. Raises
+    DataFormatError for malformed quoting and for records with the wrong field count.
+    """
+    text = _decode(raw, path)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    rows: list[list[str]] = []
+    starts: list[int] = []
+    prev = 0
+    try:
+        for row in reader:
+            start, prev = prev + 1, reader.line_num
+            if not row or (len(row) == 1 and not row[0].strip()):
+                continue
+            rows.append(row)
+            starts.append(start)
+    except csv.Error as exc:
+        raise _err(f"malformed CSV: {exc}", path, prev + 1) from None
+    ncol = len(header)
+    body, lines = rows[1:], np.asarray(starts[1:], dtype=np.int64)
+    lens = np.fromiter(map(len, body), dtype=np.int64, count=len(body))
+    bad = np.flatnonzero(lens != ncol)
+    if bad.size:
+        i = int(bad[0])
+        got = int(lens[i])
+        if got < ncol:
+            detail = f"missing field(s) {_fmt_names(header[got:])}"
+            fld = header[got]
+        else:
+            detail = f"{got - ncol} value(s) beyond the last column {header[-1]!r}"
+            fld = None
+        raise _err(f"row has {got} fields, expected {ncol} ({detail}); "
+                   f"{bad.size} row(s) have the wrong number of fields", path, int(lines[i]), fld)
+    if body:
+        table = np.empty((len(body), ncol), dtype=object)
+        table[:] = body
+    else:
+        table = np.empty((0, ncol), dtype=object)
+    return {name: table[:, j] for j, name in enumerate(header)}, lines
+
+
+# ----------------------------------------------------------------------------- convert
+def _first_bad(mask: np.ndarray, lines: np.ndarray) -> tuple[int, int, int]:
+    """(index, line, count) of the first True in ``mask``."""
+    idx = np.flatnonzero(mask)
+    return int(idx[0]), int(lines[idx[0]]), int(idx.size)
+
+
+def _describe_bad_number(s: str) -> str:
+    t = s.strip()
+    if not t:
+        return "empty cell, expected a number"
+    if t.lower() in _NON_FINITE_WORDS:
+        return f"non-finite value {s!r} (NaN and inf are not allowed)"
+    try:
+        v = float(t)
+    except ValueError:
+        return f"cannot parse {s!r} as a number"
+    if np.isinf(v):
+        return f"value {s!r} overflows float64"
+    return f"cannot parse {s!r} as a number"
+
+
+def _to_float(values: np.ndarray, lines: np.ndarray, name: str, path: Path | None) -> np.ndarray:
+    """float64 [R]; every value must be finite."""
+    if values.dtype.kind == "f":
+        out = values.astype(np.float64, copy=False)
+        bad = ~np.isfinite(out)
+        if bad.any():
+            i, line, k = _first_bad(bad, lines)
+            raise _err(f"non-finite value {float(out[i])!r} (NaN and inf are not allowed; "
+                       f"{k} such value(s) in this column)", path, line, name)
+        return out
+    out = pd.to_numeric(pd.Series(values, dtype=object), errors="coerce").to_numpy(dtype=np.float64)
+    bad = ~np.isfinite(out)
+    if bad.any():
+        i, line, k = _first_bad(bad, lines)
+        raise _err(f"{_describe_bad_number(str(values[i]))} ({k} bad value(s) in this column)",
+                   path, line, name)
+    return out
+
+
+def _to_float_opt(values: np.ndarray, lines: np.ndarray, name: str, path: Path | None) -> np.ndarray:
+    """float64 [R]; an empty cell or 'nan' gives NaN, inf and text are errors."""
+    s = pd.Series(values, dtype=object).str.strip()
+    empty = (s == "") | (s.str.lower() == "nan")
+    out = pd.to_numeric(s.mask(empty, "nan"), errors="coerce").to_numpy(dtype=np.float64)
+    bad = ~np.isfinite(out) & ~empty.to_numpy()
+    if bad.any():
+        i, line, k = _first_bad(bad, lines)
+        raise _err(f"{_describe_bad_number(str(values[i]))}; leave the cell empty when unknown "
+                   f"({k} bad value(s) in this column)", path, line, name)
+    return out
+
+
+def _to_str(values: np.ndarray, lines: np.ndarray, col: _Col, path: Path | None) -> np.ndarray:
+    """object [R] of str, surrounding whitespace stripped; empty cells rejected for _STR_REQ."""
+    codes, uniques = pd.factorize(values)
+    stripped = np.array([str(u).strip() for u in uniques] + [""], dtype=object)  # [-1] unused
+    if col.kind == _STR_REQ:
+        empty_u = np.flatnonzero(stripped[:-1] == "")
+        if empty_u.size:
+            i, line, k = _first_bad(codes == empty_u[0], lines)
+            raise _err(f"empty value; expected a non-empty {col.name} ({k} empty cell(s))",
+                       path, line, col.name)
+    return stripped[codes]
+
+
+def _to_enum(values: np.ndarray, lines: np.ndarray | None, col: _Col, path: Path | None) -> np.ndarray:
+    """int8 [R] codes; names are matched case-insensitively. ``lines=None``: in-memory table
+    (the message gives the 0-based row position instead of a file line)."""
+    codes, uniques = pd.factorize(values)
+    mapped = np.empty(len(uniques), dtype=np.int16)
+    for k, u in enumerate(uniques):
+        key = str(u).strip().upper() if isinstance(u, str) else None
+        if key == "" and col.empty_code is not None:
+            mapped[k] = col.empty_code
+        elif key in col.codes:
+            mapped[k] = col.codes[key]
+        else:
+            rows = np.arange(len(values)) if lines is None else lines
+            i, line, count = _first_bad(codes == k, rows)
+            allowed = ", ".join(col.codes) + (" or empty" if col.empty_code is not None else "")
+            what = "empty value" if key == "" else f"unknown {col.name} {u!r}"
+            where = f" at row {i}" if lines is None else ""
+            raise _err(f"{what}{where}; expected one of {allowed} (case-insensitive; "
+                       f"{count} such cell(s))", path, None if lines is None else line, col.name)
+    if (codes < 0).any():  # missing values (None / NaN) in an in-memory table
+        i = int(np.flatnonzero(codes < 0)[0])
+        raise _err(f"missing value at row {i}; expected one of {', '.join(col.codes)}", path, None, col.name)
+    return mapped.astype(np.int8)[codes]
+
+
+def _convert(columns: dict[str, np.ndarray], lines: np.ndarray, spec: tuple[_Col, ...],
+             path: Path | None) -> dict[str, np.ndarray]:
+    out = {}
+    for col in spec:
+        v = columns[col.name]
+        if col.kind == _FLOAT:
+            out[col.name] = _to_float(v, lines, col.name, path)
+        elif col.kind == _FLOAT_OPT:
+            out[col.name] = _to_float_opt(v, lines, col.name, path)
+        elif col.kind == _ENUM:
+            out[col.name] = _to_enum(v, lines, col, path)
+        else:
+            out[col.name] = _to_str(v, lines, col, path)
+    return out
+
+
+def _check_time_order(ids: np.ndarray, ts: np.ndarray, lines: np.ndarray, path: Path | None) -> None:
+    """Duplicated (id, timestamp) pairs and per-id timestamps that do not increase in file order."""
+    n = ids.shape[0]
+    if n < 2:
+        return
+    idc, _ = pd.factorize(ids)
+    order = np.lexsort((np.arange(n), ts, idc))  # by id, then timestamp, then file order
+    same = (idc[order[1:]] == idc[order[:-1]]) & (ts[order[1:]] == ts[order[:-1]])
+    if same.any():
+        k = np.flatnonzero(same)
+        first, second = order[k], order[k + 1]
+        j = int(np.argmin(second))
+        a, b = int(first[j]), int(second[j])
+        raise _err(f"duplicated (id, timestamp) = ({ids[a]!r}, {float(ts[a])!r}) at lines {int(lines[a])} "
+                   f"and {int(lines[b])} ({k.size} duplicate row(s) in the file)",
+                   path, int(lines[b]), "timestamp")
+    order = np.argsort(idc, kind="stable")  # by id, file order kept within an id
+    same_id = idc[order[1:]] == idc[order[:-1]]
+    back = same_id & (ts[order[1:]] < ts[order[:-1]])
+    if back.any():
+        k = np.flatnonzero(back)
+        later, earlier = order[k + 1], order[k]
+        j = int(np.argmin(later))
+        a, b = int(earlier[j]), int(later[j])
+        raise _err(f"timestamps of id {ids[b]!r} are not increasing in file order: {float(ts[b])!r} "
+                   f"comes after {float(ts[a])!r} (line {int(lines[a])}); {k.size} such row(s)",
+                   path, int(lines[b]), "timestamp")
+
+
+def _frame(data: dict[str, np.ndarray], spec: tuple[_Col, ...], lines: np.ndarray) -> pd.DataFrame:
+    """DataFrame in schema order with schema dtypes (object str, never pandas' str dtype)."""
+    cols = {}
+    for col in spec:
+        v = data[col.name]
+        if col.is_text:
+            cols[col.name] = pd.Series(v, dtype=object, copy=False)
+        elif col.kind == _ENUM:
+            cols[col.name] = np.asarray(v, dtype=np.int8)
+        else:
+            cols[col.name] = np.asarray(v, dtype=np.float64)
+    cols[schema.LINE_COLUMN] = np.asarray(lines, dtype=np.int64)
+    return pd.DataFrame(cols)
+
+
+def _read_table(path: str | Path, spec: tuple[_Col, ...], *, what: str, allow_no_rows: bool,
+                exact: bool = False) -> tuple[pd.DataFrame, Path]:
+    path = Path(path)
+    raw = _read_raw(path, what, tuple(c.name for c in spec))
+    header = _parse_header(raw, spec, path, what)
+    tokens = None if exact else _tokenize_fast(raw, header, spec)
+    if tokens is None:
+        tokens = _tokenize_exact(raw, header, path)
+    columns, lines = tokens
+    if lines.size == 0 and not allow_no_rows:
+        raise _err(f"{what} file is empty: it has a header but no data rows", path, 1)
+    data = _convert(columns, lines, spec, path)
+    return _frame(data, spec, lines), path
+
+
+# ------------------------------------------------------------------------------ readers
+def read_trajectory_csv(path: str | Path, *, cooperative: bool = False, _exact: bool = False) -> pd.DataFrame:
+    """Read a TFD trajectory CSV (vehicle, infrastructure or, with ``cooperative=True``, cooperative view).
+
+    Returns a trajectory table (see the module docstring): R rows in file order, columns
+    ``schema.TRAJECTORY_COLUMNS`` [+ ``schema.COOPERATIVE_EXTRA_COLUMNS``] + ``line``.
+    Columns may appear in any order in the file; ids are kept as written (surrounding
+    whitespace stripped); ``theta`` is not re-wrapped.
+
+    Raises:
+        DataFormatError: naming the file, line and field, for an empty file (0 bytes or
+            header only), missing / unexpected / duplicated columns, a row with the wrong
+            number of fields, unparseable or non-finite numbers, unknown type / sub_type /
+            tag names, empty city / id / intersect_id, duplicated (id, timestamp) pairs and
+            per-id timestamps that do not increase strictly in file order.
+        FileNotFoundError: when ``path`` does not exist.
+
+    ``_exact=True`` forces the exact tokenizer (used by the tests to compare both paths).
+    """
+    spec = _COOPERATIVE_SPEC if cooperative else _TRAJECTORY_SPEC
+    table, p = _read_table(path, spec, what="cooperative trajectory" if cooperative else "trajectory",
+                           allow_no_rows=False, exact=_exact)
+    _check_time_order(table["id"].to_numpy(), table["timestamp"].to_numpy(), table["line"].to_numpy(), p)
+    return table
+
+
+def read_traffic_light_csv(path: str | Path, *, _exact: bool = False) -> pd.DataFrame:
+    """Read a TFD traffic-light CSV into a traffic-light table (see the module docstring).
+
+    An empty colour cell reads as ``LightColor.UNKNOWN``, an empty remain cell as NaN. A
+    header-only file is valid (no lights seen) and gives an empty table with the schema
+    dtypes.
+
+    Raises:
+        DataFormatError: naming the file, line and field, for a 0-byte file, bad header,
+            wrong field counts, unknown colour names, unparseable or infinite remain values,
+            and non-finite timestamp / x / y.
+    """
+    table, _ = _read_table(path, _TRAFFIC_LIGHT_SPEC, what="traffic-light", allow_no_rows=True,
+                           exact=_exact)
+    return table
+
+
+# ---------------------------------------------------------------------- in-memory tables
+def _as_table(frame: pd.DataFrame, spec: tuple[_Col, ...], what: str, path: Path | None) -> pd.DataFrame:
+    """Copy of ``frame`` coerced to the schema dtypes; DataFormatError naming the row and field."""
+    if not isinstance(frame, pd.DataFrame):
+        raise _err(f"expected a pandas DataFrame ({what} table), got {type(frame).__name__}", path)
+    names = [c.name for c in spec]
+    missing = [n for n in names if n not in frame.columns]
+    extra = [str(n) for n in frame.columns if n not in names and n != schema.LINE_COLUMN]
+    if missing or extra:
+        parts = ([f"missing column(s) {_fmt_names(missing)}"] if missing else []) + \
+                ([f"unexpected column(s) {_fmt_names(extra)}"] if extra else [])
+        raise _err(f"{what} table: {'; '.join(parts)}", path, None, (missing or extra)[0])
+    rows = np.arange(len(frame), dtype=np.int64)
+    where = f"{what} table"
+    data = {}
+    for col in spec:
+        s = frame[col.name]
+        v = s.to_numpy()
+        if col.kind in (_FLOAT, _FLOAT_OPT):
+            if v.dtype.kind not in "iuf":
+                raise _err(f"{where}: column must be numeric, got dtype {s.dtype}", path, None, col.name)
+            f = v.astype(np.float64)
+            bad = ~np.isfinite(f) if col.kind == _FLOAT else np.isinf(f)
+            if bad.any():
+                i, _, k = _first_bad(bad, rows)
+                raise _err(f"{where}: non-finite value {float(f[i])!r} at row {i} ({k} such value(s))",
+                           path, None, col.name)
+            data[col.name] = f
+        elif col.kind == _ENUM:
+            if v.dtype.kind in "iu":
+                c = v.astype(np.int64)
+                valid = sorted(set(col.codes.values()) | ({col.empty_code} if col.empty_code is not None else set()))
+                bad = ~np.isin(c, valid)
+                if bad.any():
+                    i, _, k = _first_bad(bad, rows)
+                    raise _err(f"{where}: code {int(c[i])} at row {i} is not one of {valid} "
+                               f"({k} such value(s))", path, None, col.name)
+                data[col.name] = c.astype(np.int8)
+            elif v.dtype.kind in "OUT" or isinstance(s.dtype, pd.StringDtype):
+                data[col.name] = _to_enum(v.astype(object), None, col, path)
+            else:
+                raise _err(f"{where}: column must hold int codes or names, got dtype {s.dtype}",
+                           path, None, col.name)
+        else:
+            obj = v.astype(object)
+            if len(obj) and pd.api.types.infer_dtype(obj, skipna=False) != "string":
+                i = next(i for i, x in enumerate(obj) if not isinstance(x, str))
+                raise _err(f"{where}: expected str values, got {type(obj[i]).__name__} {obj[i]!r} "
+                           f"at row {i}", path, None, col.name)
+            if col.kind == _STR_REQ:
+                empty = obj == ""
+                if empty.any():
+                    i, _, k = _first_bad(empty, rows)
+                    raise _err(f"{where}: empty value at row {i} ({k} empty)", path, None, col.name)
+            data[col.name] = obj
+    if schema.LINE_COLUMN in frame.columns:
+        lines = frame[schema.LINE_COLUMN].to_numpy().astype(np.int64)
+    else:
+        lines = np.full(len(frame), -1, dtype=np.int64)
+    return _frame(data, spec, lines)
+
+
+def _schema_problem(table: object, spec: tuple[_Col, ...]) -> tuple[str, str | None] | None:
+    """(message, column) of the first way ``table`` differs from the schema, or None."""
+    if not isinstance(table, pd.DataFrame):
+        return f"expected a DataFrame, got {type(table).__name__}", None
+    names = [c.name for c in spec] + [schema.LINE_COLUMN]
+    if list(table.columns) != names:
+        return f"columns must be {names}, got {[str(c) for c in table.columns]}", None
+    for col in spec:
+        want = np.dtype(object) if col.is_text else np.dtype(np.int8) if col.kind == _ENUM else np.dtype(np.float64)
+        got = table[col.name].dtype
+        if got != want:
+            return f"column dtype must be {want}, got {got} (coerce with as_trajectory_table / " \
+                   f"as_traffic_light_table)", col.name
+    if table[schema.LINE_COLUMN].dtype != np.int64:
+        return f"column dtype must be int64, got {table[schema.LINE_COLUMN].dtype}", schema.LINE_COLUMN
+    return None
+
+
+def as_trajectory_table(frame: pd.DataFrame, *, cooperative: bool | None = None) -> pd.DataFrame:
+    """A copy of ``frame`` with the schema's trajectory-table columns, order and dtypes.
+
+    For tables built in memory (simulator output, tests): string columns may have pandas'
+    ``str`` dtype, enum columns may hold codes or names; ``line`` is kept when present and
+    set to -1 otherwise. ``cooperative=None`` decides from the columns present.
+
+    Raises:
+        DataFormatError: missing / unexpected columns, non-numeric or non-finite floats,
+            unknown codes or names, non-str or empty required strings (``field`` names
+            the column; the message gives the 0-based row position).
+    """
+    if cooperative is None:
+        cooperative = any(c in frame.columns for c in schema.COOPERATIVE_EXTRA_COLUMNS)
+    spec = _COOPERATIVE_SPEC if cooperative else _TRAJECTORY_SPEC
+    return _as_table(frame, spec, "cooperative trajectory" if cooperative else "trajectory", None)
+
+
+def as_traffic_light_table(frame: pd.DataFrame) -> pd.DataFrame:
+    """A copy of ``frame`` with the schema's traffic-light columns, order and dtypes (see
+    ``as_trajectory_table``)."""
+    return _as_table(frame, _TRAFFIC_LIGHT_SPEC, "traffic-light", None)
+
+
+def tables_equal(a: pd.DataFrame | None, b: pd.DataFrame | None) -> bool:
+    """True when both tables hold the same columns (same order), dtypes and values; ``line``
+    and the index are ignored, NaN equals NaN."""
+    if a is None or b is None:
+        return a is None and b is None
+    a = a.drop(columns=schema.LINE_COLUMN, errors="ignore").reset_index(drop=True)
+    b = b.drop(columns=schema.LINE_COLUMN, errors="ignore").reset_index(drop=True)
+    if list(a.columns) != list(b.columns) or list(a.dtypes) != list(b.dtypes):
+        return False
+    return bool(a.equals(b))
+
+
+# ------------------------------------------------------------------------------ writers
+_NEEDS_QUOTING = re.compile(r'[,"\r\n]')
+
+
+def _write_table(table: pd.DataFrame, path: str | Path, spec: tuple[_Col, ...], what: str) -> Path:
+    path = Path(path)
+    t = _as_table(table, spec, what, path)
+    cells: list[list[str]] = []  # one list of cell strings per column
+    quote = False
+    for col in spec:
+        v = t[col.name].to_numpy()
+        if col.kind == _ENUM:
+            codes = dict(col.codes)
+            if col.empty_code is not None:
+                codes[""] = col.empty_code
+            cells.append(_names_by_code(codes)[v.astype(np.int64)].tolist())
+        elif col.is_text:
+            uniques = pd.unique(v)
+            padded = [u for u in uniques if u != u.strip()]
+            if padded:
+                i = int(np.flatnonzero(v == padded[0])[0])
+                raise _err(f"{what} table: value {padded[0]!r} at row {i} has surrounding whitespace, "
+                           f"which the reader strips; it would not survive a round trip",
+                           path, None, col.name)
+            quote = quote or any(_NEEDS_QUOTING.search(u) for u in uniques)
+            cells.append(v.tolist())
+        else:
+            # repr is the shortest string that reads back to the same float64.
+            text = list(map(repr, v.tolist()))
+            for i in np.flatnonzero(np.isnan(v)).tolist():  # only _FLOAT_OPT columns hold NaN
+                text[i] = ""
+            cells.append(text)
+    header = [c.name for c in spec]
+    with open(path, "w", encoding="utf-8", newline="") as fh:
+        if quote:
+            writer = csv.writer(fh, lineterminator="\n")
+            writer.writerow(header)
+            writer.writerows(zip(*cells))
+        else:
+            fh.write(",".join(header) + "\n")
+            if len(t):
+                fh.write("\n".join(map(",".join, zip(*cells))) + "\n")
+    logger.debug("wrote %d %s rows to %s", len(t), what, path)
+    return path
+
+
+def write_trajectory_csv(table: pd.DataFrame, path: str | Path) -> Path:
+    """Write a trajectory table as a TFD CSV; the inverse of ``read_trajectory_csv``.
+
+    The cooperative columns are written when the table has them. Codes are written as
+    upper-case names, floats in their shortest round-trip form, no index, no ``line``
+    column. ``read_trajectory_csv(write_trajectory_csv(t, p))`` equals ``t`` except ``line``.
+
+    Raises:
+        DataFormatError: when ``table`` is not a valid trajectory table, or a string has
+            surrounding whitespace (the reader would strip it).
+    """
+    cooperative = any(c in table.columns for c in schema.COOPERATIVE_EXTRA_COLUMNS)
+    spec = _COOPERATIVE_SPEC if cooperative else _TRAJECTORY_SPEC
+    return _write_table(table, path, spec, "cooperative trajectory" if cooperative else "trajectory")
+
+
+def write_traffic_light_csv(table: pd.DataFrame, path: str | Path) -> Path:
+    """Write a traffic-light table as a TFD CSV; the inverse of ``read_traffic_light_csv``
+    (UNKNOWN colours and NaN remain times are written as empty cells)."""
+    return _write_table(table, path, _TRAFFIC_LIGHT_SPEC, "traffic-light")
+
+
+# ----------------------------------------------------------------------------- fragment
+_VIEWS = ("vehicle", "infrastructure", "cooperative", "traffic_light")
+
+
+@dataclass(frozen=True, eq=False)
+class Fragment:
+    """One cooperative TFD scene (~10 s at 10 Hz; ``test_obs`` scenes hold the observed part only).
+
+    Fields:
+        scene_id        the scene's file stem
+        split           "train", "val" or "test_obs"
+        vehicle         trajectory table of the vehicle view (holds the AV and the TARGET_AGENT)
+        infrastructure  trajectory table of the infrastructure view (tags OTHERS)
+        cooperative     cooperative trajectory table (reference fusion), or None when absent
+        traffic_lights  traffic-light table, or None when absent
+        sources         view name ("vehicle", "infrastructure", "cooperative",
+                        "traffic_light") -> file it was read from; empty when built in memory
+    """
+
+    scene_id: str
+    split: str
+    vehicle: pd.DataFrame
+    infrastructure: pd.DataFrame
+    cooperative: pd.DataFrame | None = None
+    traffic_lights: pd.DataFrame | None = None
+    sources: dict[str, Path] = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        views = ", ".join(f"{v}={len(t)} rows" for v in _VIEWS if (t := self._table(v)) is not None)
+        return f"Fragment(scene_id={self.scene_id!r}, split={self.split!r}, {views})"
+
+    def _table(self, view: str) -> pd.DataFrame | None:
+        return {"vehicle": self.vehicle, "infrastructure": self.infrastructure,
+                "cooperative": self.cooperative, "traffic_light": self.traffic_lights}[view]
+
+    def _first(self, column: str) -> str:
+        if len(self.vehicle) == 0:
+            raise _err(f"scene {self.scene_id}: the vehicle table has no rows", self.sources.get("vehicle"),
+                       None, column)
+        return str(self.vehicle[column].iloc[0])
+
+    @property
+    def city(self) -> str:
+        """City of the scene (the vehicle table's first row)."""
+        return self._first("city")
+
+    @property
+    def intersect_id(self) -> str:
+        """Intersection id, e.g. ``yizhuang#4-1`` (the vehicle table's first row)."""
+        return self._first("intersect_id")
+
+    def equals(self, other: object) -> bool:
+        """Same scene id, split and tables (exact dtypes and values); ``line`` and ``sources``
+        are not compared."""
+        if not isinstance(other, Fragment):
+            return False
+        return (self.scene_id == other.scene_id and self.split == other.split
+                and all(tables_equal(self._table(v), other._table(v)) for v in _VIEWS))
+
+    def validate(self) -> "Fragment":
+        """Check the scene can give samples; returns self.
+
+        Raises:
+            DataFormatError: no AV row in the vehicle table, more than one AV id, no
+                TARGET_AGENT row, or city / intersect_id differing within or between views.
+        """
+        specs = {"vehicle": _TRAJECTORY_SPEC, "infrastructure": _TRAJECTORY_SPEC,
+                 "cooperative": _COOPERATIVE_SPEC, "traffic_light": _TRAFFIC_LIGHT_SPEC}
+        for view in _VIEWS:
+            table = self._table(view)
+            if table is None and view in ("cooperative", "traffic_light"):
+                continue
+            problem = _schema_problem(table, specs[view])
+            if problem is not None:
+                raise _err(f"scene {self.scene_id}: {view} table: {problem[0]}", self.sources.get(view),
+                           None, problem[1])
+        vpath = self.sources.get("vehicle")
+        tags = self.vehicle["tag"].to_numpy()
+        av_ids = pd.unique(self.vehicle["id"].to_numpy()[tags == int(Tag.AV)])
+        if av_ids.size == 0:
+            raise _err(f"scene {self.scene_id}: no AV row (tag AV) in the vehicle table", vpath, None, "tag")
+        if av_ids.size > 1:
+            raise _err(f"scene {self.scene_id}: {av_ids.size} different ids are tagged AV "
+                       f"({_fmt_names(av_ids.tolist())}); expected exactly one", vpath, None, "tag")
+        if not (tags == int(Tag.TARGET_AGENT)).any():
+            raise _err(f"scene {self.scene_id}: no TARGET_AGENT row in the vehicle table", vpath, None, "tag")
+        for column in ("city", "intersect_id"):
+            seen = {view: sorted(set(self._table(view)[column].tolist())) for view in _VIEWS
+                    if self._table(view) is not None and len(self._table(view))}
+            reference = self._first(column)
+            bad = [view for view, values in seen.items() if values != [reference]]
+            if bad:
+                detail = "; ".join(f"{v}: {_fmt_names(vals)}" for v, vals in seen.items())
+                raise _err(f"scene {self.scene_id}: inconsistent {column} between or within views "
+                           f"({detail}); expected the single value {reference!r} of the vehicle "
+                           f"view's first row", self.sources.get(bad[0]), None, column)
+        return self
+
+
+# ------------------------------------------------------------------------------ dataset
+_INTERSECT_RE = re.compile(r"\s*([^#\s]+)#(\d+)(?:-.*)?\s*")
+_NUMBER_CHUNK = re.compile(r"(\d+)")
+
+
+def _scene_sort_key(scene_id: str):
+    """Natural order: '2' < '10'; integer ids sort numerically."""
+    return tuple((0, int(c), c) if c.isdigit() else (1, 0, c) for c in _NUMBER_CHUNK.split(scene_id) if c)
+
+
+def _has_csv(folder: Path) -> bool:
+    return folder.is_dir() and any(p.is_file() for p in folder.glob("*.csv"))
+
+
+class TFDDataset:
+    """Lazy view of a V2X-Seq TFD cooperative dataset on disk (layout in the module docstring).
+
+    Construction only looks at folders; files are read by ``load``. HD maps are parsed on
+    first use and cached per dataset.
+
+    Attributes:
+        root              dataset root: the folder that holds cooperative-vehicle-infrastructure
+                          and maps (the parent of the folder passed, when that folder is the
+                          cooperative-vehicle-infrastructure folder itself)
+        cooperative_root  the cooperative-vehicle-infrastructure folder
+        layout            "data" (``<split>/data/<scene>.csv``) or "flat" (``<split>/<scene>.csv``),
+                          as found for the vehicle view
+        splits            present splits among ("train", "val", "test_obs"), in that order
+
+    Raises:
+        LayoutError: naming every path looked for, when there is no
+            cooperative-vehicle-infrastructure folder, no split folder, or no split with CSVs.
+    """
+
+    def __init__(self, root: str | Path):
+        given = Path(root).expanduser()
+        looked = [given / schema.COOPERATIVE_ROOT, given / schema.VIEW_FOLDERS["vehicle"]]
+        if looked[0].is_dir():
+            coop = looked[0]
+        elif (given.name == schema.COOPERATIVE_ROOT and given.is_dir()) or looked[1].is_dir():
+            coop = given
+        else:
+            raise LayoutError(f"{given} is not a V2X-Seq TFD root: no folder "
+                              f"{looked[0]} (nor {looked[1]}, when the root is the "
+                              f"{schema.COOPERATIVE_ROOT} folder itself)")
+        self.cooperative_root: Path = coop
+        self.root: Path = coop.parent
+        vehicle_root = coop / schema.VIEW_FOLDERS["vehicle"]
+        self.splits: tuple[str, ...] = tuple(s for s in schema.SPLITS if (vehicle_root / s).is_dir())
+        if not self.splits:
+            others = sorted(p.name for p in vehicle_root.iterdir() if p.is_dir()) if vehicle_root.is_dir() else []
+            raise LayoutError(f"no split folder under {vehicle_root}: looked for "
+                              f"{', '.join(str(vehicle_root / s) for s in schema.SPLITS)}"
+                              + (f"; found only {_fmt_names(others)}" if others else ""))
+        self._split_layout: dict[str, str] = {}
+        for split in self.splits:
+            found = self._resolve(vehicle_root / split)
+            if found is not None:
+                self._split_layout[split] = found[1]
+        if not self._split_layout:
+            raise LayoutError("no vehicle CSV files in any split: looked in " + ", ".join(
+                f"{vehicle_root / s / 'data'} and {vehicle_root / s}" for s in self.splits))
+        layouts = sorted(set(self._split_layout.values()))
+        self.layout: str = self._split_layout[next(s for s in self.splits if s in self._split_layout)]
+        if len(layouts) > 1:
+            logger.warning("TFD dataset %s mixes layouts between splits: %s", coop, self._split_layout)
+        logger.info("TFD dataset %s: layout %r (%s), splits %s", coop, self.layout,
+                    "<split>/data/<scene>.csv" if self.layout == "data" else "<split>/<scene>.csv",
+                    ", ".join(self.splits))
+        self._scene_cache: dict[str, list[str]] = {}
+        self._vehicle_dirs: dict[str, Path] = {}
+        self._maps: dict[Path, HDMap] = {}
+
+    def __repr__(self) -> str:
+        return f"TFDDataset(root={str(self.root)!r}, layout={self.layout!r}, splits={self.splits})"
+
+    # -- folders
+    @staticmethod
+    def _resolve(base: Path) -> tuple[Path, str] | None:
+        """(folder holding the CSVs, layout) for a ``<view>/<split>`` folder, or None."""
+        has_data, has_flat = _has_csv(base / "data"), _has_csv(base)
+        if has_data and has_flat:
+            logger.warning("%s holds CSV files both in data/ and directly; reading data/", base)
+        if has_data:
+            return base / "data", "data"
+        if has_flat:
+            return base, "flat"
+        return None
+
+    def _check_split(self, split: str) -> None:
+        if split not in self.splits:
+            looked = self.cooperative_root / schema.VIEW_FOLDERS["vehicle"] / split
+            raise LayoutError(f"split {split!r} is absent: no folder {looked}; present splits: "
+                              f"{', '.join(self.splits)}")
+
+    def _vehicle_dir(self, split: str) -> Path:
+        if split in self._vehicle_dirs:
+            return self._vehicle_dirs[split]
+        self._check_split(split)
+        base = self.cooperative_root / schema.VIEW_FOLDERS["vehicle"] / split
+        found = self._resolve(base)
+        if found is None:
+            raise LayoutError(f"split {split!r} has no vehicle CSV files: looked in {base / 'data'} "
+                              f"and {base}")
+        self._vehicle_dirs[split] = found[0]
+        return found[0]
+
+    def _candidates(self, view: str, split: str, scene_id: str) -> list[Path]:
+        base = self.cooperative_root / schema.VIEW_FOLDERS[view] / split
+        first, second = base / "data", base
+        if self._split_layout.get(split) == "flat":
+            first, second = second, first
+        return [first / f"{scene_id}.csv", second / f"{scene_id}.csv"]
+
+    # -- listing
+    def scene_ids(self, split: str) -> list[str]:
+        """Scene ids of ``split`` in natural order (numeric when the ids are integers).
+
+        Raises:
+            LayoutError: the split is absent (lists the present ones), holds no CSV, or a
+                vehicle file has no infrastructure file (names both).
+        """
+        if split in self._scene_cache:
+            return list(self._scene_cache[split])
+        vdir = self._vehicle_dir(split)
+        ids = sorted((p.stem for p in vdir.glob("*.csv") if p.is_file()), key=_scene_sort_key)
+        infra_base = self.cooperative_root / schema.VIEW_FOLDERS["infrastructure"] / split
+        infra = {p.stem for d in (infra_base / "data", infra_base) if d.is_dir()
+                 for p in d.glob("*.csv") if p.is_file()}
+        missing = [s for s in ids if s not in infra]
+        if missing:
+            s = missing[0]
+            raise LayoutError(f"vehicle file {vdir / (s + '.csv')} has no infrastructure file: looked for "
+                              f"{' and '.join(str(p) for p in self._candidates('infrastructure', split, s))}"
+                              f" ({len(missing)} of {len(ids)} vehicle scenes lack one)")
+        orphans = len(infra - set(ids))
+        if orphans:
+            logger.warning("%d infrastructure scenes in %s have no vehicle file; they are ignored",
+                           orphans, infra_base)
+        self._scene_cache[split] = ids
+        return list(ids)
+
+    def num_scenes(self, split: str) -> int:
+        """Number of scenes in ``split`` (see ``scene_ids``)."""
+        return len(self.scene_ids(split))
+
+    def paths(self, scene_id: str, split: str) -> dict[str, Path]:
+        """Files of one scene: "vehicle" and "infrastructure", plus "cooperative" and
+        "traffic_light" when present.
+
+        Raises:
+            LayoutError: naming the paths looked for, when the vehicle or the
+                infrastructure file is absent.
+        """
+        vfile = self._vehicle_dir(split) / f"{scene_id}.csv"
+        if not vfile.is_file():
+            raise LayoutError(f"scene {scene_id!r} is not in split {split!r}: no file {vfile}")
+        out = {"vehicle": vfile}
+        for view in ("infrastructure", "cooperative", "traffic_light"):
+            cands = self._candidates(view, split, scene_id)
+            hit = next((p for p in cands if p.is_file()), None)
+            if hit is not None:
+                out[view] = hit
+            elif view == "infrastructure":
+                raise LayoutError(f"vehicle file {vfile} has no infrastructure file: looked for "
+                                  f"{' and '.join(str(p) for p in cands)}")
+        return out
+
+    # -- loading
+    def load(self, scene_id: str, split: str, *, validate: bool = True) -> Fragment:
+        """Read one scene's files into a ``Fragment`` (validated unless ``validate=False``)."""
+        paths = self.paths(scene_id, split)
+        frag = Fragment(
+            scene_id=scene_id, split=split,
+            vehicle=read_trajectory_csv(paths["vehicle"]),
+            infrastructure=read_trajectory_csv(paths["infrastructure"]),
+            cooperative=(read_trajectory_csv(paths["cooperative"], cooperative=True)
+                         if "cooperative" in paths else None),
+            traffic_lights=(read_traffic_light_csv(paths["traffic_light"])
+                            if "traffic_light" in paths else None),
+            sources=dict(paths))
+        return frag.validate() if validate else frag
+
+    def iter_fragments(self, split: str, *, validate: bool = True) -> Iterator[Fragment]:
+        """Yield every scene of ``split`` in ``scene_ids`` order (each read when reached)."""
+        for scene_id in self.scene_ids(split):
+            yield self.load(scene_id, split, validate=validate)
+
+    # -- maps
+    def map_path(self, intersect_id: str) -> Path:
+        """HD-map file of an intersection: ``yizhuang#4-1`` -> ``<root>/maps/yizhuang_hdmap4.json``.
+
+        Raises:
+            DataFormatError: ``intersect_id`` is not of the form ``<city>#<N>[-<k>]``.
+            LayoutError: the map file is absent (names the expected file).
+        """
+        m = _INTERSECT_RE.fullmatch(str(intersect_id))
+        if m is None:
+            raise DataFormatError(f"intersect_id {intersect_id!r} is not of the form <name>#<N>[-<k>] "
+                                  f"(e.g. 'yizhuang#4-1')", field="intersect_id")
+        maps = self.root / schema.MAPS_FOLDER
+        path = maps / f"{m.group(1)}_hdmap{m.group(2)}.json"
+        if not path.is_file():
+            present = sorted(p.name for p in maps.glob("*.json")) if maps.is_dir() else []
+            raise LayoutError(f"no HD map for intersect_id {intersect_id!r}: expected {path}"
+                              + (f"; {maps} holds {', '.join(present)}" if present
+                                 else f"; {maps} has no map files" if maps.is_dir()
+                                 else f"; there is no folder {maps}"))
+        return path
+
+    def hdmap(self, intersect_id: str) -> HDMap:
+        """The parsed HD map of an intersection (read once per dataset, then cached)."""
+        path = self.map_path(intersect_id)
+        if path not in self._maps:
+            self._maps[path] = read_hdmap(path)
+        return self._maps[path]
+
+
+# ----------------------------------------------------------------------------- writing
+def write_fragment(fragment: Fragment, root: str | Path, *, layout: str = "data") -> dict[str, Path]:
+    """Write a fragment's views under ``root`` in the TFD layout (folders are created).
+
+    ``root`` is the dataset root (or the cooperative-vehicle-infrastructure folder itself).
+    With ``layout="data"`` trajectory files go to ``<view>/<split>/data/<scene>.csv``; with
+    ``"flat"`` to ``<view>/<split>/<scene>.csv``. Traffic lights always go to
+    ``traffic-light/<split>/<scene>.csv``, as in the released dataset. Existing files are
+    overwritten. Returns view name -> written file; ``TFDDataset(root).load(...)`` gives a
+    fragment that ``equals`` this one.
+
+    Raises:
+        ConfigError: unknown layout or split, or a scene id that is not a plain file name.
+        DataFormatError: a table that is not a valid trajectory / traffic-light table.
+    """
+    if layout not in ("data", "flat"):
+        raise ConfigError(f"layout must be 'data' or 'flat', got {layout!r}")
+    if fragment.split not in schema.SPLITS:
+        raise ConfigError(f"fragment split must be one of {', '.join(schema.SPLITS)}, got {fragment.split!r}")
+    sid = str(fragment.scene_id)
+    if not sid or sid != sid.strip() or any(c in sid for c in "/\\\0") or sid in (".", ".."):
+        raise ConfigError(f"scene id {sid!r} cannot be used as a file name")
+    root = Path(root)
+    coop = root if root.name == schema.COOPERATIVE_ROOT else root / schema.COOPERATIVE_ROOT
+    out: dict[str, Path] = {}
+    for view in _VIEWS:
+        table = fragment._table(view)
+        if table is None:
+            continue
+        folder = coop / schema.VIEW_FOLDERS[view] / fragment.split
+        if layout == "data" and view != "traffic_light":
+            folder = folder / "data"
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"{sid}.csv"
+        if view == "traffic_light":
+            write_traffic_light_csv(table, path)
+        elif view == "cooperative":
+            _write_table(table, path, _COOPERATIVE_SPEC, "cooperative trajectory")
+        else:
+            _write_table(table, path, _TRAJECTORY_SPEC, f"{view} trajectory")
+        out[view] = path
+    logger.debug("wrote scene %s (%s) to %s: %s", sid, fragment.split, coop, ", ".join(out))
+    return out

@@ -1,0 +1,413 @@
+"""Fragment -> model-ready samples: fusion, 5 Hz windows, map crop, lights, targets, the ego plan.
+
+A 10 s TFD fragment gives one sample per current frame in ``TimeConfig.current_frames``
+(frames 30..49: 20 samples). Each sample is a ``Scene`` (3 s + current of history, 5 s
+of ground-truth future, both at 5 Hz) plus the ego's training-time plan: a quintic fitted
+to its ground-truth future, the same kind of trajectory the candidate generator makes.
+
+The 20 samples of a fragment overlap almost entirely, so ``build_samples`` stores the
+fragment once, as dense raw-rate arrays (``FragmentArrays``), plus for each sample the
+rows it takes (``SampleSpec``: its agents in order, its map elements, its ego plan).
+``FragmentSamples.sample(i)`` slices a ``Scene`` out of them; this is what the cache
+holds, 20 times smaller than 20 separate scenes.
+
+Samples that cannot be used are never dropped silently: each is returned in
+``FragmentSamples.skipped`` with its reason, and the CLI reports the counts.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from coplan.candidates import fit_quintic_plans
+from coplan.config import SampleConfig
+from coplan.data.fusion import frame_index, fuse
+from coplan.data.mapfeatures import element_distances, map_subset
+from coplan.data.tfd import Fragment
+from coplan.geometry import wrap_angle
+from coplan.types import (AgentState, AgentTracks, LightColor, MapData, Provenance, Scene, Tag, TrafficLights,
+                          Trajectory, V2XMeta)
+
+log = logging.getLogger(__name__)
+
+
+class SkipReason:
+    """Why a sample (or a whole fragment) gave no usable sample."""
+
+    AV_FAR_FROM_AGENTS = "av_far_from_every_agent"
+    TARGET_NOT_AT_CURRENT = "target_not_observed_at_current_step"
+    AV_NOT_AT_CURRENT = "av_not_observed_at_current_step"
+    NO_AV = "no_av"
+    NO_TARGET = "no_target_agent"
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One training/evaluation sample.
+
+    scene:     the ``Scene`` (global frame) at the current step
+    ego_plan:  Trajectory [F,6] (``PlanState``) quintic fit of the ego's ground-truth future;
+               None when the ego has no valid future step (test_obs)
+    fragment:  id of the source fragment; ``frame`` the current raw frame
+    """
+
+    scene: Scene
+    ego_plan: Trajectory | None
+    fragment: str
+    frame: int
+
+
+@dataclass(frozen=True)
+class Skipped:
+    fragment: str
+    frame: int | None  # None when the whole fragment is unusable
+    reason: str
+
+
+# ----------------------------------------------------------------------- dense tracks
+@dataclass(frozen=True)
+class TrackArrays:
+    """Tracks of one view on the raw frame grid (NF frames).
+
+    ids [A] str; types, sub_types, tags [A] int8; sizes [A,3] [m] (per-track median);
+    states [A,NF,5] (``AgentState``, zero where invalid); z [A,NF] [m]; valid [A,NF] bool.
+    """
+
+    ids: np.ndarray
+    types: np.ndarray
+    sub_types: np.ndarray
+    tags: np.ndarray
+    sizes: np.ndarray
+    states: np.ndarray
+    z: np.ndarray
+    valid: np.ndarray
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.valid.shape[1])
+
+    def window(self, agents: np.ndarray, frames: np.ndarray, timestamps: np.ndarray) -> AgentTracks:
+        """``AgentTracks`` of rows ``agents`` [n] at raw frames ``frames`` [T] (outside the grid: invalid)."""
+        inside = (frames >= 0) & (frames < self.num_frames)
+        f = np.clip(frames, 0, self.num_frames - 1)
+        valid = self.valid[np.ix_(agents, f)] & inside[None, :]
+        return AgentTracks(
+            ids=self.ids[agents], types=self.types[agents], sub_types=self.sub_types[agents],
+            tags=self.tags[agents], sizes=self.sizes[agents],
+            states=np.where(valid[..., None], self.states[np.ix_(agents, f)], 0.0),
+            z=np.where(valid, self.z[np.ix_(agents, f)], 0.0), valid=valid, timestamps=timestamps)
+
+
+def _group_lower_median(codes: np.ndarray, values: np.ndarray, groups: int) -> np.ndarray:
+    """Per-group lower median of ``values`` [N,k] grouped by ``codes`` [N] -> [groups,k]."""
+    out = np.zeros((groups, values.shape[1]))
+    counts = np.bincount(codes, minlength=groups)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    mid = starts + (counts - 1) // 2
+    for j in range(values.shape[1]):
+        order = np.lexsort((values[:, j], codes))
+        out[:, j] = values[order, j][mid]
+    return out
+
+
+def track_arrays(table: pd.DataFrame, frames: np.ndarray, num_frames: int,
+                 ids: np.ndarray | None = None) -> tuple[TrackArrays, np.ndarray, np.ndarray]:
+    """Scatter a trajectory table onto ``[A, num_frames]`` arrays.
+
+    Args:
+        table: trajectory table (``schema``); ``frames`` [N] its rows' raw frames.
+        ids: the track ids, one row each, in order; default: order of first appearance.
+    Returns:
+        (arrays, codes [N] row of each table row (-1 when its id is not in ``ids`` or its
+        frame is outside the grid), kept [N] bool).
+    Rows outside ``0 .. num_frames-1`` are left out (they belong to another part).
+    """
+    if ids is None:
+        codes, uniq = pd.factorize(table["id"].to_numpy(), sort=False)
+        ids = np.asarray(uniq, dtype=str)
+    else:
+        codes = pd.Index(ids).get_indexer(table["id"].to_numpy())
+    kept = (codes >= 0) & (frames >= 0) & (frames < num_frames)
+    c, fr = codes[kept], frames[kept]
+    a = len(ids)
+    col = lambda name: table[name].to_numpy()[kept]  # noqa: E731
+    states = np.zeros((a, num_frames, 5))
+    states[c, fr] = np.stack([col("x"), col("y"), wrap_angle(col("theta")), col("v_x"), col("v_y")], axis=-1)
+    z = np.zeros((a, num_frames))
+    z[c, fr] = col("z")
+    valid = np.zeros((a, num_frames), bool)
+    valid[c, fr] = True
+    present = np.bincount(c, minlength=a) > 0
+    first = np.zeros(a, dtype=np.int64)
+    first[np.unique(c)] = np.unique(c, return_index=True)[1]
+    sizes = _group_lower_median(c, np.stack([col("length"), col("width"), col("height")], axis=-1), a)
+    tags = np.full(a, int(Tag.OTHERS), dtype=np.int64)
+    # Track-level tag: the most specific one any row has (AV < TARGET_AGENT < AGENT_k < OTHERS).
+    np.minimum.at(tags, c, col("tag").astype(np.int64))
+    types = np.where(present, col("type")[first] if len(c) else 0, 0).astype(np.int8)
+    sub_types = np.where(present, col("sub_type")[first] if len(c) else 0, 0).astype(np.int8)
+    arrays = TrackArrays(ids=np.asarray(ids, dtype=str), types=types, sub_types=sub_types, tags=tags.astype(np.int8),
+                         sizes=sizes, states=states, z=z, valid=valid)
+    return arrays, np.where(kept, codes, -1), kept
+
+
+# ------------------------------------------------------------------- traffic lights
+def _dense_lights(table: pd.DataFrame | None, t0: float, raw_dt: float, num_frames: int):
+    """Per-lane colour [S,NF] and remaining time [S,NF], carried forward over missing frames."""
+    if table is None or table.empty:
+        return np.zeros(0, dtype=str), np.zeros((0, 2)), np.zeros((0, num_frames), np.int8), np.zeros((0, num_frames))
+    fr = frame_index(table["timestamp"].to_numpy(), t0, raw_dt)
+    inside = (fr >= 0) & (fr < num_frames)
+    table, fr = table[inside], fr[inside]
+    codes, lanes = pd.factorize(table["lane_id"], sort=True)
+    s = len(lanes)
+    _, first = np.unique(codes, return_index=True)
+    positions = np.stack([table["x"].to_numpy()[first], table["y"].to_numpy()[first]], axis=-1)
+    has = np.zeros((s, num_frames), bool)
+    color = np.zeros((s, num_frames), np.int8)
+    remain = np.full((s, num_frames), np.nan)
+    # A known colour wins over an UNKNOWN cell of another head controlling the same lane.
+    order = np.argsort(table["color_1"].to_numpy() != LightColor.UNKNOWN, kind="stable")
+    color[codes[order], fr[order]] = table["color_1"].to_numpy()[order]
+    remain[codes[order], fr[order]] = table["remain_1"].to_numpy()[order]
+    has[codes, fr] = table["color_1"].to_numpy() != LightColor.UNKNOWN
+    # Carry the last known state forward; its remaining time counts down, unknown once it runs out.
+    idx = np.where(has, np.arange(num_frames)[None, :], -1)
+    last = np.maximum.accumulate(idx, axis=1)
+    rows = np.arange(s)[:, None]
+    known = last >= 0
+    safe = np.where(known, last, 0)
+    color = np.where(known, color[rows, safe], LightColor.UNKNOWN).astype(np.int8)
+    elapsed = (np.arange(num_frames)[None, :] - safe) * raw_dt
+    remain = np.where(known, remain[rows, safe] - elapsed, np.nan)
+    remain = np.where(remain >= 0, remain, np.nan)
+    return np.asarray(lanes, dtype=str), positions, color, remain
+
+
+# ------------------------------------------------------------------------ the builder
+@dataclass(frozen=True)
+class FragmentArrays:
+    """One fragment as dense raw-rate arrays over the observed frames ``0 .. NF-1``.
+
+    fused, vehicle, infrastructure: ``TrackArrays`` (the infrastructure without the AV's own track)
+    provenance     [A,NF] int8 ``Provenance`` of each fused step
+    partner        [A,NF] int32 infrastructure row seen with the fused track at that step, -1 if none
+    future_xy      [A,NA,2] ground-truth positions of the fused tracks over all NA frames of the
+                   vehicle file (vehicle side, rule 7 of the fusion), or None for test_obs
+    future_valid   [A,NA] bool, or None
+    light_lane_ids [S] str; light_positions [S,2]; light_colors [S,NF] int8; light_remaining [S,NF] [s]
+    map            MapData: the union of the samples' crops
+    """
+
+    fragment: str
+    city: str
+    t0: float
+    raw_dt: float
+    fused: TrackArrays
+    provenance: np.ndarray
+    partner: np.ndarray
+    vehicle: TrackArrays
+    infrastructure: TrackArrays
+    future_xy: np.ndarray | None
+    future_valid: np.ndarray | None
+    light_lane_ids: np.ndarray
+    light_positions: np.ndarray
+    light_colors: np.ndarray
+    light_remaining: np.ndarray
+    map: MapData
+
+
+@dataclass(frozen=True)
+class SampleSpec:
+    """The rows one sample takes from its ``FragmentArrays``.
+
+    frame: current raw frame; agents [n] fused rows (tagged agents first, the AV last);
+    vehicle_agents / infra_agents: rows with a valid history step; lanes [l] / polygons [p]:
+    map elements within the crop radius; ego_plan [F,6] or None.
+    """
+
+    frame: int
+    agents: np.ndarray
+    vehicle_agents: np.ndarray
+    infra_agents: np.ndarray
+    lanes: np.ndarray
+    polygons: np.ndarray
+    ego_plan: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class FragmentSamples:
+    """Result of ``build_samples``: the usable samples (sliced on demand) and every skipped one."""
+
+    fragment: str
+    arrays: FragmentArrays | None
+    specs: list[SampleSpec]
+    skipped: list[Skipped]
+    config: SampleConfig = field(default_factory=SampleConfig)
+    fusion_stats: dict[str, int] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.specs)
+
+    @property
+    def corrupt(self) -> bool:
+        """True when the fragment gave no usable sample."""
+        return not self.specs
+
+    @property
+    def samples(self) -> list[Sample]:
+        return [self.sample(i) for i in range(len(self.specs))]
+
+    def sample(self, i: int) -> Sample:
+        """Slice sample ``i`` out of the fragment arrays."""
+        spec, arr, tc = self.specs[i], self.arrays, self.config.time
+        t = spec.frame
+        hist = t + tc.stride * np.arange(-(tc.history_steps - 1), 1)
+        stamps = arr.t0 + hist * arr.raw_dt
+        fused = arr.fused.window(spec.agents, hist, stamps)
+        infra = arr.infrastructure.window(spec.infra_agents, hist, stamps)
+        provenance = np.where(fused.valid, arr.provenance[np.ix_(spec.agents, hist)], Provenance.NONE)
+        # Partner: the latest infrastructure row seen with the track, as an index into ``infra``.
+        rows = arr.partner[np.ix_(spec.agents, hist)]
+        latest = np.where(rows >= 0, np.arange(len(hist))[None, :], -1).max(axis=1)
+        partner_row = np.where(latest >= 0, rows[np.arange(len(rows)), np.maximum(latest, 0)], -1)
+        local = np.full(arr.infrastructure.ids.shape[0] + 1, -1, dtype=np.int32)
+        local[spec.infra_agents] = np.arange(len(spec.infra_agents))
+        partner = local[partner_row]  # partner_row -1 picks the trailing -1
+        future = future_valid = None
+        if arr.future_xy is not None:
+            f = t + tc.stride * np.arange(1, tc.future_steps + 1)
+            inside = f < arr.future_xy.shape[1]
+            fc = np.minimum(f, arr.future_xy.shape[1] - 1)
+            future_valid = arr.future_valid[np.ix_(spec.agents, fc)] & inside[None, :]
+            future = np.where(future_valid[..., None], arr.future_xy[np.ix_(spec.agents, fc)], 0.0)
+        tagged = (fused.tags >= Tag.TARGET_AGENT) & (fused.tags <= Tag.AGENT_5) & fused.valid[:, -1]
+        scene = Scene(
+            scene_id=f"{self.fragment}@{t}", city=arr.city,
+            vehicle=arr.vehicle.window(spec.vehicle_agents, hist, stamps), infrastructure=infra, fused=fused,
+            provenance=provenance.astype(np.int8), infra_partner=partner.astype(np.int32),
+            ego_index=len(spec.agents) - 1, map=map_subset(arr.map, spec.lanes, spec.polygons),
+            traffic_lights=TrafficLights(lane_ids=arr.light_lane_ids, positions=arr.light_positions,
+                                         colors=arr.light_colors[:, hist], remaining=arr.light_remaining[:, hist]),
+            target_indices=np.flatnonzero(tagged).astype(np.int32), future=future, future_valid=future_valid,
+            v2x=V2XMeta(timestamp=float(stamps[-1]), delay=0.0), dt=tc.dt)
+        plan = None if spec.ego_plan is None else Trajectory(states=spec.ego_plan, dt=tc.dt, t0=float(stamps[-1]))
+        return Sample(scene=scene, ego_plan=plan, fragment=self.fragment, frame=t)
+
+
+def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = SampleConfig()) -> FragmentSamples:
+    """Turn one fragment into up to ``len(config.time.current_frames)`` samples.
+
+    Args:
+        fragment: a TFD fragment (vehicle + infrastructure views, lights).
+        map_data: the fragment's whole map, already segmented (``segment_map``); each
+            sample keeps the elements within ``config.map.crop_radius`` of the AV.
+        config: time base, fusion, map crop and corrupt-scene thresholds.
+    Returns:
+        ``FragmentSamples``; a sample that cannot be used is in ``skipped`` with its reason:
+        the AV not observed at the current step, the AV farther than
+        ``config.corrupt_av_distance`` from every other agent, or the TARGET_AGENT not
+        observed at the current step; a fragment without AV or TARGET_AGENT gives none.
+    """
+    tc = config.time
+    sid = fragment.scene_id
+    vehicle = fragment.vehicle
+    if not (vehicle["tag"] == Tag.AV).any():
+        return FragmentSamples(sid, None, [], [Skipped(sid, None, SkipReason.NO_AV)], config)
+    if not (vehicle["tag"] == Tag.TARGET_AGENT).any():
+        return FragmentSamples(sid, None, [], [Skipped(sid, None, SkipReason.NO_TARGET)], config)
+    t0 = float(vehicle["timestamp"].min())
+    fusion = fuse(vehicle, fragment.infrastructure, config=config.fusion, time=tc, t0=t0)
+    num_obs = tc.observed_frames
+
+    ft = fusion.table
+    fused, _, kept = track_arrays(ft, ft["frame"].to_numpy(), num_obs)
+    codes = pd.Index(fused.ids).get_indexer(ft["id"].to_numpy())
+    provenance = np.zeros(fused.valid.shape, np.int8)
+    provenance[codes[kept], ft["frame"].to_numpy()[kept]] = ft["provenance"].to_numpy()[kept]
+    it = fusion.infrastructure
+    infra, _, _ = track_arrays(it, it["frame"].to_numpy(), num_obs)
+    partner = np.full(fused.valid.shape, -1, np.int32)
+    partner_rows = pd.Index(infra.ids).get_indexer(ft["infra_id"].to_numpy())
+    partner[codes[kept], ft["frame"].to_numpy()[kept]] = partner_rows[kept]
+    veh_frames = frame_index(vehicle["timestamp"].to_numpy(), t0, tc.raw_dt)
+    veh, _, _ = track_arrays(vehicle, veh_frames, num_obs)
+
+    # Ground truth from the vehicle file over all its frames, on the fused rows.
+    num_all = int(veh_frames.max()) + 1
+    future_xy = future_valid = None
+    if num_all > num_obs:
+        unified = vehicle["id"].map(fusion.vehicle_id_map).fillna("").to_numpy()
+        gt_table = vehicle.assign(id=unified)
+        gt, _, _ = track_arrays(gt_table, veh_frames, num_all, ids=fused.ids)
+        future_xy, future_valid = gt.states[..., :2].copy(), gt.valid
+
+    lane_ids, light_pos, light_color, light_remain = _dense_lights(fragment.traffic_lights, t0, tc.raw_dt, num_obs)
+    av = int(np.flatnonzero(fused.tags == Tag.AV)[0])
+    target_rows = np.flatnonzero(fused.tags == Tag.TARGET_AGENT)
+    lane_d, poly_d = element_distances(map_data, fused.states[av, list(tc.current_frames), :2])
+    hist_off = tc.stride * np.arange(-(tc.history_steps - 1), 1)
+    fut_off = tc.stride * np.arange(1, tc.future_steps + 1)
+    all_rows = np.arange(fused.ids.shape[0])
+
+    specs, skipped, plan_inputs = [], [], []
+    for k, t in enumerate(tc.current_frames):
+        hist = t + hist_off
+        if not fused.valid[av, t]:
+            skipped.append(Skipped(sid, t, SkipReason.AV_NOT_AT_CURRENT))
+            continue
+        others = fused.valid[:, hist].any(axis=1) & (all_rows != av)
+        now = others & fused.valid[:, t]
+        gaps = np.linalg.norm(fused.states[now, t, :2] - fused.states[av, t, :2], axis=-1)
+        if gaps.size == 0 or gaps.min() > config.corrupt_av_distance:
+            skipped.append(Skipped(sid, t, SkipReason.AV_FAR_FROM_AGENTS))
+            continue
+        if not fused.valid[target_rows, t].any():
+            skipped.append(Skipped(sid, t, SkipReason.TARGET_NOT_AT_CURRENT))
+            continue
+        chosen = np.flatnonzero(others)
+        chosen = np.append(chosen[np.lexsort((chosen, fused.tags[chosen]))], av)
+        specs.append(SampleSpec(
+            frame=t, agents=chosen.astype(np.int32),
+            vehicle_agents=np.flatnonzero(veh.valid[:, hist].any(axis=1)).astype(np.int32),
+            infra_agents=np.flatnonzero(infra.valid[:, hist].any(axis=1)).astype(np.int32),
+            lanes=np.flatnonzero(lane_d[k] <= config.map.crop_radius),
+            polygons=np.flatnonzero(poly_d[k] <= config.map.crop_radius), ego_plan=None))
+        plan_inputs.append(t)
+
+    # Ego plans of every sample in one batched quintic fit.
+    if future_xy is not None and specs:
+        cur_f = np.array(plan_inputs)
+        fut_f = cur_f[:, None] + fut_off[None, :]
+        inside = fut_f < num_all
+        fc = np.minimum(fut_f, num_all - 1)
+        fxy, fval = future_xy[av][fc], future_valid[av][fc] & inside
+        current = fused.states[av, cur_f]
+        prev_ok = fused.valid[av, cur_f - tc.stride]
+        accel = np.where(prev_ok[:, None], (current[:, AgentState.VX:AgentState.VY + 1]
+                                            - fused.states[av, cur_f - tc.stride, AgentState.VX:AgentState.VY + 1])
+                         / tc.dt, 0.0)
+        has = fval.any(axis=1)
+        if has.any():
+            plans = fit_quintic_plans(current[has], accel[has], fxy[has], fval[has], tc.dt)
+            it_plans = iter(plans)
+            specs = [dataclasses.replace(s, ego_plan=next(it_plans)) if h else s for s, h in zip(specs, has)]
+
+    # Keep only the map elements some sample uses, re-indexing the specs.
+    lanes_used = np.unique(np.concatenate([s.lanes for s in specs])) if specs else np.zeros(0, np.int64)
+    polys_used = np.unique(np.concatenate([s.polygons for s in specs])) if specs else np.zeros(0, np.int64)
+    specs = [dataclasses.replace(s, lanes=np.searchsorted(lanes_used, s.lanes).astype(np.int32),
+                                 polygons=np.searchsorted(polys_used, s.polygons).astype(np.int32)) for s in specs]
+    arrays = FragmentArrays(
+        fragment=sid, city=fragment.city, t0=t0, raw_dt=tc.raw_dt, fused=fused, provenance=provenance,
+        partner=partner, vehicle=veh, infrastructure=infra, future_xy=future_xy, future_valid=future_valid,
+        light_lane_ids=lane_ids, light_positions=light_pos, light_colors=light_color, light_remaining=light_remain,
+        map=map_subset(map_data, lanes_used, polys_used))
+    for s in skipped:
+        log.info("fragment %s frame %s skipped: %s", s.fragment, s.frame, s.reason)
+    return FragmentSamples(sid, arrays, specs, skipped, config, dict(fusion.stats))
+

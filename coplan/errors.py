@@ -53,17 +53,30 @@ class MapError(DataFormatError):
     """An HD-map JSON file is malformed (bad point strings, lanes with < 2 points, missing keys)."""
 
 
-class CorruptSceneError(CoplanError):
-    """A scene that cannot give valid samples (no AV, no TARGET_AGENT, AV far from every agent)."""
+class CorruptSceneError(DataFormatError):
+    """A scene whose content cannot give valid samples (no AV, no TARGET_AGENT).
 
-    def __init__(self, message: str, *, scene_id: str, reason: str):
+    ``reason`` is a short machine-readable code (``"no_av"``, ``"no_target_agent"``);
+    preprocessing counts these scenes and goes on, where a format error stops it.
+    """
+
+    def __init__(self, message: str, *, scene_id: str, reason: str, path: str | Path | None = None,
+                 field: str | None = None):
         self.scene_id = scene_id
         self.reason = reason
-        super().__init__(f"scene {scene_id}: {message}")
+        super().__init__(message, path=path, field=field)
 
 
 class CacheError(CoplanError):
-    """A preprocessing cache entry is unreadable or does not belong to the current config/code."""
+    """A preprocessing cache entry cannot be trusted.
+
+    ``kind`` is ``"stale"`` (config, sources or code changed), ``"partial"`` (truncated or
+    checksum mismatch) or ``"foreign"`` (not a coplan entry / unreadable).
+    """
+
+    def __init__(self, message: str, *, kind: str):
+        self.kind = kind
+        super().__init__(message)
 
 
 class SolverError(CoplanError):

@@ -53,7 +53,7 @@ import pandas as pd
 
 from coplan.data import schema
 from coplan.data.hdmap import HDMap, read_hdmap
-from coplan.errors import ConfigError, DataFormatError, LayoutError
+from coplan.errors import ConfigError, CorruptSceneError, DataFormatError, LayoutError
 from coplan.types import LightColor, Tag
 
 logger = logging.getLogger(__name__)
@@ -759,12 +759,14 @@ class Fragment:
         tags = self.vehicle["tag"].to_numpy()
         av_ids = pd.unique(self.vehicle["id"].to_numpy()[tags == int(Tag.AV)])
         if av_ids.size == 0:
-            raise _err(f"scene {self.scene_id}: no AV row (tag AV) in the vehicle table", vpath, None, "tag")
+            raise CorruptSceneError(f"scene {self.scene_id}: no AV row (tag AV) in the vehicle table",
+                                    scene_id=self.scene_id, reason="no_av", path=vpath, field="tag")
         if av_ids.size > 1:
             raise _err(f"scene {self.scene_id}: {av_ids.size} different ids are tagged AV "
                        f"({_fmt_names(av_ids.tolist())}); expected exactly one", vpath, None, "tag")
         if not (tags == int(Tag.TARGET_AGENT)).any():
-            raise _err(f"scene {self.scene_id}: no TARGET_AGENT row in the vehicle table", vpath, None, "tag")
+            raise CorruptSceneError(f"scene {self.scene_id}: no TARGET_AGENT row in the vehicle table",
+                                    scene_id=self.scene_id, reason="no_target_agent", path=vpath, field="tag")
         for column in ("city", "intersect_id"):
             seen = {view: sorted(set(self._table(view)[column].tolist())) for view in _VIEWS
                     if self._table(view) is not None and len(self._table(view))}

@@ -1,0 +1,248 @@
+"""On-disk cache of preprocessed samples, and the parallel preprocessing that fills it.
+
+Layout: ``<cache_dir>/<split>/<scene_id>.pkl``, one file per fragment holding its samples
+and skip report. Every file carries a header with its key: a hash of the sample config,
+the bytes of every source file (vehicle, infrastructure, traffic-light CSVs and the map)
+and the code version (a hash of the data-path modules' source). A file whose key differs
+is *stale*; a file that is truncated or fails its checksum is *partial*. Both are
+detected, logged and rebuilt, never read silently.
+
+Files are written to a temporary name and renamed into place, so an interrupted run
+leaves no half-written entry under the final name. Entries are Python pickles: only read
+caches you (or your own jobs) wrote.
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import logging
+import os
+import pickle
+import struct
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+from coplan.config import SampleConfig
+from coplan.data.samples import FragmentSamples, Skipped, build_samples
+from coplan.errors import CacheError, CorruptSceneError
+
+log = logging.getLogger(__name__)
+
+_MAGIC = b"COPLANC1"
+_HEADER = struct.Struct("<8s32sQ32s")  # magic, key digest, payload length, payload sha256
+
+# Modules whose source decides what a sample contains: any edit invalidates the cache.
+_CODE_MODULES = ("config.py", "types.py", "geometry.py", "candidates.py",
+                 "data/schema.py", "data/tfd.py", "data/hdmap.py", "data/fusion.py",
+                 "data/mapfeatures.py", "data/samples.py", "data/cache.py")
+
+
+@lru_cache(maxsize=1)
+def code_version() -> str:
+    """Hex digest of the data-path source files (changes whenever that code changes)."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for rel in _CODE_MODULES:
+        h.update(rel.encode())
+        h.update((root / rel).read_bytes())
+    return h.hexdigest()[:16]
+
+
+_DIGESTS: dict[tuple[str, int, int], str] = {}
+
+
+def _file_digest(path: Path) -> str:
+    """Content hash of a file, remembered per (path, size, mtime) so a shared map is hashed once."""
+    st = path.stat()
+    stamp = (str(path), st.st_size, st.st_mtime_ns)
+    if stamp not in _DIGESTS:
+        _DIGESTS[stamp] = hashlib.blake2b(path.read_bytes(), digest_size=16).hexdigest()
+    return _DIGESTS[stamp]
+
+
+def cache_key(config: SampleConfig, sources: dict[str, Path]) -> bytes:
+    """32-byte key of one fragment's entry: config, source file contents and code version."""
+    h = hashlib.sha256()
+    h.update(config.fingerprint().encode())
+    h.update(code_version().encode())
+    for name in sorted(sources):
+        h.update(name.encode())
+        h.update(_file_digest(Path(sources[name])).encode())
+    return h.digest()
+
+
+def write_entry(path: Path, key: bytes, result: FragmentSamples) -> None:
+    """Atomically write one fragment's samples under ``path``."""
+    payload = pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL)
+    header = _HEADER.pack(_MAGIC, key, len(payload), hashlib.sha256(payload).digest())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(header)
+        fh.write(payload)
+    os.replace(tmp, path)
+
+
+def read_entry(path: Path, key: bytes | None = None) -> FragmentSamples:
+    """Read one entry; ``CacheError`` saying *stale* or *partial* when it cannot be trusted.
+
+    ``key=None`` skips the staleness check (used to read a cache whose sources are gone).
+    """
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read()
+    except OSError as exc:
+        raise CacheError(f"{path}: unreadable cache entry ({exc})", kind="foreign") from exc
+    if len(raw) < _HEADER.size:
+        raise CacheError(f"{path}: partial cache entry ({len(raw)} bytes, header needs {_HEADER.size})",
+                         kind="partial")
+    magic, stored_key, length, digest = _HEADER.unpack_from(raw)
+    if magic != _MAGIC:
+        raise CacheError(f"{path}: not a coplan cache entry (bad magic {magic!r})", kind="foreign")
+    if key is not None and stored_key != key:
+        raise CacheError(f"{path}: stale cache entry (config, source files or code version changed)",
+                         kind="stale")
+    payload = raw[_HEADER.size:]
+    if len(payload) != length or hashlib.sha256(payload).digest() != digest:
+        raise CacheError(f"{path}: partial cache entry (payload {len(payload)} of {length} bytes or checksum "
+                         "mismatch)", kind="partial")
+    return pickle.loads(payload)
+
+
+@dataclass
+class PreprocessReport:
+    """What ``preprocess`` did, for the CLI summary (all counts are fragments unless named samples)."""
+
+    split: str
+    cache_dir: Path
+    scenes: int = 0
+    built: int = 0
+    reused: int = 0
+    rebuilt_stale: int = 0
+    rebuilt_partial: int = 0
+    samples: int = 0
+    skipped_samples: dict[str, int] = field(default_factory=dict)
+    corrupt_scenes: list[tuple[str, str]] = field(default_factory=list)  # (scene id, reasons)
+    seconds: float = 0.0
+
+    def as_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d["cache_dir"] = str(self.cache_dir)
+        return d
+
+
+# Worker state: each process opens the dataset once and keeps segmented maps.
+_WORKER: dict = {}
+
+
+def _worker_init(root: str, config: SampleConfig) -> None:
+    from coplan.data.tfd import TFDDataset
+
+    _WORKER["dataset"] = TFDDataset(root)
+    _WORKER["config"] = config
+    _WORKER["maps"] = {}
+
+
+def _segmented_map(intersect_id: str):
+    from coplan.data.mapfeatures import segment_map
+
+    maps = _WORKER["maps"]
+    if intersect_id not in maps:
+        maps[intersect_id] = segment_map(_WORKER["dataset"].hdmap(intersect_id), _WORKER["config"].map)
+    return maps[intersect_id]
+
+
+def _map_path(ds, scene_id: str, split: str) -> Path:
+    """The map file of a scene, from the intersect_id of its vehicle file's first row (no full parse)."""
+    vehicle = Path(ds.paths(scene_id, split)["vehicle"])
+    with open(vehicle, newline="") as fh:
+        reader = csv.reader(fh)
+        header = [h.strip() for h in next(reader, [])]
+        row = next(reader, None)
+    if row is None or "intersect_id" not in header:
+        # Let the reader produce its precise error for this file.
+        return ds.map_path(ds.load(scene_id, split).intersect_id)
+    return ds.map_path(row[header.index("intersect_id")].strip())
+
+
+def _process_one(args: tuple[str, str, str]) -> tuple[str, str, FragmentSamples | None]:
+    """Build or reuse one fragment's entry. Returns (scene id, outcome, result)."""
+    split, scene_id, cache_dir = args
+    ds, config = _WORKER["dataset"], _WORKER["config"]
+    sources = dict(ds.paths(scene_id, split))
+    sources.pop("cooperative", None)  # reference only: not an input of the samples
+    sources["map"] = _map_path(ds, scene_id, split)
+    key = cache_key(config, {k: v for k, v in sources.items() if v is not None})
+    path = Path(cache_dir) / split / f"{scene_id}.pkl"
+    outcome = "built"
+    if path.exists():
+        try:
+            return scene_id, "reused", read_entry(path, key)
+        except CacheError as exc:
+            log.warning("%s; rebuilding", exc)
+            outcome = "rebuilt_stale" if exc.kind == "stale" else "rebuilt_partial"
+    try:
+        fragment = ds.load(scene_id, split)
+    except CorruptSceneError as exc:
+        log.warning("%s; counted as a corrupt scene", exc)
+        result = FragmentSamples(scene_id, None, [], [Skipped(scene_id, None, exc.reason)], config)
+    else:
+        result = build_samples(fragment, _segmented_map(fragment.intersect_id), config)
+    write_entry(path, key, result)
+    return scene_id, outcome, result
+
+
+def preprocess(root: str | Path, split: str, *, cache_dir: str | Path | None = None,
+               config: SampleConfig = SampleConfig(), workers: int = 1, progress: bool = False,
+               limit: int | None = None) -> PreprocessReport:
+    """Preprocess every fragment of ``split`` into the cache (reusing valid entries).
+
+    Args:
+        root: V2X-Seq TFD root (see ``TFDDataset``).
+        split: "train", "val" or "test_obs".
+        cache_dir: where entries go; default ``<root>/.coplan-cache``.
+        workers: processes; 1 runs in this process.
+        progress: show a tqdm progress bar.
+        limit: only the first ``limit`` scenes (for quick looks).
+    """
+    import time
+
+    from tqdm import tqdm
+
+    from coplan.data.tfd import TFDDataset
+
+    start = time.perf_counter()
+    ds = TFDDataset(root)
+    cache_dir = Path(cache_dir) if cache_dir is not None else Path(ds.root) / ".coplan-cache"
+    ids = ds.scene_ids(split)[:limit]
+    report = PreprocessReport(split=split, cache_dir=cache_dir, scenes=len(ids))
+    jobs = [(split, sid, str(cache_dir)) for sid in ids]
+    if workers <= 1:
+        _worker_init(str(root), config)
+        results = map(_process_one, jobs)
+        pool = None
+    else:
+        pool = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(str(root), config))
+        results = pool.map(_process_one, jobs, chunksize=max(1, len(jobs) // (8 * workers)))
+    try:
+        for scene_id, outcome, result in tqdm(results, total=len(jobs), disable=not progress,
+                                              desc=f"preprocess {split}", unit="scene"):
+            setattr(report, outcome, getattr(report, outcome) + 1)
+            report.samples += len(result.samples)
+            for s in result.skipped:
+                report.skipped_samples[s.reason] = report.skipped_samples.get(s.reason, 0) + 1
+            if result.corrupt:
+                reasons = sorted({s.reason for s in result.skipped})
+                report.corrupt_scenes.append((scene_id, ",".join(reasons)))
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+def load_samples(cache_dir: str | Path, split: str, scene_id: str) -> FragmentSamples:
+    """Read one fragment's cached samples (no staleness check: use ``preprocess`` to refresh)."""
+    return read_entry(Path(cache_dir) / split / f"{scene_id}.pkl")

@@ -1,0 +1,71 @@
+"""The ``coplan data`` commands, run through ``coplan.cli.main`` as a user would."""
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from coplan.cli import main
+
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "tfd_mini"
+
+
+def test_inspect_json_summary(capsys):
+    assert main(["data", "inspect", str(FIXTURE), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    train = out["splits"]["train"]
+    assert out["layout"] == "data" and set(out["splits"]) == {"train", "val"}
+    assert train["scenes"] == 3 and train["samples"] == 60 and train["corrupt_scenes"] == []
+    assert train["agents_per_scene"]["vehicle"]["max"] >= 9
+    # Every fixture target is occluded in the vehicle view during its history; fusion fills it.
+    assert train["target_history_incomplete_vehicle_pct"] == 100.0
+    assert train["target_history_recovered_by_fusion_pct"] == 100.0
+    m = out["maps"]["yizhuang_hdmap1.json"]
+    assert m["lanes"] == 34 and m["stop_lines"] == 4 and m["crosswalks"] == 4 and m["junctions"] == 1
+
+
+def test_inspect_text_names_corrupt_scenes(tmp_path, capsys):
+    root = tmp_path / "tfd"
+    shutil.copytree(FIXTURE, root)
+    csv = root / "cooperative-vehicle-infrastructure/vehicle-trajectories/val/data/10004.csv"
+    csv.write_text(csv.read_text().replace(",AV,", ",OTHERS,"))
+    assert main(["data", "inspect", str(root), "--split", "val"]) == 0
+    out = capsys.readouterr().out
+    assert "corrupt scenes: 1" in out and "10004: no_av" in out
+
+
+def test_bad_csv_exits_2_naming_file_line_and_field(tmp_path, capsys):
+    root = tmp_path / "tfd"
+    shutil.copytree(FIXTURE, root)
+    csv = root / "cooperative-vehicle-infrastructure/vehicle-trajectories/train/data/10002.csv"
+    lines = csv.read_text().splitlines()
+    cells = lines[5].split(",")
+    cells[6] = "nan"  # the x column
+    lines[5] = ",".join(cells)
+    csv.write_text("\n".join(lines) + "\n")
+    assert main(["data", "inspect", str(root), "--split", "train"]) == 2
+    err = capsys.readouterr().err
+    assert "10002.csv" in err and "line 6" in err and "'x'" in err
+
+
+def test_missing_layout_exits_2(tmp_path, capsys):
+    assert main(["data", "inspect", str(tmp_path)]) == 2
+    assert "cooperative-vehicle-infrastructure" in capsys.readouterr().err
+
+
+def test_preprocess_command_reports_counts(tmp_path, capsys):
+    code = main(["data", "preprocess", str(FIXTURE), "--split", "train", "--workers", "1",
+                 "--cache", str(tmp_path / "cache"), "--no-progress", "--json"])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["scenes"] == 3 and report["built"] == 3 and report["samples"] == 60
+    assert sorted(p.name for p in (tmp_path / "cache" / "train").iterdir()) == ["10001.pkl", "10002.pkl", "10003.pkl"]
+
+
+def test_console_script_runs_as_a_module():
+    proc = subprocess.run([sys.executable, "-m", "coplan", "data", "inspect", str(FIXTURE), "--split", "val"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "[val] 1 scenes, 20 samples" in proc.stdout

@@ -103,15 +103,22 @@ class TrackArrays:
 
 
 def _group_lower_median(codes: np.ndarray, values: np.ndarray, groups: int) -> np.ndarray:
-    """Per-group lower median of ``values`` [N,k] grouped by ``codes`` [N] -> [groups,k]."""
+    """Per-group lower median of non-negative ``values`` [N,k] grouped by ``codes`` [N] -> [groups,k]."""
     out = np.zeros((groups, values.shape[1]))
     counts = np.bincount(codes, minlength=groups)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    mid = starts + (counts - 1) // 2
+    present = counts > 0
+    mid = (np.cumsum(counts) - counts + (counts - 1) // 2)[present]
+    scale = 2.0 * (np.abs(values).max() + 1.0)
     for j in range(values.shape[1]):
-        order = np.lexsort((values[:, j], codes))
-        out[:, j] = values[order, j][mid]
+        # One float sort orders by group, then by value within the group.
+        key = np.sort(codes * scale + values[:, j])
+        out[present, j] = key[mid] - np.flatnonzero(present) * scale
     return out
+
+
+def _index_of(ids: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Position of each of ``values`` [N] in ``ids`` [A] (-1 when absent); object-dtype index, no arrow strings."""
+    return pd.Index(np.asarray(ids, dtype=object), dtype=object).get_indexer(np.asarray(values, dtype=object))
 
 
 def track_arrays(table: pd.DataFrame, frames: np.ndarray, num_frames: int,
@@ -130,11 +137,12 @@ def track_arrays(table: pd.DataFrame, frames: np.ndarray, num_frames: int,
         codes, uniq = pd.factorize(table["id"].to_numpy(), sort=False)
         ids = np.asarray(uniq, dtype=str)
     else:
-        codes = pd.Index(ids).get_indexer(table["id"].to_numpy())
+        codes = _index_of(ids, table["id"].to_numpy())
     kept = (codes >= 0) & (frames >= 0) & (frames < num_frames)
-    c, fr = codes[kept], frames[kept]
+    everything = bool(kept.all())
+    c, fr = (codes, frames) if everything else (codes[kept], frames[kept])
     a = len(ids)
-    col = lambda name: table[name].to_numpy()[kept]  # noqa: E731
+    col = lambda name: table[name].to_numpy() if everything else table[name].to_numpy()[kept]  # noqa: E731
     states = np.zeros((a, num_frames, 5))
     states[c, fr] = np.stack([col("x"), col("y"), wrap_angle(col("theta")), col("v_x"), col("v_y")], axis=-1)
     z = np.zeros((a, num_frames))
@@ -326,13 +334,13 @@ def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = 
 
     ft = fusion.table
     fused, _, kept = track_arrays(ft, ft["frame"].to_numpy(), num_obs)
-    codes = pd.Index(fused.ids).get_indexer(ft["id"].to_numpy())
+    codes = _index_of(fused.ids, ft["id"].to_numpy())
     provenance = np.zeros(fused.valid.shape, np.int8)
     provenance[codes[kept], ft["frame"].to_numpy()[kept]] = ft["provenance"].to_numpy()[kept]
     it = fusion.infrastructure
     infra, _, _ = track_arrays(it, it["frame"].to_numpy(), num_obs)
     partner = np.full(fused.valid.shape, -1, np.int32)
-    partner_rows = pd.Index(infra.ids).get_indexer(ft["infra_id"].to_numpy())
+    partner_rows = _index_of(infra.ids, ft["infra_id"].to_numpy())
     partner[codes[kept], ft["frame"].to_numpy()[kept]] = partner_rows[kept]
     veh_frames = frame_index(vehicle["timestamp"].to_numpy(), t0, tc.raw_dt)
     veh, _, _ = track_arrays(vehicle, veh_frames, num_obs)
@@ -341,8 +349,10 @@ def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = 
     num_all = int(veh_frames.max()) + 1
     future_xy = future_valid = None
     if num_all > num_obs:
-        unified = vehicle["id"].map(fusion.vehicle_id_map).fillna("").to_numpy()
-        gt_table = vehicle.assign(id=unified)
+        veh_ids = vehicle["id"].to_numpy()
+        codes_v, uniq_v = pd.factorize(veh_ids)
+        unified = np.array([fusion.vehicle_id_map.get(u, "") for u in uniq_v], dtype=object)[codes_v]
+        gt_table = vehicle.assign(id=pd.Series(unified, index=vehicle.index, dtype=object))
         gt, _, _ = track_arrays(gt_table, veh_frames, num_all, ids=fused.ids)
         future_xy, future_valid = gt.states[..., :2].copy(), gt.valid
 

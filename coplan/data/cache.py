@@ -184,7 +184,7 @@ def _process_one(args: tuple[str, str, str]) -> tuple[str, str, FragmentSamples 
             log.warning("%s; rebuilding", exc)
             outcome = "rebuilt_stale" if exc.kind == "stale" else "rebuilt_partial"
     try:
-        fragment = ds.load(scene_id, split)
+        fragment = ds.load(scene_id, split, cooperative=False)
     except CorruptSceneError as exc:
         log.warning("%s; counted as a corrupt scene", exc)
         result = FragmentSamples(scene_id, None, [], [Skipped(scene_id, None, exc.reason)], config)

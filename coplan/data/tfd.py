@@ -949,9 +949,15 @@ class TFDDataset:
         return out
 
     # -- loading
-    def load(self, scene_id: str, split: str, *, validate: bool = True) -> Fragment:
-        """Read one scene's files into a ``Fragment`` (validated unless ``validate=False``)."""
+    def load(self, scene_id: str, split: str, *, validate: bool = True, cooperative: bool = True) -> Fragment:
+        """Read one scene's files into a ``Fragment`` (validated unless ``validate=False``).
+
+        ``cooperative=False`` skips the cooperative-view file (reference only; the sample
+        builder does not read it), leaving ``Fragment.cooperative`` None.
+        """
         paths = self.paths(scene_id, split)
+        if not cooperative:
+            paths.pop("cooperative", None)
         frag = Fragment(
             scene_id=scene_id, split=split,
             vehicle=read_trajectory_csv(paths["vehicle"]),

@@ -1,9 +1,10 @@
-"""Polynomial trajectory pieces and the training-time quintic "plan" fit.
+"""Polynomial trajectory pieces, the training-time quintic "plan" fit, and the candidate lattice.
 
 This module holds the polynomial machinery that both users of quintic plans share:
 
-* the candidate lattice (planner, run time) builds quintic / quartic profiles in the
-  Frenet frame of the ego route and turns their derivatives into ``PlanState`` rows;
+* the candidate lattice (planner, run time; ``generate_candidates``, second half of the
+  module) builds quintic / quartic profiles in the Frenet frame of the ego's route
+  (``coplan.route.ego_route``) and turns their derivatives into ``PlanState`` rows;
 * the sample builder (training time) fits a quintic in time, per global axis, to the
   ego's ground-truth future (the "plan" of the PiP setting; see shared/docs/v2x-seq-tfd.md),
   so that training sees the same kind of plan the lattice makes at run time.
@@ -14,18 +15,22 @@ functions broadcast over leading batch dimensions. Units: metres, seconds, radia
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from enum import IntEnum
 
 import numpy as np
 
-from coplan.errors import ShapeError
+from coplan.errors import ConfigError, ShapeError
 from coplan.geometry import hold_last_valid, wrap_angle
-from coplan.types import AgentState, PlanState, Trajectory
+from coplan.route import Route
+from coplan.types import AgentState, PlanState, Scene, Trajectory
 
 __all__ = [
     "MIN_SPEED", "quintic_coefficients", "quartic_coefficients", "polyder", "polyval",
     "plan_from_xy_derivatives", "QuinticPlanFit", "quintic_plan_coefficients",
     "fit_quintic_plans", "fit_quintic_plan",
+    "CandidateKind", "Limit", "LatticeConfig", "FrenetState", "CandidateLabels", "CandidateSet",
+    "ego_frenet_state", "generate_candidates",
 ]
 
 MIN_SPEED = 0.1  # [m/s] below this, heading is held and curvature is reported as 0
@@ -348,3 +353,423 @@ def fit_quintic_plan(current: np.ndarray, current_accel: np.ndarray, future_xy: 
                          f"for batches), got shape {cur.shape}")
     states = fit_quintic_plans(cur, current_accel, future_xy, future_valid, dt, on_empty=on_empty)
     return Trajectory(states=states, dt=float(dt), t0=float(t0), columns=PlanState).validate("fit_quintic_plan")
+
+
+# ================================================================== the candidate lattice
+#
+# The planner's candidates live in the Frenet frame (s, d) of the ego's route
+# (``coplan.route.ego_route``). Each candidate is a pair of polynomials in time, defined
+# on [0, T] (T its horizon) and continued after T at its terminal state:
+#
+#   kind       longitudinal s(t)                               lateral d(t)
+#   KEEP       quartic to (s_dot = v1, s_ddot = 0) at T         quintic to (d1, 0, 0) at T_lat
+#   STOP       quintic to (s_stop, 0, 0) at T                   quintic to (d1, 0, 0) at T_lat
+#   EMERGENCY  s0 + s_dot0 t - a_max/2 t^2 until rest (T = s_dot0 / max_decel)
+#              lateral: d0 + rho (s - s0), rho = d_dot0 / s_dot0 (brakes straight along its heading)
+#
+# T_lat = T, except for slow candidates (terminal speed < slow_speed, and every stop):
+# T_lat = slow_lateral_fraction x T, so the lateral move is over while the car still rolls.
+# After T: s continues at s_dot(T) (the terminal speed; 0 for stops: the stop is held),
+# s_ddot = 0; d holds d(T_lat). The trajectory is always sampled at t = dt, 2 dt, ..., F dt
+# (5 s, 25 steps by default), whatever the horizon.
+#
+# Frenet -> Cartesian: positions from ``route.frenet.to_cartesian(s, d)``; velocity and
+# acceleration from the frame's tangent T(s), normal N(s) and curvature k(s):
+#   p_dot  = (1 - k d) s_dot T + d_dot N
+#   p_ddot = [(1 - k d) s_ddot - 2 k d_dot s_dot] T + [k (1 - k d) s_dot^2 + d_ddot] N
+# (dk/ds neglected), turned into heading / speed / acceleration / curvature by
+# ``plan_from_xy_derivatives``. Everything is vectorised over the C candidates and F steps.
+
+
+class CandidateKind(IntEnum):
+    """What a candidate does (``CandidateLabels.kind``)."""
+
+    KEEP = 0  # speed keeping: reach a terminal speed and lateral offset
+    STOP = 1  # stop before the red-light stop line or a conflict point
+    EMERGENCY = 2  # brake at max_decel now; always included, never filtered
+
+
+class Limit(IntEnum):
+    """Columns of ``CandidateSet.violations``: the kinematic limit a candidate breaks."""
+
+    ACCEL = 0  # longitudinal acceleration above max_accel
+    DECEL = 1  # deceleration beyond max_decel
+    JERK = 2  # |longitudinal jerk| above max_jerk
+    CURVATURE = 3  # |curvature| above max_curvature
+    LATERAL_ACCEL = 4  # speed^2 |curvature| above max_lateral_accel
+    REVERSE = 5  # drives backwards along the route
+
+
+@dataclass(frozen=True)
+class LatticeConfig:
+    """The candidate lattice: grid, horizons, stop candidates and kinematic limits.
+
+    With the defaults a moving ego gets 14 terminal speeds x 5 offsets x 3 horizons = 210
+    keep candidates, 15 stops per stop point and the emergency stop.
+    """
+
+    lateral_offsets: tuple[float, ...] = (-1.0, -0.5, 0.0, 0.5, 1.0)  # [m] terminal d (left > 0)
+    terminal_speeds: tuple[float, ...] | None = None  # [m/s]; None: the automatic grid below
+    num_speeds: int = 13  # automatic grid: linspace(0, max(speed_limit, v0), num_speeds), plus v0
+    speed_limit: float = 13.89  # [m/s] (50 km/h) top of the automatic speed grid
+    horizons: tuple[float, ...] = (3.0, 4.0, 5.0)  # [s] time to reach the terminal state
+    dt: float = 0.2  # [s] output step
+    num_steps: int = 25  # output steps (5 s)
+    # kinematic limits (feasibility, not comfort: comfort is scored by planners.metrics)
+    max_accel: float = 3.0  # [m/s^2]
+    max_decel: float = 6.0  # [m/s^2] (positive number); also the emergency stop's deceleration
+    max_jerk: float = 10.0  # [m/s^3] longitudinal
+    max_curvature: float = 0.2  # [1/m]
+    max_lateral_accel: float = 4.0  # [m/s^2]
+    reverse_tolerance: float = 0.1  # [m/s] s_dot below -this counts as reversing
+    # stop candidates
+    stop_margin: float = 1.0  # [m] the front bumper stops this far before the stop line / conflict point
+    stop_lookahead: float = 60.0  # [m] conflict points farther than this ahead of the front bumper get no stop
+    stop_time_factors: tuple[float, ...] = (0.8, 1.0, 1.25)  # x the constant-deceleration time 2 ds / v0
+    min_stop_horizon: float = 1.0  # [s] bounds of the nominal stop time
+    max_stop_horizon: float = 10.0  # [s]
+    stop_lateral_offsets: tuple[float, ...] | None = None  # [m]; None: ``lateral_offsets``
+    include_conflict_stops: bool = True  # stops before junction / crosswalk entries (route.conflict_s)
+    # slow candidates (terminal speed below slow_speed, all stops) finish their lateral move
+    # at slow_lateral_fraction x horizon, while still rolling: a lateral shift that ends
+    # exactly when the car stops has unbounded curvature.
+    slow_speed: float = 2.0  # [m/s]
+    slow_lateral_fraction: float = 0.6
+
+    def __post_init__(self):
+        def positive(name):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ConfigError(f"LatticeConfig.{name} must be > 0, got {getattr(self, name)!r}")
+
+        for name in ("speed_limit", "dt", "max_accel", "max_decel", "max_jerk", "max_curvature",
+                     "max_lateral_accel", "min_stop_horizon", "max_stop_horizon"):
+            positive(name)
+        if self.num_steps < 1 or self.num_speeds < 1:
+            raise ConfigError(f"LatticeConfig.num_steps and num_speeds must be >= 1, got "
+                              f"{self.num_steps}, {self.num_speeds}")
+        if not self.lateral_offsets or not self.horizons:
+            raise ConfigError("LatticeConfig.lateral_offsets and horizons must not be empty")
+        if any(not (np.isfinite(h) and h > 0) for h in self.horizons + self.stop_time_factors):
+            raise ConfigError(f"LatticeConfig.horizons and stop_time_factors must be > 0, got "
+                              f"{self.horizons}, {self.stop_time_factors}")
+        if self.terminal_speeds is not None and (not self.terminal_speeds or min(self.terminal_speeds) < 0):
+            raise ConfigError(f"LatticeConfig.terminal_speeds must be non-empty and >= 0, got {self.terminal_speeds}")
+        if self.min_stop_horizon > self.max_stop_horizon:
+            raise ConfigError("LatticeConfig.min_stop_horizon must be <= max_stop_horizon")
+        if self.stop_margin < 0 or self.stop_lookahead < 0 or self.reverse_tolerance < 0 or self.slow_speed < 0:
+            raise ConfigError("LatticeConfig.stop_margin, stop_lookahead, reverse_tolerance and slow_speed "
+                              "must be >= 0")
+        if not 0.0 < self.slow_lateral_fraction <= 1.0:
+            raise ConfigError(f"LatticeConfig.slow_lateral_fraction must be in (0, 1], "
+                              f"got {self.slow_lateral_fraction}")
+
+    @property
+    def times(self) -> np.ndarray:
+        """[F] sample times [s] after the current step: dt, 2 dt, ..., F dt."""
+        return self.dt * np.arange(1, self.num_steps + 1, dtype=np.float64)
+
+    def speed_grid(self, v0: float) -> np.ndarray:
+        """[V] terminal speeds [m/s] for a current speed v0 [m/s]."""
+        if self.terminal_speeds is not None:
+            return np.asarray(self.terminal_speeds, dtype=np.float64)
+        grid = np.linspace(0.0, max(self.speed_limit, v0), self.num_speeds)
+        if np.min(np.abs(grid - v0)) > 1e-6:
+            grid = np.sort(np.append(grid, v0))
+        return grid
+
+
+@dataclass(frozen=True)
+class FrenetState:
+    """The ego's state at the current step in the route's Frenet frame.
+
+    s [m], s_dot [m/s], s_ddot [m/s^2] along the route; d [m] (left > 0), d_dot [m/s],
+    d_ddot [m/s^2] across it; plus the Cartesian speed [m/s], longitudinal acceleration
+    [m/s^2] and heading [rad] they were computed from.
+    """
+
+    s: float
+    s_dot: float
+    s_ddot: float
+    d: float
+    d_dot: float
+    d_ddot: float
+    speed: float
+    accel: float
+    heading: float
+
+
+def _ego_acceleration(scene: Scene) -> np.ndarray:
+    """[2] global acceleration [m/s^2] of the ego: backward difference of its last two valid velocities."""
+    tracks = scene.fused
+    e = scene.ego_index
+    if tracks.num_steps < 2 or not (tracks.valid[e, -1] and tracks.valid[e, -2]):
+        return np.zeros(2)
+    v = tracks.states[e, -2:, AgentState.VX:AgentState.VY + 1]
+    dt = float(tracks.timestamps[-1] - tracks.timestamps[-2])
+    return (v[1] - v[0]) / dt if dt > 0 else np.zeros(2)
+
+
+def ego_frenet_state(scene: Scene, route: Route, *, accel: np.ndarray | None = None) -> FrenetState:
+    """The ego's current state in the Frenet frame of ``route`` (exact inverse of the lattice's mapping).
+
+    Args:
+        scene: its ``ego_state`` gives position, heading and velocity.
+        route: the ego's route.
+        accel: [2] global acceleration [m/s^2]; None: the backward difference of the ego's
+            last two valid fused velocities (zero when either is missing).
+    """
+    ego = np.asarray(scene.ego_state, dtype=np.float64)
+    xy, heading, vel = ego[:2], float(ego[AgentState.HEADING]), ego[AgentState.VX:AgentState.VY + 1]
+    acc = _ego_acceleration(scene) if accel is None else np.asarray(accel, dtype=np.float64)
+    if acc.shape != (2,) or not np.all(np.isfinite(acc)):
+        raise ShapeError(f"accel must be 2 finite numbers [m/s^2], got {np.ravel(acc).tolist()}")
+    s0, d0 = (float(v) for v in route.frenet.project(xy))
+    theta = float(route.frenet.heading_at(s0))
+    kappa = float(route.frenet.curvature_at(s0))
+    t_vec = np.array([np.cos(theta), np.sin(theta)])
+    n_vec = np.array([-np.sin(theta), np.cos(theta)])
+    scale = 1.0 - kappa * d0
+    if scale <= 1e-3:
+        raise ShapeError(f"ego lateral offset {d0:.2f} m is beyond the route's radius of curvature "
+                         f"{1 / abs(kappa):.2f} m; the Frenet frame is singular there")
+    s_dot = float(vel @ t_vec) / scale
+    d_dot = float(vel @ n_vec)
+    s_ddot = (float(acc @ t_vec) + 2.0 * kappa * d_dot * s_dot) / scale
+    d_ddot = float(acc @ n_vec) - kappa * scale * s_dot ** 2
+    speed = float(np.hypot(*vel))
+    along = vel / speed if speed >= MIN_SPEED else np.array([np.cos(heading), np.sin(heading)])
+    return FrenetState(s=s0, s_dot=s_dot, s_ddot=s_ddot, d=d0, d_dot=d_dot, d_ddot=d_ddot,
+                       speed=speed, accel=float(acc @ along), heading=heading)
+
+
+@dataclass(frozen=True)
+class CandidateLabels:
+    """What each candidate is. All fields [C].
+
+    kind            int8 ``CandidateKind``
+    terminal_speed  [m/s] s_dot at the horizon (0 for stops and the emergency stop)
+    terminal_offset [m] d at the horizon
+    horizon         [s] time the terminal state is reached
+    stop_s          [m] route arc length where a STOP candidate's centre comes to rest
+                    (its front bumper ``stop_margin`` before the line); NaN otherwise
+    """
+
+    kind: np.ndarray
+    terminal_speed: np.ndarray
+    terminal_offset: np.ndarray
+    horizon: np.ndarray
+    stop_s: np.ndarray
+
+    def describe(self, i: int) -> str:
+        """A short readable name of candidate i, e.g. ``"keep v=8.0 d=+0.5 T=4.0"``."""
+        kind = CandidateKind(int(self.kind[i]))
+        if kind == CandidateKind.EMERGENCY:
+            return f"emergency T={self.horizon[i]:.2f}"
+        if kind == CandidateKind.STOP:
+            return f"stop s={self.stop_s[i]:.1f} d={self.terminal_offset[i]:+.1f} T={self.horizon[i]:.2f}"
+        return f"keep v={self.terminal_speed[i]:.1f} d={self.terminal_offset[i]:+.1f} T={self.horizon[i]:.1f}"
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """[C] readable names (:meth:`describe`)."""
+        return tuple(self.describe(i) for i in range(self.kind.shape[0]))
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        """[C] ``"keep"``, ``"stop"`` or ``"emergency"``."""
+        return tuple(CandidateKind(int(k)).name.lower() for k in self.kind)
+
+
+@dataclass(frozen=True)
+class CandidateSet:
+    """The candidate lattice of one planning step (C candidates, F steps).
+
+    Fields:
+        trajectory        Trajectory [C,F,6] (``PlanState`` columns), step i at t0 + (i+1) dt
+        labels            CandidateLabels (kind, terminal speed / offset, horizon, stop point)
+        feasible          [C] bool: within every kinematic limit (the emergency stop always is)
+        violations        [C,V] bool, columns ``Limit``
+        start             FrenetState the lattice starts from
+        lon_coefficients  [C,6] s(t) polynomial on [0, labels.horizon] (increasing powers; quartics padded)
+        lat_coefficients  [C,6] d(t) polynomial on [0, lat_horizon]
+        lat_horizon       [C] [s] end of the lateral move
+        s, d              [C,F] Frenet coordinates [m] of the samples on ``route``
+        s_dot             [C,F] [m/s] route-tangential speed
+        lon_jerk          [C,F] [m/s^3] d^3 s / dt^3 at the samples
+    """
+
+    trajectory: Trajectory
+    labels: CandidateLabels
+    feasible: np.ndarray
+    violations: np.ndarray
+    start: FrenetState
+    lon_coefficients: np.ndarray
+    lat_coefficients: np.ndarray
+    lat_horizon: np.ndarray
+    s: np.ndarray
+    d: np.ndarray
+    s_dot: np.ndarray
+    lon_jerk: np.ndarray = field(repr=False)
+
+    @property
+    def num_candidates(self) -> int:
+        return int(self.trajectory.states.shape[0])
+
+    @property
+    def states(self) -> np.ndarray:
+        """[C,F,6] ``PlanState`` rows."""
+        return self.trajectory.states
+
+    @property
+    def emergency_index(self) -> int:
+        """Index of the emergency stop (always present)."""
+        return int(np.flatnonzero(self.labels.kind == CandidateKind.EMERGENCY)[0])
+
+    def select(self, index: np.ndarray) -> "CandidateSet":
+        """Subset of candidates by integer index or boolean mask [C] (e.g. the feasible ones)."""
+        index = np.asarray(index)
+        lab = self.labels
+        return CandidateSet(
+            trajectory=Trajectory(self.trajectory.states[index], dt=self.trajectory.dt, t0=self.trajectory.t0,
+                                  columns=self.trajectory.columns),
+            labels=CandidateLabels(lab.kind[index], lab.terminal_speed[index], lab.terminal_offset[index],
+                                   lab.horizon[index], lab.stop_s[index]),
+            feasible=self.feasible[index], violations=self.violations[index], start=self.start,
+            lon_coefficients=self.lon_coefficients[index], lat_coefficients=self.lat_coefficients[index],
+            lat_horizon=self.lat_horizon[index], s=self.s[index], d=self.d[index], s_dot=self.s_dot[index],
+            lon_jerk=self.lon_jerk[index])
+
+
+def _pad6(c: np.ndarray) -> np.ndarray:
+    return np.concatenate([c, np.zeros(c.shape[:-1] + (6 - c.shape[-1],))], axis=-1) if c.shape[-1] < 6 else c
+
+
+def _evaluate(coeffs: np.ndarray, horizon: np.ndarray, t: np.ndarray):
+    """Value, 1st, 2nd, 3rd time derivative [C,F] of quintics ``coeffs`` [C,6] at times t [F].
+
+    Each polynomial holds its end state after its horizon [C]: the value continues at the end
+    velocity, acceleration and jerk are 0 (the lattice's terminal accelerations are 0). One
+    Horner pass for all four (same values as :func:`polyval` with derivative 0..3).
+    """
+    tc = np.minimum(t[None, :], horizon[:, None])  # [C,F]
+    c = [coeffs[:, k:k + 1] for k in range(6)]
+    p = ((((c[5] * tc + c[4]) * tc + c[3]) * tc + c[2]) * tc + c[1]) * tc + c[0]
+    v = (((5.0 * c[5] * tc + 4.0 * c[4]) * tc + 3.0 * c[3]) * tc + 2.0 * c[2]) * tc + c[1]
+    a = ((20.0 * c[5] * tc + 12.0 * c[4]) * tc + 6.0 * c[3]) * tc + 2.0 * c[2]
+    j = (60.0 * c[5] * tc + 24.0 * c[4]) * tc + 6.0 * c[3]
+    after = t[None, :] > horizon[:, None]
+    return p + v * (t[None, :] - tc), v, np.where(after, 0.0, a), np.where(after, 0.0, j)
+
+
+def generate_candidates(scene: Scene, route: Route, config: LatticeConfig = LatticeConfig(), *,
+                        start: FrenetState | None = None) -> CandidateSet:
+    """The candidate lattice for the ego of ``scene`` along ``route`` (vectorised, no per-candidate loop).
+
+    Args:
+        scene:  the scene (its ego state and box; the current time becomes ``t0``).
+        route:  ``coplan.route.ego_route(scene)``; its ``stop_s`` and ``conflict_s`` give
+                the stop candidates.
+        config: ``LatticeConfig``.
+        start:  the Frenet start state; None: :func:`ego_frenet_state` (closed-loop callers
+                pass the previous plan's state here).
+    Returns:
+        ``CandidateSet``: keep candidates (terminal speed x offset x horizon), stop
+        candidates (stop point x offset x stop time) and, last, the emergency stop.
+
+    Example:
+        >>> route = ego_route(scene)
+        >>> cands = generate_candidates(scene, route)
+        >>> cands.trajectory.states.shape            # (C, 25, 6)
+        >>> cands.select(cands.feasible).labels.names[:3]
+    """
+    st = ego_frenet_state(scene, route) if start is None else start
+    cfg = config
+    t = cfg.times
+    half_length = 0.5 * route.ego_length
+
+    # ---- keep: terminal speed x offset x horizon
+    speeds = cfg.speed_grid(max(st.s_dot, 0.0))
+    offsets = np.asarray(cfg.lateral_offsets, dtype=np.float64)
+    horizons = np.asarray(cfg.horizons, dtype=np.float64)
+    kv, kd, kt = (g.ravel() for g in np.meshgrid(speeds, offsets, horizons, indexing="ij"))
+    keep_lon = _pad6(quartic_coefficients(st.s, st.s_dot, st.s_ddot, kv, 0.0, kt))
+    keep_lat_t = np.where(kv < cfg.slow_speed, cfg.slow_lateral_fraction * kt, kt)
+    keep_lat = quintic_coefficients(st.d, st.d_dot, st.d_ddot, kd, 0.0, 0.0, keep_lat_t)
+
+    # ---- stop: stop point x offset x stop-time factor
+    targets = []
+    if route.stop_s is not None:
+        targets.append(route.stop_s)
+    if cfg.include_conflict_stops:
+        front = st.s + half_length
+        targets.extend(float(c) for c in route.conflict_s if front < c <= front + cfg.stop_lookahead)
+    centre = np.asarray(targets, dtype=np.float64) - cfg.stop_margin - half_length  # where the centre rests
+    centre = np.unique(centre[centre > st.s + 1e-3])
+    stop_offsets = np.asarray(cfg.lateral_offsets if cfg.stop_lateral_offsets is None else cfg.stop_lateral_offsets,
+                              dtype=np.float64)
+    factors = np.asarray(cfg.stop_time_factors, dtype=np.float64)
+    sc, sd, sf = (g.ravel() for g in np.meshgrid(centre, stop_offsets, factors, indexing="ij"))
+    nominal = np.clip(2.0 * (sc - st.s) / max(st.s_dot, 1e-3), cfg.min_stop_horizon, cfg.max_stop_horizon)
+    st_t = sf * nominal
+    stop_lat_t = cfg.slow_lateral_fraction * st_t
+    stop_lon = quintic_coefficients(st.s, st.s_dot, st.s_ddot, sc, 0.0, 0.0, st_t) if sc.size else np.zeros((0, 6))
+    stop_lat = quintic_coefficients(st.d, st.d_dot, st.d_ddot, sd, 0.0, 0.0, stop_lat_t) if sc.size \
+        else np.zeros((0, 6))
+
+    # ---- emergency: constant max deceleration to rest, straight along the current heading
+    v_e = max(st.s_dot, 0.0)
+    t_e = max(v_e / cfg.max_decel, 1e-3)
+    rho = st.d_dot / st.s_dot if st.s_dot >= MIN_SPEED else 0.0
+    em_lon = np.array([[st.s, v_e, -0.5 * cfg.max_decel, 0.0, 0.0, 0.0]])
+    em_lat = np.array([[st.d, rho * v_e, -0.5 * rho * cfg.max_decel, 0.0, 0.0, 0.0]])
+
+    lon = np.concatenate([keep_lon, stop_lon, em_lon])
+    lat = np.concatenate([keep_lat, stop_lat, em_lat])
+    horizon = np.concatenate([kt, st_t, [t_e]])
+    lat_horizon = np.concatenate([keep_lat_t, stop_lat_t, [t_e]])
+    n_keep, n_stop = kv.size, sc.size
+    kind = np.concatenate([np.full(n_keep, CandidateKind.KEEP), np.full(n_stop, CandidateKind.STOP),
+                           [CandidateKind.EMERGENCY]]).astype(np.int8)
+
+    # ---- sample
+    s, s_d, s_dd, s_ddd = _evaluate(lon, horizon, t)
+    d, d_d, d_dd, _ = _evaluate(lat, lat_horizon, t)
+    xy, theta = route.frenet.to_cartesian(s, d)
+    kappa = route.frenet.curvature_at(s)
+    cos_t, sin_t = np.cos(theta), np.sin(theta)
+    scale = 1.0 - kappa * d
+    v_t = scale * s_d
+    a_t = scale * s_dd - 2.0 * kappa * d_d * s_d
+    a_n = kappa * scale * s_d ** 2 + d_dd
+    dx, dy = v_t * cos_t - d_d * sin_t, v_t * sin_t + d_d * cos_t
+    ddx, ddy = a_t * cos_t - a_n * sin_t, a_t * sin_t + a_n * cos_t
+    states = plan_from_xy_derivatives(xy[..., 0], dx, ddx, xy[..., 1], dy, ddy,
+                                      initial_heading=np.full(lon.shape[0], st.heading))
+
+    # ---- kinematic checks (on the samples; jerk also at t = 0 where quintic jerk peaks)
+    acc = states[..., PlanState.ACCEL]
+    speed = states[..., PlanState.SPEED]
+    curv = states[..., PlanState.CURVATURE]
+    jerk0 = 6.0 * lon[:, 3]  # d^3 s / dt^3 at t = 0
+    violations = np.zeros((lon.shape[0], len(Limit)), dtype=bool)
+    violations[:, Limit.ACCEL] = (acc > cfg.max_accel + 1e-9).any(axis=1)
+    violations[:, Limit.DECEL] = (acc < -cfg.max_decel - 1e-9).any(axis=1)
+    violations[:, Limit.JERK] = (np.abs(s_ddd) > cfg.max_jerk).any(axis=1) | (np.abs(jerk0) > cfg.max_jerk)
+    violations[:, Limit.CURVATURE] = (np.abs(curv) > cfg.max_curvature).any(axis=1)
+    violations[:, Limit.LATERAL_ACCEL] = (speed ** 2 * np.abs(curv) > cfg.max_lateral_accel).any(axis=1)
+    violations[:, Limit.REVERSE] = (s_d < -cfg.reverse_tolerance).any(axis=1)
+    emergency = kind == CandidateKind.EMERGENCY
+    violations[emergency] = False  # never filtered
+    feasible = ~violations.any(axis=1)
+
+    labels = CandidateLabels(
+        kind=kind,
+        terminal_speed=np.concatenate([kv, np.zeros(n_stop), [0.0]]),
+        terminal_offset=np.concatenate([kd, sd, [st.d + rho * v_e * t_e / 2.0]]),
+        horizon=horizon,
+        stop_s=np.concatenate([np.full(n_keep, np.nan), sc, [np.nan]]),
+    )
+    traj = Trajectory(states=states, dt=cfg.dt, t0=scene.timestamp, columns=PlanState)
+    return CandidateSet(trajectory=traj, labels=labels, feasible=feasible, violations=violations, start=st,
+                        lon_coefficients=lon, lat_coefficients=lat, lat_horizon=lat_horizon, s=s, d=d, s_dot=s_d,
+                        lon_jerk=s_ddd)

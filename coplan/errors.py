@@ -79,5 +79,9 @@ class CacheError(CoplanError):
         super().__init__(message)
 
 
+class RouteError(CoplanError, ValueError):
+    """The ego has no route: it is off the map, no lane fits its heading, or the goal is unreachable."""
+
+
 class SolverError(CoplanError):
     """A solver failed in a way the caller asked not to be hidden behind a fallback."""

@@ -1,0 +1,959 @@
+"""Planning metrics with nuPlan's definitions, vectorised over candidates, agents, modes and time.
+
+The same functions score the planner's candidates (``planners.scoring``, batch ``C``) and
+evaluate one driven trajectory in a closed-loop benchmark (batch ``()``). Shapes:
+
+    ego_states   [C,F,6] or [F,6]   ``PlanState`` rows (x, y, heading, speed, accel, curvature)
+    prediction   ``Prediction`` [C,A,K,F,2] (conditioned on each candidate) or [A,K,F,2]
+                 (shared by all candidates); step i at t0 + (i+1) dt, as the ego's
+    agent_sizes  [A,2] length, width [m]
+
+Where the numbers come from (motional/nuplan-devkit; file paths in that repository):
+
+* comfort bounds: ``nuplan/planning/script/config/common/simulation_metric/low_level/``
+  ``ego_lon_acceleration_statistics.yaml`` (min/max lon accel -4.05 / 2.40 m/s^2),
+  ``ego_lat_acceleration_statistics.yaml`` (4.89 m/s^2), ``ego_yaw_rate_statistics.yaml``
+  (0.95 rad/s), ``ego_yaw_acceleration_statistics.yaml`` (1.93 rad/s^2),
+  ``ego_lon_jerk_statistics.yaml`` (4.13 m/s^3), ``ego_jerk_statistics.yaml`` (8.37 m/s^3);
+* TTC: ``.../high_level/time_to_collision_within_bound_statistics.yaml`` (time_step_size
+  0.1 s, time_horizon 3.0 s, least_min_ttc 0.95 s) and
+  ``nuplan/planning/metrics/evaluation_metrics/common/time_to_collision_within_bound.py``;
+* drivable area: ``.../high_level/drivable_area_compliance_statistics.yaml``
+  (max_violation_threshold 0.3 m);
+* at-fault collisions: ``nuplan/planning/metrics/evaluation_metrics/common/``
+  ``no_ego_at_fault_collisions.py`` and ``nuplan/planning/simulation/observation/idm/utils.py``
+  (ego stopped <= 5e-2 m/s, track stopped <= 5e-3 m/s, "behind" = more than 150 deg from
+  the ego heading seen from the rear axle, "ahead" = within 20 deg);
+* progress normalisation: tuplan_garage's PDM scorer (PROGRESS_DISTANCE_THRESHOLD 0.1 m).
+
+Differences from nuPlan, on purpose:
+
+* the others are predictions: every quantity is computed per mode and weighted by the
+  mode's probability; agents are assumed independent, so the probability that any agent
+  collides is ``1 - prod_a (1 - P_a)`` with ``P_a = sum_k p_ak 1[mode k collides]``;
+* the others' headings and velocities come from the predicted displacement (backward
+  differences; a step shorter than ``min_step`` keeps the previous heading, starting
+  from the agent's current heading);
+* nuPlan Savitzky-Golay-filters the ego's states before the comfort checks; these
+  checks use plain finite differences of the plan (stricter for noisy plans);
+* "ego in multiple lanes or off the drivable area" (which makes a lateral collision the
+  ego's fault) is the caller's ``ego_in_lane`` mask; the scorer derives it from the
+  route corridor.
+
+Speed: the pair tests run block by block over the candidates (temporaries stay in cache);
+ego-to-agent offsets and agent velocities are float64 differences stored as float32
+(sub-millimetre within a kilometre); only pairs whose bounding circles meet (collisions)
+or whose centres come within reach under their relative velocity (TTC) reach the
+oriented-box test. Use :func:`prepare_agents` once and pass the ``AgentForecast`` to
+several metrics, or :func:`interaction_metrics` for collisions and TTC in one pass.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+from coplan.errors import ShapeError
+from coplan.geometry import box_corners, hold_last_valid, point_segment_distance, points_in_polygon
+from coplan.route import Route
+from coplan.types import MapData, PlanState, PolygonType, Prediction
+
+__all__ = [
+    "ComfortBounds", "ComfortCheck", "ComfortResult", "comfort",
+    "AgentForecast", "prepare_agents", "check_prediction",
+    "CollisionType", "CollisionResult", "collision_probability", "at_fault_collision",
+    "TTCResult", "time_to_collision", "interaction_metrics",
+    "DrivableAreaResult", "drivable_area_compliance", "ego_corners",
+    "progress", "normalized_progress", "lane_centring", "red_light_violation",
+]
+
+EGO_STOPPED_SPEED = 5e-2  # [m/s] nuPlan _get_collision_type stopped_speed_threshold
+TRACK_STOPPED_SPEED = 5e-3  # [m/s] nuPlan is_track_stopped / TTC stopped_speed_threshold
+BEHIND_ANGLE = math.radians(150.0)  # nuPlan is_agent_behind angle_tolerance
+AHEAD_ANGLE = math.radians(20.0)  # nuPlan is_agent_ahead angle_tolerance
+REAR_AXLE_FRACTION = 1.461 / 5.176  # rear axle behind the box centre, as a fraction of the length (nuPlan Pacifica)
+_CHUNK = 400_000  # pair tests per chunk (bounds temporaries)
+
+
+# ----------------------------------------------------------------------------- inputs
+def _ego(states) -> tuple[np.ndarray, bool]:
+    e = np.asarray(states, dtype=np.float64)
+    if e.ndim == 2:
+        e, batched = e[None], False
+    elif e.ndim == 3:
+        batched = True
+    else:
+        raise ShapeError(f"ego_states must be [C,F,{len(PlanState)}] or [F,{len(PlanState)}], got shape {e.shape}")
+    if e.shape[-1] != len(PlanState):
+        raise ShapeError(f"ego_states last dim must be {len(PlanState)} (PlanState), got shape {e.shape}")
+    if not np.all(np.isfinite(e)):
+        idx = tuple(int(i) for i in np.argwhere(~np.isfinite(e))[0])
+        raise ShapeError(f"ego_states has non-finite values, first at index {idx}")
+    return e, batched
+
+
+def _size(name: str, size, shape: tuple) -> np.ndarray:
+    a = np.asarray(size, dtype=np.float64)
+    if a.shape != shape or not np.all(np.isfinite(a)) or np.any(a <= 0):
+        raise ShapeError(f"{name} must be {shape} positive finite lengths [m], got shape {a.shape}: "
+                         f"{np.ravel(a)[:6].tolist()}")
+    return a
+
+
+def check_prediction(prediction: Prediction, num_candidates: int, num_steps: int, dt: float | None = None,
+                     where: str = "prediction") -> tuple[np.ndarray, np.ndarray]:
+    """Trajectories [C',A,K,F,2] and probabilities [C',A,K] (C' = C or 1) of a checked prediction.
+
+    Raises ``ShapeError`` on a wrong batch or horizon, a different dt, or any NaN / inf
+    (naming the first offending candidate, agent, mode and step).
+    """
+    tr = np.asarray(prediction.trajectories, dtype=np.float64)
+    pr = np.asarray(prediction.probabilities, dtype=np.float64)
+    if tr.ndim == 4:
+        tr, pr = tr[None], pr[None]
+    if tr.ndim != 5 or tr.shape[-1] != 2:
+        raise ShapeError(f"{where}.trajectories must be [C,A,K,F,2] or [A,K,F,2], got shape "
+                         f"{np.shape(prediction.trajectories)}")
+    if pr.shape != tr.shape[:3]:
+        raise ShapeError(f"{where}.probabilities must be {tr.shape[:3]} to match the trajectories, got {pr.shape}")
+    if tr.shape[0] not in (1, num_candidates):
+        raise ShapeError(f"{where} is conditioned on {tr.shape[0]} candidates, expected {num_candidates} (or none)")
+    if tr.shape[3] != num_steps:
+        raise ShapeError(f"{where} has {tr.shape[3]} future steps, expected {num_steps} like the ego's plan")
+    if dt is not None and abs(float(prediction.dt) - dt) > 1e-9:
+        raise ShapeError(f"{where}.dt is {prediction.dt} s, expected {dt} s like the ego's plan")
+    for name, arr, axes in (("trajectories", tr, "candidate, agent, mode, step, xy"),
+                            ("probabilities", pr, "candidate, agent, mode")):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            idx = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ShapeError(f"{where}.{name} has {int(bad.sum())} NaN/inf values, first at ({axes}) = {idx}; "
+                             f"NaN predictions are rejected")
+    if np.any(pr < -1e-9):
+        raise ShapeError(f"{where}.probabilities must be >= 0")
+    return tr, pr
+
+
+class AgentForecast:
+    """The others' predicted boxes, prepared once and shared by the collision and TTC metrics.
+
+    Build it with :func:`prepare_agents`. Attributes: ``xy`` [C',A,K,F,2] (C' = C or 1),
+    ``prob`` [C',A,K], ``half`` [A,2] half length / width [m], ``dt`` [s], ``initial_xy``
+    [A,2] current positions (NaN where unknown), ``initial_heading`` [A] [rad]. Velocities
+    are backward differences of the positions (the first step from ``initial_xy`` when
+    known, else the forward difference); headings follow the displacement and hold while a
+    step is shorter than ``min_step`` (starting from ``initial_heading``), unless explicit
+    ``agent_headings`` were given.
+    """
+
+    def __init__(self, xy, prob, sizes, dt, initial_xy, initial_heading, agent_headings, min_step):
+        self.xy = xy
+        self.prob = prob
+        self.half = 0.5 * sizes
+        self.dt = float(dt)
+        self.initial_xy = initial_xy
+        self.initial_heading = initial_heading
+        self.explicit_heading = agent_headings
+        self.min_step = float(min_step)
+        self._velocity: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.xy.shape[1])
+
+    def _cp(self, c: np.ndarray) -> np.ndarray:
+        return np.minimum(c, self.xy.shape[0] - 1)
+
+    def block(self, sl: slice) -> "AgentForecast":
+        """The forecast for a block of candidates (shared when it is not conditioned on them)."""
+        if self.xy.shape[0] == 1:
+            return self
+        out = AgentForecast(self.xy[sl], self.prob[sl], 2.0 * self.half, self.dt, self.initial_xy,
+                            self.initial_heading, None if self.explicit_heading is None else self.explicit_heading[sl],
+                            self.min_step)
+        if self._velocity is not None:
+            out._velocity = (self._velocity[0][sl], self._velocity[1][sl])
+        return out
+
+    def velocity(self) -> tuple[np.ndarray, np.ndarray]:
+        """vx, vy [C',A,K,F] [m/s] float32: backward differences (cached)."""
+        if self._velocity is None:
+            tr = self.xy
+            known = np.isfinite(self.initial_xy).all(axis=-1)[None, :, None]  # [1,A,1]
+            out = []
+            for axis in (0, 1):
+                p = tr[..., axis]
+                v = np.empty(p.shape, dtype=np.float32)
+                np.subtract(p[..., 1:], p[..., :-1], out=v[..., 1:], casting="same_kind")
+                first = p[..., 0] - np.nan_to_num(self.initial_xy[None, :, None, axis])
+                fwd = p[..., 1] - p[..., 0] if p.shape[-1] > 1 else np.zeros_like(first)
+                v[..., 0] = np.where(known, first, fwd)
+                v *= np.float32(1.0 / self.dt)
+                out.append(v)
+            self._velocity = (out[0], out[1])
+        return self._velocity
+
+    def velocity_at(self, c, a, k, f) -> np.ndarray:
+        """[M,2] velocity [m/s] at step f of each (candidate, agent, mode, step)."""
+        vx, vy = self.velocity()
+        cp = self._cp(c)
+        return np.stack([vx[cp, a, k, f], vy[cp, a, k, f]], axis=-1)
+
+    def directions(self, c, a, k) -> np.ndarray:
+        """[M,F,2] unit heading vectors of the (candidate, agent, mode) triples."""
+        if self.explicit_heading is not None:
+            h = self.explicit_heading[self._cp(c), a, k]
+            return np.stack([np.cos(h), np.sin(h)], axis=-1)
+        vx, vy = self.velocity()
+        cp = self._cp(c)
+        sx, sy = vx[cp, a, k] * self.dt, vy[cp, a, k] * self.dt  # [M,F] step [m]
+        length = np.sqrt(sx * sx + sy * sy)
+        moving = length >= self.min_step
+        out = np.empty(sx.shape + (2,))
+        safe = np.where(moving, length, 1.0)
+        out[..., 0], out[..., 1] = sx / safe, sy / safe
+        held = np.flatnonzero(~moving.all(axis=1))  # only rows with a short step need the hold
+        if held.size:
+            h0 = self.initial_heading[np.asarray(a)[held] if np.ndim(a) else a]
+            mv = moving[held]
+            ux = hold_last_valid(out[held, :, 0], mv, initial=np.cos(h0))
+            uy = hold_last_valid(out[held, :, 1], mv, initial=np.sin(h0))
+            n = np.sqrt(ux * ux + uy * uy)
+            out[held, :, 0], out[held, :, 1] = ux / n, uy / n
+        return out
+
+
+def prepare_agents(prediction: Prediction, agent_sizes, *, num_candidates: int | None = None,
+                   num_steps: int | None = None, dt: float | None = None, agent_headings: np.ndarray | None = None,
+                   initial_xy: np.ndarray | None = None, initial_headings: np.ndarray | None = None,
+                   min_step: float = 0.05, checked: bool = False) -> AgentForecast:
+    """Check a prediction and prepare it for :func:`collision_probability` / :func:`time_to_collision`.
+
+    Args:
+        prediction:       ``Prediction`` [C,A,K,F,2] or [A,K,F,2] (NaN -> ``ShapeError``).
+        agent_sizes:      [A,2] length, width [m].
+        num_candidates:   C of the plans it will be compared with (None: not checked).
+        num_steps:        F of those plans (None: not checked).
+        dt:               [s] step of those plans (None: not checked).
+        agent_headings:   [C,A,K,F] / [A,K,F] explicit headings [rad]; None: from the displacement.
+        initial_xy:       [A,2] current positions [m] (NaN rows unknown); None: unknown.
+        initial_headings: [A] current headings [rad], held until an agent first moves.
+        min_step:         [m] shorter displacements keep the previous heading.
+        checked:          the caller already ran :func:`check_prediction` on it (skip the NaN scan).
+    """
+    tr = np.asarray(prediction.trajectories, dtype=np.float64)
+    c_n = num_candidates if num_candidates is not None else (tr.shape[0] if tr.ndim == 5 else 1)
+    f_n = num_steps if num_steps is not None else tr.shape[-2]
+    if checked:
+        tr, pr = np.asarray(prediction.trajectories, dtype=np.float64), np.asarray(prediction.probabilities,
+                                                                                   dtype=np.float64)
+        tr, pr = (tr[None], pr[None]) if tr.ndim == 4 else (tr, pr)
+    else:
+        tr, pr = check_prediction(prediction, c_n, f_n, dt)
+    a = tr.shape[1]
+    sizes = _size("agent_sizes", agent_sizes, (a, 2))
+    h0 = np.zeros(a) if initial_headings is None else np.asarray(initial_headings, dtype=np.float64)
+    if h0.shape != (a,):
+        raise ShapeError(f"initial_headings must be [{a}], got shape {h0.shape}")
+    h0 = np.where(np.isfinite(h0), h0, 0.0)
+    p0 = np.full((a, 2), np.nan) if initial_xy is None else np.asarray(initial_xy, dtype=np.float64)
+    if p0.shape != (a, 2):
+        raise ShapeError(f"initial_xy must be [{a},2], got shape {p0.shape}")
+    explicit = None
+    if agent_headings is not None:
+        explicit = np.asarray(agent_headings, dtype=np.float64)
+        if explicit.ndim == 3:
+            explicit = explicit[None]
+        if explicit.shape[1:] != tr.shape[1:4] or explicit.shape[0] not in (1, tr.shape[0]):
+            raise ShapeError(f"agent_headings must be {tr.shape[:4]} (or without the candidate dim), "
+                             f"got shape {np.shape(agent_headings)}")
+        if not np.all(np.isfinite(explicit)):
+            raise ShapeError("agent_headings has non-finite values")
+        explicit = np.broadcast_to(explicit, tr.shape[:4])
+    return AgentForecast(tr, pr, sizes, prediction.dt, p0, h0, explicit, min_step)
+
+
+def _overlap(dx, dy, u1x, u1y, l1, w1, u2x, u2y, l2, w2) -> np.ndarray:
+    """Separating-axis test of oriented boxes (half extents l, w; unit headings u); touching overlaps."""
+    cos = np.abs(u1x * u2x + u1y * u2y)
+    sin = np.abs(u1x * u2y - u1y * u2x)
+    sep = np.abs(dx * u1x + dy * u1y) > l1 + l2 * cos + w2 * sin
+    sep |= np.abs(-dx * u1y + dy * u1x) > w1 + l2 * sin + w2 * cos
+    sep |= np.abs(dx * u2x + dy * u2y) > l2 + l1 * cos + w1 * sin
+    sep |= np.abs(-dx * u2y + dy * u2x) > w2 + l1 * sin + w1 * cos
+    return ~sep
+
+
+def _relative_angle(ego_xy, ego_u, rear_offset, agent_xy) -> np.ndarray:
+    """Angle [rad] between the ego heading and the ray from its rear axle to the agent centre."""
+    rx = agent_xy[..., 0] - (ego_xy[..., 0] - rear_offset * ego_u[..., 0])
+    ry = agent_xy[..., 1] - (ego_xy[..., 1] - rear_offset * ego_u[..., 1])
+    n = np.hypot(rx, ry)
+    cosang = np.where(n > 0, (rx * ego_u[..., 0] + ry * ego_u[..., 1]) / np.where(n > 0, n, 1.0), 1.0)
+    return np.arccos(np.clip(cosang, -1.0, 1.0))
+
+
+def _any_agent(prob_event: np.ndarray) -> np.ndarray:
+    """[C,A] per-agent event probabilities -> [C] probability that any agent has the event (independence)."""
+    return 1.0 - np.prod(1.0 - np.clip(prob_event, 0.0, 1.0), axis=-1)
+
+
+# ----------------------------------------------------------------------------- comfort
+@dataclass(frozen=True)
+class ComfortBounds:
+    """nuPlan ``ego_is_comfortable`` thresholds (see the module docstring for the source files)."""
+
+    min_lon_accel: float = -4.05  # [m/s^2]
+    max_lon_accel: float = 2.40  # [m/s^2]
+    max_abs_lat_accel: float = 4.89  # [m/s^2]
+    max_abs_yaw_rate: float = 0.95  # [rad/s]
+    max_abs_yaw_accel: float = 1.93  # [rad/s^2]
+    max_abs_lon_jerk: float = 4.13  # [m/s^3]
+    max_abs_mag_jerk: float = 8.37  # [m/s^3]
+
+
+class ComfortCheck(IntEnum):
+    """Columns of ``ComfortResult.within`` / ``.worst``."""
+
+    LON_ACCEL = 0
+    LAT_ACCEL = 1
+    YAW_RATE = 2
+    YAW_ACCEL = 3
+    LON_JERK = 4
+    JERK_MAGNITUDE = 5
+
+
+@dataclass(frozen=True)
+class ComfortResult:
+    """comfortable [...] bool (every check within bounds); within [...,6] bool; worst [...,6]
+    the worst value of each quantity (signed min or max for the longitudinal acceleration,
+    whichever bound is closer to being broken; absolute maxima otherwise)."""
+
+    comfortable: np.ndarray
+    within: np.ndarray
+    worst: np.ndarray
+
+
+def comfort(ego_states, dt: float, bounds: ComfortBounds = ComfortBounds(), *,
+            initial_state: np.ndarray | None = None) -> ComfortResult:
+    """nuPlan's ``ego_is_comfortable`` on plans [C,F,6] or [F,6] sampled every ``dt`` seconds.
+
+    Longitudinal acceleration is ``PlanState.ACCEL``; lateral acceleration ``speed^2 * curvature``;
+    yaw rate / yaw acceleration / longitudinal jerk / jerk magnitude (the time derivative of
+    |(a_lon, a_lat)|) are second-order finite differences (``np.gradient``) along the plan.
+    ``initial_state`` [6] (or [C,6]): the current state, prepended so that the differences
+    see the jump from now into the plan.
+    """
+    e, batched = _ego(ego_states)
+    if not dt > 0:
+        raise ShapeError(f"dt must be > 0 s, got {dt!r}")
+    if initial_state is not None:
+        s0 = np.broadcast_to(np.asarray(initial_state, dtype=np.float64), (e.shape[0], e.shape[2]))
+        e = np.concatenate([s0[:, None], e], axis=1)
+    heading = np.unwrap(e[..., PlanState.HEADING], axis=-1)
+    speed, lon = e[..., PlanState.SPEED], e[..., PlanState.ACCEL]
+    lat = speed ** 2 * e[..., PlanState.CURVATURE]
+    if e.shape[1] >= 2:
+        yaw_rate = np.gradient(heading, dt, axis=-1)
+        yaw_acc = np.gradient(yaw_rate, dt, axis=-1)
+        lon_jerk = np.gradient(lon, dt, axis=-1)
+        mag_jerk = np.gradient(np.hypot(lon, lat), dt, axis=-1)
+    else:
+        yaw_rate = speed * e[..., PlanState.CURVATURE]
+        yaw_acc = lon_jerk = mag_jerk = np.zeros_like(speed)
+    lo, hi = lon.min(axis=-1), lon.max(axis=-1)
+    worst = np.stack([np.where(lo / bounds.min_lon_accel >= hi / bounds.max_lon_accel, lo, hi),
+                      np.abs(lat).max(-1), np.abs(yaw_rate).max(-1), np.abs(yaw_acc).max(-1),
+                      np.abs(lon_jerk).max(-1), np.abs(mag_jerk).max(-1)], axis=-1)
+    within = np.stack([(lo >= bounds.min_lon_accel) & (hi <= bounds.max_lon_accel),
+                       worst[..., 1] <= bounds.max_abs_lat_accel, worst[..., 2] <= bounds.max_abs_yaw_rate,
+                       worst[..., 3] <= bounds.max_abs_yaw_accel, worst[..., 4] <= bounds.max_abs_lon_jerk,
+                       worst[..., 5] <= bounds.max_abs_mag_jerk], axis=-1)
+    ok = within.all(axis=-1)
+    if not batched:
+        ok, within, worst = ok[0], within[0], worst[0]
+    return ComfortResult(comfortable=ok, within=within, worst=worst)
+
+
+# --------------------------------------------------------------------------- collisions
+class CollisionType(IntEnum):
+    """nuPlan's collision categories (``collision_utils.CollisionType``)."""
+
+    STOPPED_EGO = 0  # ego (nearly) at rest: not at fault
+    STOPPED_TRACK = 1  # the other is at rest: at fault
+    ACTIVE_FRONT = 2  # ego's front bumper hits the other: at fault
+    ACTIVE_REAR = 3  # the other is behind the ego (hits it from behind): not at fault
+    ACTIVE_LATERAL = 4  # side contact: at fault only when the ego is outside its lane
+
+
+NO_COLLISION = -1
+
+
+@dataclass(frozen=True)
+class CollisionResult:
+    """Oriented-box collisions of the ego's plan(s) with every predicted mode.
+
+    Fields ([C] batch; no C for a single plan):
+        probability           [C] P(collision with any agent) = 1 - prod_a (1 - sum_k p_ak c_ak)
+        at_fault_probability  [C] the same over at-fault collisions only
+        first_time            [C] [s] after t0 of the earliest collision among modes with
+                              p > 0 (inf when none)
+        collides              [C,A,K] bool, the mode collides at some step
+        first_step            [C,A,K] int, step of its first overlap (-1 when none)
+        collision_type        [C,A,K] int8 ``CollisionType`` at the first overlap (-1 when none)
+        at_fault              [C,A,K] bool
+        probabilities         [C,A,K] the mode probabilities used
+    """
+
+    probability: np.ndarray
+    at_fault_probability: np.ndarray
+    first_time: np.ndarray
+    collides: np.ndarray
+    first_step: np.ndarray
+    collision_type: np.ndarray
+    at_fault: np.ndarray
+    probabilities: np.ndarray
+
+
+def _pair_offsets(e: np.ndarray, ag: AgentForecast) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Agent centre minus ego centre [C,A,K,F] (x, y) and its squared length, for every pair and step."""
+    shape = np.broadcast_shapes(ag.xy.shape[:-1], (e.shape[0], 1, 1, e.shape[1]))
+    dx = np.empty(shape, dtype=np.float32)  # float64 differences stored as float32: cm-exact within km
+    dy = np.empty(shape, dtype=np.float32)
+    np.subtract(ag.xy[..., 0], e[:, None, None, :, PlanState.X], out=dx, casting="same_kind")
+    np.subtract(ag.xy[..., 1], e[:, None, None, :, PlanState.Y], out=dy, casting="same_kind")
+    d2 = dx * dx
+    d2 += dy * dy
+    return dx, dy, d2
+
+
+def _ego_units(e: np.ndarray) -> np.ndarray:
+    h = e[..., PlanState.HEADING]
+    return np.stack([np.cos(h), np.sin(h)], axis=-1)
+
+
+def _collisions(e: np.ndarray, half_e: np.ndarray, ag: AgentForecast, dx: np.ndarray, dy: np.ndarray,
+                d2: np.ndarray, ego_in_lane: np.ndarray, ego_stopped: float, track_stopped: float):
+    c_n = e.shape[0]
+    a_n, k_n = ag.xy.shape[1:3]
+    exy, eu = e[..., :2], _ego_units(e)
+    r_e = float(np.hypot(*half_e))
+    r_a = np.hypot(ag.half[:, 0], ag.half[:, 1])  # [A]
+    near = d2 <= ((r_e + r_a) ** 2)[None, :, None, None]  # bounding circles touch
+    first_step = np.full((c_n, a_n, k_n), -1, dtype=np.int64)
+    ctype = np.full((c_n, a_n, k_n), NO_COLLISION, dtype=np.int8)
+    triples = np.argwhere(near.any(axis=-1))
+    if triples.size:
+        c, a, k = triples.T
+        u = ag.directions(c, a, k)  # [M,F,2]
+        m_i, f_i = np.nonzero(near[c, a, k])
+        ci, ai, ki = c[m_i], a[m_i], k[m_i]
+        hit = _overlap(dx[ci, ai, ki, f_i], dy[ci, ai, ki, f_i], eu[ci, f_i, 0], eu[ci, f_i, 1], half_e[0],
+                       half_e[1], u[m_i, f_i, 0], u[m_i, f_i, 1], ag.half[ai, 0], ag.half[ai, 1])
+        hit_m = np.zeros((c.size, e.shape[1]), dtype=bool)
+        hit_m[m_i[hit], f_i[hit]] = True
+        any_hit = hit_m.any(axis=1)
+        rows = np.flatnonzero(any_hit)
+        if rows.size:
+            ff = np.argmax(hit_m[rows], axis=1)
+            cc, aa, kk = c[rows], a[rows], k[rows]
+            first_step[cc, aa, kk] = ff
+            agent_xy = ag.xy[ag._cp(cc), aa, kk, ff]
+            ego_speed = e[cc, ff, PlanState.SPEED]
+            track_speed = np.hypot(*ag.velocity_at(cc, aa, kk, ff).T)
+            angle = _relative_angle(exy[cc, ff], eu[cc, ff], REAR_AXLE_FRACTION * 2.0 * half_e[0], agent_xy)
+            # the front bumper as a zero-length box on the front edge: segment-vs-box by the same SAT
+            front = exy[cc, ff] + half_e[0] * eu[cc, ff]
+            bumper = _overlap(agent_xy[:, 0] - front[:, 0], agent_xy[:, 1] - front[:, 1], eu[cc, ff, 0],
+                              eu[cc, ff, 1], 0.0, half_e[1], u[rows, ff, 0], u[rows, ff, 1], ag.half[aa, 0],
+                              ag.half[aa, 1])
+            kind = np.select([ego_speed <= ego_stopped, track_speed <= track_stopped, angle > BEHIND_ANGLE, bumper],
+                             [CollisionType.STOPPED_EGO, CollisionType.STOPPED_TRACK, CollisionType.ACTIVE_REAR,
+                              CollisionType.ACTIVE_FRONT], CollisionType.ACTIVE_LATERAL)
+            ctype[cc, aa, kk] = kind
+    collides = first_step >= 0
+    step_idx = np.maximum(first_step, 0)
+    in_lane = np.take_along_axis(ego_in_lane, step_idx.reshape(c_n, -1), axis=1).reshape(step_idx.shape)
+    at_fault = collides & ((ctype == CollisionType.STOPPED_TRACK) | (ctype == CollisionType.ACTIVE_FRONT)
+                           | ((ctype == CollisionType.ACTIVE_LATERAL) & ~in_lane))
+    return collides, first_step, ctype, at_fault
+
+
+_BLOCK_PAIRS = 65_536  # candidate blocks of about this many (agent, mode, step) pairs keep temporaries in cache
+
+
+def _run_blocks(e, half_e, ag: AgentForecast, lane, inter, taus, with_ttc: bool, ego_stopped: float,
+                track_stopped: float, ttc_stopped: float):
+    """Collisions (and TTC) block by block over the candidates; results concatenated over C."""
+    per = max(1, ag.xy.shape[1] * ag.xy.shape[2] * ag.xy.shape[3])
+    size = max(1, _BLOCK_PAIRS // per)
+    parts, ttcs = [], []
+    for c0 in range(0, e.shape[0], size):
+        sl = slice(c0, c0 + size)
+        eb, agb = e[sl], ag.block(sl)
+        dx, dy, d2 = _pair_offsets(eb, agb)
+        p = _collisions(eb, half_e, agb, dx, dy, d2, lane[sl], ego_stopped, track_stopped)
+        parts.append(p)
+        if with_ttc:
+            ttcs.append(_ttc(eb, half_e, agb, dx, dy, d2, lane[sl], inter[sl], p[1], p[3], taus, ttc_stopped))
+    merged = tuple(np.concatenate([p[i] for p in parts]) for i in range(4))
+    return merged, (np.concatenate(ttcs) if with_ttc else None)
+
+
+def _collision_result(ag: AgentForecast, collides, first_step, ctype, at_fault) -> CollisionResult:
+    prob = np.broadcast_to(ag.prob, collides.shape)
+    times = np.where(collides & (prob > 0), (first_step + 1) * ag.dt, np.inf).reshape(collides.shape[0], -1)
+    first_time = times.min(axis=1) if times.shape[1] else np.full(collides.shape[0], np.inf)
+    return CollisionResult(probability=_any_agent((prob * collides).sum(axis=-1)),
+                           at_fault_probability=_any_agent((prob * at_fault).sum(axis=-1)),
+                           first_time=first_time, collides=collides, first_step=first_step, collision_type=ctype,
+                           at_fault=at_fault, probabilities=np.array(prob))
+
+
+def _unbatch(result, batched: bool):
+    return result if batched else type(result)(*(getattr(result, f)[0] for f in result.__dataclass_fields__))
+
+
+def _mask(arr, shape: tuple[int, int], batched: bool, default: bool, name: str) -> np.ndarray:
+    if arr is None:
+        return np.full(shape, default, dtype=bool)
+    m = np.asarray(arr, dtype=bool)
+    m = m if batched else m[None]
+    if m.shape != shape:
+        raise ShapeError(f"{name} must be {shape if batched else shape[1:]}, got shape {np.shape(arr)}")
+    return m
+
+
+def _inputs(ego_states, ego_size, prediction, agent_sizes, agent_headings, initial_xy, initial_headings,
+            min_step):
+    e, batched = _ego(ego_states)
+    half_e = 0.5 * _size("ego_size", ego_size, (2,))
+    if isinstance(prediction, AgentForecast):
+        ag = prediction
+        if ag.xy.shape[0] not in (1, e.shape[0]) or ag.xy.shape[3] != e.shape[1]:
+            raise ShapeError(f"the AgentForecast covers {ag.xy.shape[0]} candidate(s) x {ag.xy.shape[3]} steps, "
+                             f"the plans are {e.shape[0]} x {e.shape[1]}")
+    else:
+        if agent_sizes is None:
+            raise ShapeError("agent_sizes [A,2] is required with a Prediction (an AgentForecast carries them)")
+        ag = prepare_agents(prediction, agent_sizes, num_candidates=e.shape[0], num_steps=e.shape[1],
+                            agent_headings=agent_headings, initial_xy=initial_xy,
+                            initial_headings=initial_headings, min_step=min_step)
+    return e, batched, half_e, ag
+
+
+def collision_probability(ego_states, ego_size, prediction: Prediction | AgentForecast, agent_sizes=None, *,
+                          agent_headings: np.ndarray | None = None, initial_xy: np.ndarray | None = None,
+                          initial_headings: np.ndarray | None = None, ego_in_lane: np.ndarray | None = None,
+                          min_step: float = 0.05, ego_stopped_speed: float = EGO_STOPPED_SPEED,
+                          track_stopped_speed: float = TRACK_STOPPED_SPEED) -> CollisionResult:
+    """Probability-weighted oriented-box collisions of ego plans with predicted modes, and nuPlan fault.
+
+    Args:
+        ego_states:   [C,F,6] or [F,6] ``PlanState`` plans.
+        ego_size:     [2] ego length, width [m].
+        prediction:   ``Prediction`` [C,A,K,F,2] or [A,K,F,2] on the plans' time grid, or an
+                      ``AgentForecast`` from :func:`prepare_agents` (then the agent arguments
+                      below are taken from it).
+        agent_sizes:  [A,2] length, width [m].
+        agent_headings, initial_xy, initial_headings, min_step: see :func:`prepare_agents`.
+        ego_in_lane:  [C,F] / [F] bool, ego inside its lane (a lateral collision outside it is
+                      the ego's fault); None: always in its lane.
+    Returns:
+        ``CollisionResult``. Each mode is classified once, at its first overlapping step, as
+        nuPlan does: ego stopped -> not at fault; other stopped -> at fault; other behind
+        (seen from the ego's rear axle) -> not at fault; ego's front bumper on it -> at
+        fault; otherwise lateral -> at fault only outside the lane.
+    """
+    e, batched, half_e, ag = _inputs(ego_states, ego_size, prediction, agent_sizes, agent_headings, initial_xy,
+                                     initial_headings, min_step)
+    lane = _mask(ego_in_lane, e.shape[:2], batched, True, "ego_in_lane")
+    parts, _ = _run_blocks(e, half_e, ag, lane, lane, np.zeros(0), False, ego_stopped_speed, track_stopped_speed,
+                           TRACK_STOPPED_SPEED)
+    return _unbatch(_collision_result(ag, *parts), batched)
+
+
+def at_fault_collision(ego_states, ego_size, prediction: Prediction | AgentForecast, agent_sizes=None,
+                       **kwargs) -> np.ndarray:
+    """[C] (or scalar) probability of an at-fault collision; see :func:`collision_probability`."""
+    return collision_probability(ego_states, ego_size, prediction, agent_sizes, **kwargs).at_fault_probability
+
+
+# --------------------------------------------------------------------------------- TTC
+@dataclass(frozen=True)
+class TTCResult:
+    """Time to collision per nuPlan (constant-velocity projection of both boxes at each step).
+
+    Fields ([C] batch):
+        within_bound   [C] probability that the plan keeps TTC >= threshold at every step
+                       (1 - prod-over-agents of the probability-weighted violations)
+        min_ttc        [C,A,K] [s] smallest TTC over the plan's steps; inf when no projected
+                       collision within the projection horizon; 0 with an at-fault collision
+        violates       [C,A,K] bool, min_ttc < threshold
+        min_ttc_any    [C] [s] smallest TTC over agents and modes with p > 0
+    """
+
+    within_bound: np.ndarray
+    min_ttc: np.ndarray
+    violates: np.ndarray
+    min_ttc_any: np.ndarray
+
+
+def _ttc(e, half_e, ag: AgentForecast, dx, dy, d2, lane, inter, first_step, at_fault, taus, stopped) -> np.ndarray:
+    c_n, f_n = e.shape[:2]
+    a_n, k_n = ag.xy.shape[1:3]
+    ttc = np.full((c_n, a_n, k_n), np.inf)
+    if taus.size and a_n and k_n:
+        t_max = float(taus[-1])
+        exy, eu = e[..., :2], _ego_units(e)
+        ego_speed = e[..., PlanState.SPEED]
+        r_e = float(np.hypot(*half_e))
+        r_a = np.hypot(ag.half[:, 0], ag.half[:, 1])
+        # 1. closest approach of the centres under their relative velocity within the horizon
+        #    (on the full arrays: cheaper than gathering a large set of survivors)
+        vx, vy = ag.velocity()
+        rvx = vx - (eu[..., 0] * ego_speed).astype(np.float32)[:, None, None, :]
+        rvy = vy - (eu[..., 1] * ego_speed).astype(np.float32)[:, None, None, :]
+        vv = rvx * rvx
+        vv += rvy * rvy
+        np.maximum(vv, 1e-12, out=vv)
+        t_star = dx * rvx
+        t_star += dy * rvy
+        t_star /= vv
+        np.negative(t_star, out=t_star)
+        np.minimum(np.maximum(t_star, 0.0, out=t_star), t_max, out=t_star)  # time of closest approach
+        cx = rvx * t_star
+        cx += dx
+        cy = rvy * t_star
+        cy += dy
+        cx *= cx
+        cy *= cy
+        cx += cy
+        close = cx <= ((r_e + r_a) ** 2)[None, :, None, None]
+        close &= (ego_speed > stopped)[:, None, None, :]  # the ego moves
+        ci, ai, ki, fi = np.nonzero(close)
+        # 2. the mode has not collided yet (it is dropped from its collision step on)
+        fs = first_step[ci, ai, ki]
+        keep = (fs < 0) | (fi < fs)
+        ci, ai, ki, fi = ci[keep], ai[keep], ki[keep], fi[keep]
+        rel_v = np.stack([rvx[ci, ai, ki, fi], rvy[ci, ai, ki, fi]], axis=-1)
+        # 3. nuPlan's relevance: ahead, or not behind while in an intersection / outside the lane
+        if ci.size:
+            agent_xy = ag.xy[ag._cp(ci), ai, ki, fi]
+            angle = _relative_angle(exy[ci, fi], eu[ci, fi], REAR_AXLE_FRACTION * 2.0 * half_e[0], agent_xy)
+            keep = (angle < AHEAD_ANGLE) | ((inter[ci, fi] | ~lane[ci, fi]) & (angle <= BEHIND_ANGLE))
+            ci, ai, ki, fi, rel_v = ci[keep], ai[keep], ki[keep], fi[keep], rel_v[keep]
+        # 4. oriented boxes at each projection time
+        if ci.size:
+            flat = (ci * a_n + ai) * k_n + ki
+            present = np.zeros(c_n * a_n * k_n, dtype=bool)
+            present[flat] = True
+            lut = np.cumsum(present) - 1
+            tc, rem = np.divmod(np.flatnonzero(present), a_n * k_n)
+            ta, tk = np.divmod(rem, k_n)
+            u = ag.directions(tc, ta, tk)[lut[flat], fi]  # [M,2]
+            first_hit = np.full(ci.size, np.inf)
+            chunk = max(1, _CHUNK // taus.size)
+            for s0 in range(0, ci.size, chunk):
+                sl = slice(s0, s0 + chunk)
+                ddx = dx[ci[sl], ai[sl], ki[sl], fi[sl], None] + rel_v[sl, 0, None] * taus
+                ddy = dy[ci[sl], ai[sl], ki[sl], fi[sl], None] + rel_v[sl, 1, None] * taus
+                hit = _overlap(ddx, ddy, eu[ci[sl], fi[sl], 0, None], eu[ci[sl], fi[sl], 1, None], half_e[0],
+                               half_e[1], u[sl, 0, None], u[sl, 1, None], ag.half[ai[sl], 0, None],
+                               ag.half[ai[sl], 1, None])
+                first_hit[sl] = np.where(hit.any(axis=1), taus[np.argmax(hit, axis=1)], np.inf)
+            np.minimum.at(ttc, (ci, ai, ki), first_hit)
+    return np.where(at_fault, 0.0, ttc)
+
+
+def _ttc_result(ag: AgentForecast, ttc: np.ndarray, threshold: float) -> TTCResult:
+    violates = ttc < threshold
+    prob = np.broadcast_to(ag.prob, violates.shape)
+    masked = np.where(prob > 0, ttc, np.inf).reshape(ttc.shape[0], -1)
+    return TTCResult(within_bound=1.0 - _any_agent((prob * violates).sum(axis=-1)), min_ttc=ttc, violates=violates,
+                     min_ttc_any=masked.min(axis=1) if masked.shape[1] else np.full(ttc.shape[0], np.inf))
+
+
+def _taus(horizon: float, step: float, threshold: float) -> np.ndarray:
+    if not (step > 0 and horizon > 0 and threshold >= 0):
+        raise ShapeError(f"step and horizon must be > 0 s and threshold >= 0 s, got {step}, {horizon}, {threshold}")
+    n = int(np.ceil(horizon / step - 1e-9))
+    return step * np.arange(1, n)  # nuPlan: np.arange(time_step_size, time_horizon, time_step_size)
+
+
+def time_to_collision(ego_states, ego_size, prediction: Prediction | AgentForecast, agent_sizes=None, *,
+                      horizon: float = 3.0, step: float = 0.1, threshold: float = 0.95,
+                      agent_headings: np.ndarray | None = None, initial_xy: np.ndarray | None = None,
+                      initial_headings: np.ndarray | None = None, ego_in_lane: np.ndarray | None = None,
+                      ego_in_intersection: np.ndarray | None = None, collisions: CollisionResult | None = None,
+                      min_step: float = 0.05, stopped_speed: float = TRACK_STOPPED_SPEED) -> TTCResult:
+    """nuPlan's ``time_to_collision_within_bound`` for plans against predicted modes.
+
+    At every plan step the ego box moves on at its speed along its heading and each agent's
+    box at its (predicted) velocity; the TTC is the first projection time in
+    ``arange(step, horizon, step)`` [s] at which they overlap. As in nuPlan: the ego at rest
+    (speed <= ``stopped_speed``) has no TTC; only agents ahead of the ego (within 20 deg
+    seen from its rear axle) count, plus, while the ego is in an intersection or outside its
+    lane, those not behind it (> 150 deg); a mode is dropped from its collision step on; a
+    mode with an at-fault collision has TTC 0.
+
+    ``within_bound`` depends only on projections shorter than ``threshold``: pass
+    ``horizon=threshold`` for the same answer at a fraction of the cost (the scorer does);
+    keep the default 3 s when the TTC values themselves are wanted.
+
+    Args: as :func:`collision_probability`, plus ``ego_in_intersection`` [C,F] / [F] bool
+    (None: never) and ``collisions`` (the ``CollisionResult`` of the same inputs; computed
+    when None).
+    """
+    e, batched, half_e, ag = _inputs(ego_states, ego_size, prediction, agent_sizes, agent_headings, initial_xy,
+                                     initial_headings, min_step)
+    lane = _mask(ego_in_lane, e.shape[:2], batched, True, "ego_in_lane")
+    inter = _mask(ego_in_intersection, e.shape[:2], batched, False, "ego_in_intersection")
+    taus = _taus(horizon, step, threshold)
+    if collisions is None:
+        _, ttc = _run_blocks(e, half_e, ag, lane, inter, taus, True, EGO_STOPPED_SPEED, TRACK_STOPPED_SPEED,
+                             stopped_speed)
+    else:
+        first_step = np.asarray(collisions.first_step).reshape(e.shape[0], ag.num_agents, -1)
+        at_fault = np.asarray(collisions.at_fault).reshape(first_step.shape)
+        per = max(1, ag.xy.shape[1] * ag.xy.shape[2] * ag.xy.shape[3])
+        size = max(1, _BLOCK_PAIRS // per)
+        ttcs = []
+        for c0 in range(0, e.shape[0], size):
+            sl = slice(c0, c0 + size)
+            agb = ag.block(sl)
+            dx, dy, d2 = _pair_offsets(e[sl], agb)
+            ttcs.append(_ttc(e[sl], half_e, agb, dx, dy, d2, lane[sl], inter[sl], first_step[sl], at_fault[sl],
+                             taus, stopped_speed))
+        ttc = np.concatenate(ttcs)
+    return _unbatch(_ttc_result(ag, ttc, threshold), batched)
+
+
+def interaction_metrics(ego_states, ego_size, prediction: Prediction | AgentForecast, agent_sizes=None, *,
+                        ego_in_lane: np.ndarray | None = None, ego_in_intersection: np.ndarray | None = None,
+                        ttc_horizon: float = 3.0, ttc_step: float = 0.1, ttc_threshold: float = 0.95,
+                        agent_headings: np.ndarray | None = None, initial_xy: np.ndarray | None = None,
+                        initial_headings: np.ndarray | None = None,
+                        min_step: float = 0.05) -> tuple[CollisionResult, TTCResult]:
+    """:func:`collision_probability` and :func:`time_to_collision` in one pass (shared pair offsets)."""
+    e, batched, half_e, ag = _inputs(ego_states, ego_size, prediction, agent_sizes, agent_headings, initial_xy,
+                                     initial_headings, min_step)
+    lane = _mask(ego_in_lane, e.shape[:2], batched, True, "ego_in_lane")
+    inter = _mask(ego_in_intersection, e.shape[:2], batched, False, "ego_in_intersection")
+    taus = _taus(ttc_horizon, ttc_step, ttc_threshold)
+    parts, ttc = _run_blocks(e, half_e, ag, lane, inter, taus, True, EGO_STOPPED_SPEED, TRACK_STOPPED_SPEED,
+                             TRACK_STOPPED_SPEED)
+    return _unbatch(_collision_result(ag, *parts), batched), _unbatch(_ttc_result(ag, ttc, ttc_threshold), batched)
+
+
+# ---------------------------------------------------------------------- drivable area
+@dataclass(frozen=True)
+class DrivableAreaResult:
+    """compliant [C] bool (every corner within ``tolerance`` of the drivable area at every step);
+    max_violation [C] [m] largest distance of a corner outside it; corner_violation [C,F,4] [m]."""
+
+    compliant: np.ndarray
+    max_violation: np.ndarray
+    corner_violation: np.ndarray
+
+
+def ego_corners(ego_states, ego_size) -> np.ndarray:
+    """[...,F,4,2] box corners [m] (front-left, rear-left, rear-right, front-right) of plans [...,F,6]."""
+    e = np.asarray(ego_states, dtype=np.float64)
+    size = _size("ego_size", ego_size, (2,))
+    return box_corners(e[..., :2], e[..., PlanState.HEADING], size[0], size[1])
+
+
+def _corridor_violation(route: Route, s: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Distance [m] of points at Frenet (s, d) outside the route corridor (0 inside)."""
+    left, right = route.width_at(s)
+    return np.maximum(np.maximum(d - left, -right - d), 0.0)
+
+
+def _route_corner_frenet(route: Route, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact (s, d) of corners [...,2]: signed distance to the nearest point of the route polyline.
+
+    The polyline continues straight beyond its ends. Vectorised over points; loops over the
+    route's segments only in chunks of points (for benchmark-sized inputs).
+    """
+    pts = route.polyline
+    s_v = route.s
+    shape = corners.shape[:-1]
+    q = corners.reshape(-1, 2) - pts[0]
+    p = pts - pts[0]
+    a, ab = p[:-1], np.diff(p, axis=0)
+    seg_len = np.hypot(ab[:, 0], ab[:, 1])
+    u = ab / seg_len[:, None]
+    lo_lim = np.zeros(a.shape[0])
+    lo_lim[0] = -np.inf  # the straight continuation before the first vertex ...
+    hi_lim = seg_len.copy()
+    hi_lim[-1] = np.inf  # ... and after the last
+    s_out = np.empty(q.shape[0])
+    d_out = np.empty(q.shape[0])
+    chunk = max(1, _CHUNK // max(1, a.shape[0]))
+    for c0 in range(0, q.shape[0], chunk):
+        r = q[c0:c0 + chunk, None, :] - a  # [Q,S,2]
+        along = r[..., 0] * u[:, 0] + r[..., 1] * u[:, 1]
+        lat = u[:, 0] * r[..., 1] - u[:, 1] * r[..., 0]
+        t = np.minimum(np.maximum(along, lo_lim), hi_lim)
+        dist2 = (along - t) ** 2 + lat ** 2
+        best = np.argmin(dist2, axis=1)
+        rows = np.arange(best.shape[0])
+        s_out[c0:c0 + chunk] = s_v[best] + t[rows, best]
+        d_out[c0:c0 + chunk] = np.copysign(np.sqrt(dist2[rows, best]), lat[rows, best])
+    return s_out.reshape(shape), d_out.reshape(shape)
+
+
+def _arc_corner_frenet(route: Route, s_c: np.ndarray, d_c: np.ndarray, heading: np.ndarray,
+                       half_l: float, half_w: float) -> tuple[np.ndarray, np.ndarray]:
+    """(s, d) [...,4] of the box corners from the centre's Frenet (s_c, d_c) [...] and heading [...].
+
+    The route near s_c is taken as the circular arc of its curvature there: exact on straight
+    and constant-curvature pieces, error O(dk/ds * L^3) elsewhere; about 10x cheaper than
+    searching the polyline, which is what scoring hundreds of candidates needs.
+    """
+    theta = route.frenet.heading_at(s_c)
+    kappa = route.frenet.curvature_at(s_c)
+    rel = heading - theta
+    cos, sin = np.cos(rel)[..., None], np.sin(rel)[..., None]
+    lx = half_l * np.array([1.0, -1.0, -1.0, 1.0])  # front-left, rear-left, rear-right, front-right
+    ly = half_w * np.array([1.0, 1.0, -1.0, -1.0])
+    x = lx * cos - ly * sin  # along the tangent at s_c
+    y = d_c[..., None] + lx * sin + ly * cos  # along the normal
+    k = kappa[..., None]
+    straight = np.abs(k) < 1e-6
+    safe_k = np.where(straight, 1.0, k)
+    # centre of curvature at (0, 1/k) in the tangent frame
+    rho = np.hypot(x * safe_k, 1.0 - y * safe_k)  # |k| * distance to the centre of curvature
+    d_arc = (1.0 - rho) / safe_k
+    s_arc = np.arctan2(x * np.abs(safe_k), np.sign(safe_k) * (1.0 - y * safe_k)) / np.abs(safe_k)
+    s = s_c[..., None] + np.where(straight, x, s_arc)
+    d = np.where(straight, y, d_arc)
+    return s, d
+
+
+def _map_corner_violation(map_data: MapData, corners: np.ndarray) -> np.ndarray:
+    """Distance [m] of each corner [...,2] outside every lane segment polygon and junction polygon."""
+    shape = corners.shape[:-1]
+    q = corners.reshape(-1, 2)
+    lanes = np.concatenate([map_data.lane_left, map_data.lane_right[:, ::-1]], axis=1)  # [L,2W,2]
+    junction = map_data.polygons[map_data.polygon_type == PolygonType.JUNCTION]
+    polys = list(lanes) + list(junction)
+    out = np.full(q.shape[0], np.inf)
+    if not polys:
+        return out.reshape(shape)
+    lo, hi = q.min(axis=0) - 1.0, q.max(axis=0) + 1.0
+    inside = np.zeros(q.shape[0], dtype=bool)
+    near = []
+    for poly in polys:
+        if np.any(poly.max(axis=0) < lo) or np.any(poly.min(axis=0) > hi):
+            continue
+        near.append(poly)
+        inside |= points_in_polygon(q, poly)
+    out[inside] = 0.0
+    rest = ~inside
+    if rest.any():
+        outlines = [np.concatenate([p, p[:1]], axis=0) for p in near] or \
+                   [np.concatenate([p, p[:1]], axis=0) for p in polys]
+        width = max(o.shape[0] for o in outlines)
+        padded = np.stack([np.concatenate([o, np.repeat(o[-1:], width - o.shape[0], axis=0)]) for o in outlines])
+        out[rest] = point_segment_distance(q[rest], padded).min(axis=1)
+    return out.reshape(shape)
+
+
+def drivable_area_compliance(ego_states, ego_size, area: Route | MapData, *, tolerance: float = 0.3,
+                             frenet: tuple[np.ndarray, np.ndarray] | None = None) -> DrivableAreaResult:
+    """nuPlan's drivable-area compliance: every ego corner within ``tolerance`` [m] of the drivable area.
+
+    Args:
+        ego_states: [C,F,6] or [F,6] plans.
+        ego_size:   [2] length, width [m].
+        area:       a ``Route`` (its lane corridor, ``left_width``/``right_width`` around the
+                    polyline: what the scorer uses) or a ``MapData`` (the union of the lane
+                    segments and junction polygons: nuPlan's map-based definition, for
+                    benchmarks).
+        tolerance:  [m] 0.3 in nuPlan.
+        frenet:     route mode only: the box centres' (s, d) [C,F] / [F] on ``area`` (e.g.
+                    ``CandidateSet.s, CandidateSet.d``). Given, the corners are placed with
+                    the route's local curvature (fast); None, each corner is projected onto the
+                    route polyline exactly.
+    """
+    e, batched = _ego(ego_states)
+    size = _size("ego_size", ego_size, (2,))
+    if isinstance(area, Route):
+        if frenet is None:
+            cs, cd = _route_corner_frenet(area, ego_corners(e, size))
+        else:
+            s_c, d_c = (np.asarray(x, dtype=np.float64) for x in frenet)
+            s_c, d_c = (s_c, d_c) if batched else (s_c[None], d_c[None])
+            if s_c.shape != e.shape[:2] or d_c.shape != e.shape[:2]:
+                raise ShapeError(f"frenet (s, d) must each be {e.shape[:2] if batched else e.shape[1:2]}, "
+                                 f"got {np.shape(frenet[0])} and {np.shape(frenet[1])}")
+            cs, cd = _arc_corner_frenet(area, s_c, d_c, e[..., PlanState.HEADING], 0.5 * size[0], 0.5 * size[1])
+        viol = _corridor_violation(area, cs, cd)
+    elif isinstance(area, MapData):
+        viol = _map_corner_violation(area, ego_corners(e, size))
+    else:
+        raise ShapeError(f"area must be a Route or a MapData, got {type(area).__name__}")
+    worst = viol.reshape(viol.shape[0], -1).max(axis=1)
+    out = DrivableAreaResult(compliant=worst <= tolerance, max_violation=worst, corner_violation=viol)
+    return out if batched else DrivableAreaResult(out.compliant[0], out.max_violation[0], out.corner_violation[0])
+
+
+# ------------------------------------------------------------------ progress and the rest
+def progress(s, s_start: float | np.ndarray) -> np.ndarray:
+    """Arc-length gain [m] along the route: ``s[..., -1] - s_start`` for route coordinates s [...,F]."""
+    s = np.asarray(s, dtype=np.float64)
+    if s.ndim < 1:
+        raise ShapeError(f"s must be [...,F] route arc lengths, got shape {s.shape}")
+    return s[..., -1] - np.asarray(s_start, dtype=np.float64)
+
+
+def normalized_progress(raw, passing: np.ndarray | None = None, *, min_progress: float = 0.1) -> np.ndarray:
+    """nuPlan ego_progress as PDM normalises it: raw progress / the best progress among ``passing``.
+
+    Args:
+        raw:          [C] progress [m].
+        passing:      [C] bool (or the gate product, > 0 passes), the candidates that count
+                      for the best; None: all.
+        min_progress: [m] when the best passing progress is not above this, every passing
+                      candidate scores 1 and the others 0 (tuplan_garage PDM scorer, 0.1 m).
+    Returns:
+        [C] in [0, 1].
+    """
+    raw = np.asarray(raw, dtype=np.float64)
+    ok = np.ones(raw.shape, dtype=bool) if passing is None else np.asarray(passing) > 0
+    best = float(np.max(np.where(ok, raw, -np.inf))) if raw.size and ok.any() else -np.inf
+    if best > min_progress:
+        return np.clip(raw / best, 0.0, 1.0)
+    return ok.astype(np.float64)
+
+
+def lane_centring(d) -> np.ndarray:
+    """Mean |d| [m] over the plan: lateral offsets d [...,F] -> [...]."""
+    return np.abs(np.asarray(d, dtype=np.float64)).mean(axis=-1)
+
+
+def red_light_violation(s, stop_s: float | None, ego_length: float, *, tolerance: float = 0.0,
+                        s_start: float | np.ndarray | None = None) -> np.ndarray:
+    """[...] bool: the ego's front bumper crosses the stop line at ``stop_s`` (route arc length).
+
+    Args:
+        s:          [...,F] route arc lengths [m] of the box centre over the plan.
+        stop_s:     [m] ``Route.stop_s`` (the first stop line whose signal is red / yellow now);
+                    None: nothing to violate.
+        ego_length: [m].
+        tolerance:  [m] the front may pass the line by this much.
+        s_start:    [m] the centre's current arc length; a front already past the line at the
+                    start is not a violation (the ego cannot undo it). None: not checked.
+    """
+    s = np.asarray(s, dtype=np.float64)
+    if stop_s is None:
+        return np.zeros(s.shape[:-1], dtype=bool)
+    front = s + 0.5 * ego_length
+    crossed = (front > stop_s + tolerance).any(axis=-1)
+    if s_start is not None:
+        crossed &= (np.asarray(s_start, dtype=np.float64) + 0.5 * ego_length) <= stop_s + tolerance
+    return crossed

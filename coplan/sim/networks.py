@@ -86,7 +86,7 @@ log = logging.getLogger(__name__)
 KINDS = ("signalised_4way", "t_junction", "priority_4way")
 
 # Bump when the generated XML changes, so that cached nets are rebuilt.
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 
 _INSTALL_HINT = "pip install eclipse-sumo (it ships netconvert and netgenerate)"
 
@@ -616,6 +616,9 @@ def build_network(spec: IntersectionSpec, out_dir: str | Path) -> NetworkFiles:
               "--connection-files", "plain.con.xml", "--output-file", _NET_NAME,
               "--offset.disable-normalization", "--no-turnarounds", "--walkingareas",
               "--junctions.corner-detail", "5", "--tls.default-type", "static",
+              # Left-turners wait inside the junction: keep room for buses and trucks, not the
+              # default 1.8 m-wide car, or they overlap the opposing lanes (SUMO reports collisions).
+              "--internal-junctions.vehicle-width", "2.6",
               ], cwd=tmp)
         _strip_generator_comment(tmp / _NET_NAME)
         _check_built(spec, tmp / _NET_NAME)

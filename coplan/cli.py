@@ -2,6 +2,8 @@
 
     coplan data inspect ROOT [--split S ...] [--json] [--limit N]
     coplan data preprocess ROOT --split train [--workers N] [--cache DIR] [--limit N]
+    coplan simulate --scenes N --out DIR [--seed S] [--net NAME|PATH] [--workers N] [--render K]
+    coplan render ROOT SCENE [--split S] [--out FILE.gif]
 
 Exit status: 0 on success, 2 on bad input (the message names the file, line and field).
 """
@@ -47,6 +49,64 @@ def _cmd_data_preprocess(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import numpy as np
+
+    from coplan.sim.dataset import SimDatasetConfig, simulate_dataset
+    from coplan.sim.v2x import V2XLinkConfig
+
+    config = SimDatasetConfig(net=args.net, link=V2XLinkConfig(delay=args.delay, position_noise=args.v2x_noise,
+                                                               packet_loss=args.packet_loss))
+    if args.scenes_per_run:
+        config = dataclasses.replace(config, scenes_per_run=args.scenes_per_run)
+    report = simulate_dataset(args.out, args.scenes, seed=args.seed, config=config, workers=args.workers,
+                              progress=not args.no_progress)
+    total = sum(report.scenes.values())
+    speeds, accels = np.asarray(report.speeds), np.asarray(report.accels)
+    print(f"wrote {total} scenes ({', '.join(f'{k} {v}' for k, v in sorted(report.scenes.items()))}) from "
+          f"{report.runs} SUMO runs to {report.out} in {report.seconds:.1f} s "
+          f"({total / report.seconds:.2f} scenes/s with {args.workers} worker(s))")
+    if total:
+        agents = np.asarray(report.agents_per_scene)
+        print(f"  agents per scene (ground truth): mean {agents.mean():.1f}, min {agents.min()}, max {agents.max()}")
+        print(f"  speed [m/s]: mean {speeds.mean():.2f}, p50 {np.median(speeds):.2f}, p95 "
+              f"{np.percentile(speeds, 95):.2f}; accel [m/s^2]: p5 {np.percentile(accels, 5):.2f}, "
+              f"p95 {np.percentile(accels, 95):.2f}")
+        print(f"  scenes whose target's path conflicts with the AV's: {report.target_conflicts} of {total}; "
+              f"collisions reported by SUMO: {report.collisions}")
+    if args.render:
+        from coplan.data import TFDDataset
+        from coplan.data.mapfeatures import segment_map
+        from coplan.viz import render_fragment
+
+        ds = TFDDataset(args.out)
+        for split in ds.splits:
+            for sid in ds.scene_ids(split)[: args.render]:
+                fragment = ds.load(sid, split)
+                path = render_fragment(fragment, segment_map(ds.hdmap(fragment.intersect_id)),
+                                       report.out / "renders" / f"{split}-{sid}.gif")
+                print(f"  rendered {path}")
+    return 0
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from coplan.data import TFDDataset
+    from coplan.data.mapfeatures import segment_map
+    from coplan.viz import render_fragment
+
+    ds = TFDDataset(args.root)
+    split = args.split or next(s for s in ds.splits if args.scene in ds.scene_ids(s))
+    fragment = ds.load(args.scene, split)
+    out = Path(args.out or f"{args.scene}.gif")
+    render_fragment(fragment, segment_map(ds.hdmap(fragment.intersect_id)), out, stride=args.stride)
+    print(f"wrote {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="coplan", description=__doc__.split("\n\n")[0])
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)")
@@ -72,6 +132,29 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     pre.add_argument("--json", action="store_true", help="print the report as JSON")
     pre.set_defaults(func=_cmd_data_preprocess)
+
+    sim = sub.add_parser("simulate", help="write a simulated V2X-Seq TFD dataset from SUMO traffic")
+    sim.add_argument("--scenes", type=int, required=True, help="number of 10 s scenes to write (about)")
+    sim.add_argument("--out", required=True, help="output dataset root")
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--net", default="signalised_4way",
+                     help="signalised_4way, t_junction, priority_4way, or a path to a SUMO .net.xml")
+    sim.add_argument("--workers", type=int, default=1, help="processes, one SUMO instance each")
+    sim.add_argument("--scenes-per-run", type=int, default=None, help="10 s scenes cut from one SUMO run")
+    sim.add_argument("--delay", type=float, default=0.0, help="[s] V2X delay of what the infrastructure shares")
+    sim.add_argument("--v2x-noise", type=float, default=0.0, help="[m] V2X position noise")
+    sim.add_argument("--packet-loss", type=float, default=0.0, help="V2X message loss probability")
+    sim.add_argument("--render", type=int, default=0, metavar="K", help="also write GIFs of the first K scenes")
+    sim.add_argument("--no-progress", action="store_true")
+    sim.set_defaults(func=_cmd_simulate)
+
+    ren = sub.add_parser("render", help="GIF of one scene: both sensor views and what the vehicle cannot see")
+    ren.add_argument("root", help="V2X-Seq TFD root")
+    ren.add_argument("scene", help="scene id")
+    ren.add_argument("--split", default=None, choices=("train", "val", "test_obs"))
+    ren.add_argument("--out", default=None, help="output GIF (default SCENE.gif)")
+    ren.add_argument("--stride", type=int, default=2, help="raw frames per GIF frame")
+    ren.set_defaults(func=_cmd_render)
     return parser
 
 

@@ -1,0 +1,97 @@
+"""Simulated datasets: written in the TFD layout, read back by coplan.data, deterministic per seed."""
+import dataclasses
+import filecmp
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libsumo")
+
+from coplan.data import TFDDataset, build_samples, segment_map  # noqa: E402
+from coplan.errors import ConfigError  # noqa: E402
+from coplan.sim.dataset import SimDatasetConfig, read_intentions, simulate_dataset  # noqa: E402
+from coplan.types import Tag  # noqa: E402
+
+CONFIG = SimDatasetConfig(scenes_per_run=2, warmup=40.0, val_fraction=0.5)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "ds"
+    report = simulate_dataset(out, 4, seed=7, config=CONFIG)
+    return out, report
+
+
+def test_simulated_dataset_reads_back_through_the_data_path(dataset):
+    out, report = dataset
+    ds = TFDDataset(out)
+    assert ds.layout == "data" and set(ds.splits) == {"train", "val"}
+    assert sum(report.scenes.values()) == sum(ds.num_scenes(s) for s in ds.splits) >= 3
+    sid = ds.scene_ids("train")[0]
+    fragment = ds.load(sid, "train")
+    assert fragment.cooperative is not None and fragment.traffic_lights is not None
+    result = build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id)))
+    assert len(result.samples) + len(result.skipped) == 20
+    for sample in result.samples[::7]:
+        sample.scene.validate()
+
+
+def test_vehicle_view_has_one_av_and_a_target_infrastructure_only_others(dataset):
+    out, _ = dataset
+    ds = TFDDataset(out)
+    for split in ds.splits:
+        for sid in ds.scene_ids(split):
+            f = ds.load(sid, split)
+            assert f.vehicle.loc[f.vehicle["tag"] == Tag.AV, "id"].nunique() == 1
+            assert (f.vehicle["tag"] == Tag.TARGET_AGENT).any()
+            assert set(f.infrastructure["tag"]) == {Tag.OTHERS}
+            # 10 s at 10 Hz.
+            assert f.vehicle["timestamp"].max() - f.vehicle["timestamp"].min() == pytest.approx(9.9, abs=1e-6)
+
+
+def test_cooperative_view_uses_ground_truth_ids_and_both_sides(dataset):
+    out, _ = dataset
+    ds = TFDDataset(out)
+    sid = ds.scene_ids("train")[0]
+    coop = ds.load(sid, "train").cooperative
+    meta = json.loads((out / "simulation.json").read_text())
+    scene = next(s for r in meta["runs"] for s in r["scenes"] if s["id"] == sid)
+    assert scene["ego"] in set(coop["id"]) and scene["target"] in set(coop["id"])
+    assert set(coop["from_side"]) <= {"1", "2"}
+    seen_by_vehicle = coop[coop["from_side"] == "1"]
+    assert (seen_by_vehicle["car_side_id"] != "-1").all()
+
+
+def test_intentions_never_include_target_or_av(dataset):
+    out, _ = dataset
+    ds = TFDDataset(out)
+    sid = ds.scene_ids("train")[0]
+    f = ds.load(sid, "train")
+    coop = f.cooperative
+    protected = set(coop.loc[coop["tag"].isin([Tag.AV, Tag.TARGET_AGENT]), "road_side_id"]) - {"-1"}
+    intents = read_intentions(out, "train", sid)
+    assert sorted(intents) == list(range(30, 50))
+    for ids, xy in intents.values():
+        assert not protected & set(ids.tolist())
+        assert xy.shape == (len(ids), 25, 2) and np.isfinite(xy).all()
+
+
+def test_same_seed_gives_identical_files(dataset, tmp_path):
+    out, _ = dataset
+    again = tmp_path / "again"
+    simulate_dataset(again, 4, seed=7, config=CONFIG)
+    rel = "cooperative-vehicle-infrastructure/vehicle-trajectories/train/data"
+    names = sorted(p.name for p in (out / rel).iterdir())
+    assert names == sorted(p.name for p in (again / rel).iterdir())
+    match, mismatch, errors = filecmp.cmpfiles(out / rel, again / rel, names, shallow=False)
+    assert not mismatch and not errors
+
+
+def test_bad_configuration_is_rejected():
+    with pytest.raises(ConfigError, match="scenes_per_run"):
+        SimDatasetConfig(scenes_per_run=0)
+    with pytest.raises(ConfigError, match="val_fraction"):
+        dataclasses.replace(CONFIG, val_fraction=1.5)
+    with pytest.raises(ConfigError, match="scenes must be >= 1"):
+        simulate_dataset("/nonexistent-never-written", 0)

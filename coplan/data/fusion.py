@@ -200,6 +200,7 @@ class FusionResult:
         rejected        (vehicle id, infrastructure id, reason) of every candidate pair that was
                         not accepted, reason in ``REJECT_REASONS``; sorted.
         ego_infra_id    the infrastructure track dropped as the AV itself, or None.
+        ego_infra_ids   every infrastructure track dropped as the AV (its track may break).
         id_map          every source id of both views -> unified id (vehicle entry wins when an
                         id string occurs in both views; see the per-view maps).
         vehicle_id_map  vehicle id -> unified id.
@@ -218,6 +219,7 @@ class FusionResult:
     vehicle_id_map: dict[str, str] = field(default_factory=dict)
     infra_id_map: dict[str, str] = field(default_factory=dict)
     pair_frames: dict[tuple[str, str], int] = field(default_factory=dict)
+    ego_infra_ids: tuple[str, ...] = ()
     stats: dict[str, int] = field(default_factory=dict)
 
 
@@ -326,30 +328,41 @@ def _av_positions(veh: _View, rows: np.ndarray, num_frames: int) -> tuple[np.nda
 
 
 def _find_ego(inf: _View, rows: np.ndarray, av_xy: np.ndarray, av_valid: np.ndarray,
-              radius: float) -> tuple[int | None, float]:
-    """Step 6: the infrastructure track that is the AV.
+              radius: float, num_frames: int) -> tuple[list[int], float]:
+    """Step 6: the infrastructure track(s) that are the AV.
 
     Over the rows of type VEHICLE in frames where the AV is known, the median distance [m]
-    of each track to the AV; the smallest median, if ``<= radius``, names the ego.
+    of each track to the AV; the smallest median, if ``<= radius``, names the ego. The
+    roadside tracker may break the AV's own track too: further tracks with a median
+    ``<= radius`` that never share a frame with an ego track already found are the same
+    AV under a new id and are dropped as well (the devkit drops the nearest row per frame,
+    which has the same effect).
 
-    Returns (track code or None, its median distance [m]).
+    Returns (track codes, nearest first; the first one's median distance [m]).
     """
     rows = rows[(inf.type[rows] == AgentType.VEHICLE) & av_valid[inf.frame[rows]]]
     dist = np.hypot(inf.x[rows] - av_xy[inf.frame[rows], 0], inf.y[rows] - av_xy[inf.frame[rows], 1])
     finite = np.isfinite(dist)
     rows, dist = rows[finite], dist[finite]
     if rows.size == 0:
-        return None, float("inf")
+        return [], float("inf")
     track = inf.track[rows]
     order = np.lexsort((dist, track))
-    track, dist = track[order], dist[order]
+    track, dist, rows = track[order], dist[order], rows[order]
     start = _first_per_group(track)
     count = np.diff(np.append(start, track.size))
     median = 0.5 * (dist[start + (count - 1) // 2] + dist[start + count // 2])
-    best = int(np.argmin(median))
-    if median[best] <= radius:
-        return int(track[start[best]]), float(median[best])
-    return None, float(median[best])
+    chosen: list[int] = []
+    taken = np.zeros(num_frames, dtype=bool)
+    for g in np.argsort(median, kind="stable"):
+        if median[g] > radius:
+            break
+        frames = inf.frame[rows[start[g]:start[g] + count[g]]]
+        if taken[frames].any():
+            continue  # seen together with the AV's own track: another vehicle close to the AV
+        chosen.append(int(track[start[g]]))
+        taken[frames] = True
+    return chosen, float(median.min())
 
 
 def _candidate_pairs(veh: _View, v_rows: np.ndarray, inf: _View, r_rows: np.ndarray,
@@ -611,12 +624,14 @@ def fuse(vehicle: pd.DataFrame, infrastructure: pd.DataFrame, *, config: FusionC
 
     # 6. (before matching) The infrastructure track that is the AV itself is dropped.
     av_rows, av_xy, av_valid = _av_positions(veh, np.flatnonzero(veh_keep & is_av), num_frames)
-    ego_track, ego_median = _find_ego(inf, np.flatnonzero(inf_keep), av_xy, av_valid, config.ego_radius)
-    ego_rows = (inf.track == ego_track) if ego_track is not None else np.zeros(inf.track.size, bool)
-    ego_infra_id = None if ego_track is None else str(inf.ids[ego_track])
-    if ego_infra_id is not None:
-        logger.debug("infrastructure track %s is the AV itself (median distance %.2f m): dropped",
-                     ego_infra_id, ego_median)
+    ego_tracks, ego_median = _find_ego(inf, np.flatnonzero(inf_keep), av_xy, av_valid, config.ego_radius,
+                                       num_frames)
+    ego_rows = np.isin(inf.track, ego_tracks)
+    ego_infra_ids = tuple(str(inf.ids[t]) for t in ego_tracks)
+    ego_infra_id = ego_infra_ids[0] if ego_infra_ids else None
+    if ego_infra_ids:
+        logger.debug("infrastructure track(s) %s are the AV itself (median distance %.2f m): dropped",
+                     ", ".join(ego_infra_ids), ego_median)
     inf_use = inf_keep & ~ego_rows
 
     # 2. Per-frame matching (the AV never takes part): matched frames of each track pair.
@@ -684,9 +699,10 @@ def fuse(vehicle: pd.DataFrame, infrastructure: pd.DataFrame, *, config: FusionC
     # Id maps, matches, rejections, counters.
     vehicle_id_map = dict(zip(veh.ids.tolist(), node_uid[:n_veh].tolist()))
     infra_id_map = dict(zip(inf.ids.tolist(), node_uid[n_veh:].tolist()))
-    if ego_track is not None:
+    if ego_infra_ids:
         av_tracks, av_n = np.unique(veh.track[av_rows], return_counts=True)
-        infra_id_map[ego_infra_id] = vehicle_id_map[veh.ids[av_tracks[np.argmax(av_n)]]]
+        for ego_id in ego_infra_ids:
+            infra_id_map[ego_id] = vehicle_id_map[veh.ids[av_tracks[np.argmax(av_n)]]]
     clashes = vehicle_id_map.keys() & infra_id_map.keys()
     if clashes:
         logger.debug("%d id(s) occur in both views (%s); id_map keeps the vehicle entries",
@@ -731,7 +747,7 @@ def fuse(vehicle: pd.DataFrame, infrastructure: pd.DataFrame, *, config: FusionC
         _log_details(veh.ids[veh.track[vo[has_partner]]], inf.ids[partner_track[has_partner]], rejected)
         logger.debug("fusion: %s", stats)
     return FusionResult(table=table, infrastructure=raw_infra, matches=matches, rejected=rejected,
-                        ego_infra_id=ego_infra_id, id_map=id_map, vehicle_id_map=vehicle_id_map,
+                        ego_infra_id=ego_infra_id, ego_infra_ids=ego_infra_ids, id_map=id_map, vehicle_id_map=vehicle_id_map,
                         infra_id_map=infra_id_map, pair_frames=pair_frames, stats=stats)
 
 

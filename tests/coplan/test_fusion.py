@@ -478,3 +478,17 @@ def test_identity_precision_recall_known_values():
     # truth says v1, r1, v2 are one agent: 1 stitched pair of 2 correct... v1-r1 true, v2-r2 false
     p, r = identity_precision_recall(res, {"v1": "a", "r1": "a", "v2": "a", "r2": "b"})
     assert p == 0.5 and r == pytest.approx(1 / 3)
+
+
+def test_fusion_drops_every_piece_of_a_broken_ego_infrastructure_track():
+    """The roadside tracker breaks the AV's own track: both pieces are the AV and both are dropped."""
+    frames = np.arange(50)
+    x = frames * 1.0
+    veh = table(track("av", frames, x, 0.0, tag=Tag.AV),
+                track("t", frames, x, 20.0, tag=Tag.TARGET_AGENT))
+    infra = table(track("r1", frames[:20], x[:20] + 0.3, 0.0), track("r2", frames[25:], x[25:] + 0.3, 0.0),
+                  track("r3", frames, x + 0.1, 20.0))
+    result = fuse(veh, infra)
+    assert set(result.ego_infra_ids) == {"r1", "r2"} and result.ego_infra_id == result.ego_infra_ids[0]
+    assert not set(result.infrastructure["id"]) & {"r1", "r2"}
+    assert set(result.table["id"]) == {"av", "t"}

@@ -1,0 +1,1221 @@
+"""QP refinement of the best candidate: path-and-speed smoothing in the Frenet frame, solved with OSQP.
+
+The refinement contract (shared with :mod:`planners.refine_nlp` and :mod:`planners.differentiable`):
+
+* :class:`RefineProblem` -- what to refine: the reference (best candidate) trajectory, the current ego
+  state, the route's :class:`~coplan.geometry.FrenetFrame` and lateral corridor, the predicted
+  obstacles (circles), an optional stop line and the kinematic bounds.
+* :class:`RefineConfig` -- how: cost weights (:class:`CostWeight` orders them as a vector), the
+  circle/clearance geometry, the obstacle-constraint budget and the OSQP settings.
+
+The QP (F steps of ``dt``; step k is at t0 + k*dt, k = 1..F)
+-----------------------------------------------------------
+Variables, F each (:class:`Block` orders them in ``z``): arc length s and lateral offset d (left
+positive) in the frame, their rates s' (path speed), s'', s''' (jerk), d', d'', and one clearance
+slack per obstacle-constraint slot (m slots per step, ``RefineConfig.obstacles_per_step``).
+Derivatives are backward finite differences tied in by equality constraints,
+
+    x_k = x_{k-1} + dt * x'_k      for (x, x') in (s, s'), (s', s''), (s'', s'''), (d, d'), (d', d''),
+
+with x_0 the current Frenet state (s, s' = v cos(dh)/(1 - kappa d), s'' = a cos(dh), d,
+d' = v sin(dh); dh is the heading relative to the frame). This "lifted" form is equivalent to
+writing the differences out (``s''_k = (s_k - 2 s_{k-1} + s_{k-2})/dt^2``), but its cost is
+diagonal and its rows hold entries 1 and dt instead of 1/dt^3: OSQP converges in a few dozen
+iterations and its polishing recovers the exact solution, where the difference form, ill
+conditioned by the 1/dt^6 jerk terms, stalled at metre-level errors.
+
+Cost (every sum runs over k = 1..F; weights in :class:`RefineConfig`)::
+
+    track_s |s - s_ref|^2 + track_d |d - d_ref|^2 + accel |s''|^2 + jerk |s'''|^2
+    + lateral_offset |d|^2 + lateral_rate |d'|^2 + lateral_accel |d''|^2
+    + slack * sum_j w_j sigma_j + 0.5 * slack_quadratic * |sigma|^2
+
+Constraints::
+
+    0 <= s'_k <= speed_limit          accel_min <= s''_k <= accel_max     |s'''_k| <= jerk_max
+    -right_k <= d_k <= left_k         s_k <= stop_s (when given)           sigma >= 0
+    n_j . (p(s_k, d_k) - o_j) >= r_j - sigma_j       (linearised collision half-planes)
+
+The kinematic bounds act on the path rate s' (for a small heading error and |kappa d| << 1 it is
+the ego speed; documented approximation). When the current state already violates a bound (speed
+above the limit, acceleration outside its bounds) the bound follows the fastest jerk-limited
+return to it instead, so such a state does not make the QP infeasible.
+
+Collision constraints (the linearisation)
+-----------------------------------------
+Agents are circles: obstacle a at step k has centre ``o_ak`` (its predicted position) and
+clearance ``r_a = obstacle_radii[a] + ego_radius + safety_margin`` (the ego is one circle around
+its reference point). Each pair (a, k) gets a separating direction n (unit vector, pointing from
+the obstacle towards where the ego should be):
+
+* normally ``n = (p_ref_k - o_ak)/|p_ref_k - o_ak|``, from the obstacle centre to the reference
+  point: the half-plane is tangent to the clearance circle on the reference's side;
+* when the reference itself enters the clearance (the best candidate grazes a predicted mode),
+  that direction would flip from "behind" to "ahead" as the reference passes through and the
+  half-planes of consecutive steps could only be met by jumping over the obstacle between two
+  samples. Such an obstacle gets one decision instead: side-step (n = the path normal away from
+  it while the reference overlaps it along the path) when the corridor has room for the missing
+  clearance on the other side; otherwise yield (n = -tangent, stay behind it) when it was ahead
+  of the reference where the reference entered its clearance, or pass (n = +tangent) when it was
+  behind, and once it is laterally clear of the reference point, n is the path normal pointing
+  away from it (keep to my side). See ``_decided_directions``.
+
+With ``gap = n.(p_ref - o) - r`` (how far the reference keeps, > 0, or violates, < 0, the
+half-plane), the ``m`` pairs of each step with the smallest gap below ``activation_distance`` fill
+that step's slots. The ego position is linearised around the reference, ``p(s, d) ~ p_ref +
+J_s (s - s_ref) + J_d (d - d_ref)`` with the frame's exact Jacobian (:func:`frenet_jacobian`):
+
+    (n.J_s) s_k + (n.J_d) d_k + sigma_j >= r - n.(p_ref_k - o) + (n.J_s) s_ref_k + (n.J_d) d_ref_k .
+
+The half-plane is a conservative (inner) approximation of "outside the circle" near the
+reference. The slack turns it into an exact L1 penalty: with ``slack`` large enough the
+constraint holds whenever it can, and an unreachable clearance degrades gracefully instead of
+making the QP infeasible. Each slot's slack cost is scaled by the obstacle's weight (its mode
+probability).
+
+Obstacle radii (circle approximation of boxes): :func:`covering_radius` gives the radius of n
+equal circles covering a length x width box (n = 1: half its diagonal, conservative);
+:func:`obstacles_from_prediction` expands a multimodal prediction into weighted circles.
+
+The structure is fixed: the sparsity patterns of P and A depend only on (F, m), constraint rows
+for all F*m slots exist and unused slots get ``l = -inf, u = +inf``. A :class:`QPRefiner` sets up
+one OSQP workspace per (F, dt) and afterwards only calls ``update(q=, l=, u=, Px=, Ax=)`` (the
+matrices only when their numbers changed) and warm-starts from the previous solution.
+
+The same QP written in cvxpy (:func:`build_cvxpy_problem`) is the readable reference and the
+extension point for user constraints and costs.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+import weakref
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any, Callable, NamedTuple
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from coplan.candidates import plan_from_xy_derivatives
+from coplan.errors import ConfigError, ShapeError
+from coplan.geometry import FrenetFrame, wrap_angle
+from coplan.types import PlanState, SolverInfo, Trajectory
+
+__all__ = [
+    "CostWeight", "Block", "RefineConfig", "RefineProblem", "QPSolution", "QPRefiner", "QPVariables",
+    "build_cvxpy_problem", "refine_cvxpy", "covering_radius", "obstacles_from_prediction",
+    "path_frame", "frenet_jacobian", "frenet_to_trajectory", "active_set_solve",
+]
+
+logger = logging.getLogger(__name__)
+
+_DEGENERATE_DISTANCE = 1e-3  # [m] below this the separating direction falls back to -tangent
+
+
+# --------------------------------------------------------------------------- config
+class CostWeight(IntEnum):
+    """Order of the cost-weight vector (``RefineConfig.weight_vector()``, the differentiable layer)."""
+
+    TRACK_S = 0  # [1/m^2] longitudinal tracking of the reference
+    TRACK_D = 1  # [1/m^2] lateral tracking of the reference
+    ACCEL = 2  # [s^4/m^2] longitudinal acceleration
+    JERK = 3  # [s^6/m^2] longitudinal jerk
+    LATERAL_OFFSET = 4  # [1/m^2] offset from the route centre (d = 0)
+    LATERAL_RATE = 5  # [s^2/m^2] lateral velocity
+    LATERAL_ACCEL = 6  # [s^4/m^2] lateral acceleration
+    SLACK = 7  # [1/m] L1 price of a metre of missing clearance (times the obstacle's weight)
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Weights, geometry and solver settings of the refinement QP (units next to each value).
+
+    Derive variants with ``dataclasses.replace``; values are checked on construction.
+    """
+
+    # cost weights (see CostWeight for the order of weight_vector())
+    track_s: float = 1.0  # [1/m^2]
+    track_d: float = 2.0  # [1/m^2]
+    accel: float = 1.0  # [s^4/m^2]
+    jerk: float = 0.1  # [s^6/m^2]
+    lateral_offset: float = 0.1  # [1/m^2]
+    lateral_rate: float = 1.0  # [s^2/m^2]
+    lateral_accel: float = 1.0  # [s^4/m^2]
+    slack: float = 1000.0  # [1/m] exact-penalty price of clearance violation
+    slack_quadratic: float = 10.0  # [1/m^2] keeps the QP strictly convex in the slacks
+    # collision geometry
+    ego_radius: float = 1.2  # [m] ego circle around its reference point
+    safety_margin: float = 0.3  # [m] added to every clearance
+    activation_distance: float = 6.0  # [m] gap below which an obstacle step gets a constraint
+    obstacles_per_step: int = 2  # constraint slots per step (fixes the QP structure)
+    # OSQP settings
+    eps_abs: float = 1e-4
+    eps_rel: float = 1e-4
+    max_iter: int = 4000
+    time_limit: float = 0.0  # [s] per solve; 0 = no limit
+    polish: bool = True  # active-set polishing (exact solutions, exact duals)
+    warm_start: bool = True  # warm-start each solve from the previous one
+    check_termination: int = 5  # [iterations] between OSQP's convergence checks
+
+    def __post_init__(self):
+        for name in ("track_s", "track_d", "slack_quadratic"):
+            if not getattr(self, name) > 0.0:
+                raise ConfigError(f"RefineConfig.{name} must be > 0 (keeps the QP strictly convex), "
+                                  f"got {getattr(self, name)}")
+        for name in ("accel", "jerk", "lateral_offset", "lateral_rate", "lateral_accel", "slack",
+                     "ego_radius", "safety_margin", "activation_distance", "time_limit"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"RefineConfig.{name} must be finite and >= 0, got {value}")
+        if int(self.obstacles_per_step) != self.obstacles_per_step or self.obstacles_per_step < 0:
+            raise ConfigError(f"RefineConfig.obstacles_per_step must be an integer >= 0, "
+                              f"got {self.obstacles_per_step}")
+        if not (self.eps_abs > 0.0 and self.eps_rel >= 0.0):
+            raise ConfigError(f"RefineConfig eps_abs must be > 0 and eps_rel >= 0, got {self.eps_abs}, {self.eps_rel}")
+        for name in ("max_iter", "check_termination"):
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise ConfigError(f"RefineConfig.{name} must be an integer >= 1, got {value}")
+
+    def weight_vector(self) -> np.ndarray:
+        """[W] float64 cost weights in :class:`CostWeight` order."""
+        return np.array([self.track_s, self.track_d, self.accel, self.jerk, self.lateral_offset,
+                         self.lateral_rate, self.lateral_accel, self.slack], dtype=np.float64)
+
+
+# --------------------------------------------------------------------------- problem
+def path_frame(current: np.ndarray, reference: Trajectory, min_spacing: float = 0.05,
+               min_length: float = 5.0) -> FrenetFrame:
+    """A Frenet frame along the reference's own path, starting at the current position.
+
+    Points closer than ``min_spacing`` [m] to the previous kept point are dropped (a stopping
+    reference repeats its position); a path shorter than ``min_length`` [m] is extended straight
+    along the last heading, so a reference at standstill still has a frame.
+    """
+    cur = np.asarray(current, dtype=np.float64)
+    pts = [cur[:2]]
+    for p in np.asarray(reference.xy, dtype=np.float64):
+        if np.hypot(*(p - pts[-1])) >= min_spacing:
+            pts.append(p)
+    pts = np.asarray(pts)
+    length = float(np.hypot(*np.diff(pts, axis=0).T).sum()) if len(pts) > 1 else 0.0
+    if length < min_length:
+        if len(pts) > 1:
+            heading = math.atan2(*(pts[-1] - pts[-2])[::-1])
+        else:
+            heading = float(cur[PlanState.HEADING])
+        direction = np.array([math.cos(heading), math.sin(heading)])
+        pts = np.vstack([pts, pts[-1] + (min_length - length + 1.0) * direction])
+    return FrenetFrame(pts)
+
+
+@dataclass(frozen=True)
+class RefineProblem:
+    """One refinement: the reference to smooth and what to respect, in global (map) coordinates.
+
+    Fields (F steps of ``reference.dt``, A obstacles):
+        reference         Trajectory [F,6] ``PlanState`` columns: the best candidate; also the
+                          fallback when a solve fails
+        current           [6] ego state at t0 in ``PlanState`` columns
+        frame             FrenetFrame of the route (``path_frame`` builds one along the reference)
+        left, right       [F] corridor half-widths [m] at each step: -right_k <= d_k <= left_k
+        obstacles         [A,F,2] predicted centres [m] of the others (one row per agent mode or
+                          per covering circle, see ``obstacles_from_prediction``)
+        obstacle_radii    [A] circle radii [m] (the ego radius and margin are added by the config)
+        obstacle_weights  [A] importance in [0, 1], e.g. the mode probability; 0 disables a row
+        stop_s            [m] arc length of a stop line along ``frame`` (s_k <= stop_s), or None
+        speed_limit       [m/s] upper bound of the path speed
+        accel_min, accel_max  [m/s^2] longitudinal acceleration bounds (accel_min <= 0 <= accel_max)
+        jerk_max          [m/s^3] bound of |jerk|
+        frenet            optional [F+1,2] (s, d) of the current position (row 0) and of the reference
+                          (rows 1..F) in ``frame``, when the caller has them (a lattice built in the
+                          route frame does); saves the projection, else ``frame.project`` computes them
+
+    Build with :meth:`create` for defaults (path frame, scalar corridor, no obstacles).
+    """
+
+    reference: Trajectory
+    current: np.ndarray
+    frame: FrenetFrame
+    left: np.ndarray
+    right: np.ndarray
+    obstacles: np.ndarray
+    obstacle_radii: np.ndarray
+    obstacle_weights: np.ndarray
+    stop_s: float | None = None
+    speed_limit: float = 15.0  # [m/s]
+    accel_min: float = -6.0  # [m/s^2]
+    accel_max: float = 3.0  # [m/s^2]
+    jerk_max: float = 10.0  # [m/s^3]
+    frenet: np.ndarray | None = None  # [F+1,2] (s, d) of current + reference, optional
+
+    @property
+    def num_steps(self) -> int:
+        return self.reference.num_steps
+
+    @property
+    def dt(self) -> float:
+        return float(self.reference.dt)
+
+    @property
+    def num_obstacles(self) -> int:
+        return int(self.obstacles.shape[0])
+
+    @classmethod
+    def create(cls, reference: Trajectory, current: np.ndarray, *, frame: FrenetFrame | None = None,
+               left: float | np.ndarray = 1.75, right: float | np.ndarray = 1.75,
+               obstacles: np.ndarray | None = None, obstacle_radii: np.ndarray | float | None = None,
+               obstacle_weights: np.ndarray | float | None = None, **bounds: Any) -> "RefineProblem":
+        """Fill defaults and validate.
+
+        ``frame=None`` uses :func:`path_frame` of the reference; scalar ``left``/``right`` and
+        radii/weights broadcast; ``obstacles=None`` means none. ``bounds`` are the remaining
+        fields (``stop_s``, ``speed_limit``, ``accel_min``, ``accel_max``, ``jerk_max``, ``frenet``).
+
+        Example:
+            >>> problem = RefineProblem.create(best, ego_state, frame=route_frame, left=1.5, right=1.5,
+            ...                                obstacles=centres, obstacle_radii=radii, stop_s=42.0)
+            >>> trajectory, info = QPRefiner().refine(problem)
+        """
+        f = reference.num_steps
+        current = np.asarray(current, dtype=np.float64)
+        if frame is None:
+            frame = path_frame(current, reference)
+        obstacles = np.zeros((0, f, 2)) if obstacles is None else np.asarray(obstacles, dtype=np.float64)
+        a = obstacles.shape[0] if obstacles.ndim == 3 else -1
+        radii = np.broadcast_to(np.asarray(2.0 if obstacle_radii is None else obstacle_radii, np.float64),
+                                (max(a, 0),)).copy()
+        weights = np.broadcast_to(np.asarray(1.0 if obstacle_weights is None else obstacle_weights, np.float64),
+                                  (max(a, 0),)).copy()
+        problem = cls(reference=reference, current=current, frame=frame,
+                      left=np.broadcast_to(np.asarray(left, np.float64), (f,)).copy(),
+                      right=np.broadcast_to(np.asarray(right, np.float64), (f,)).copy(),
+                      obstacles=obstacles, obstacle_radii=radii, obstacle_weights=weights, **bounds)
+        return problem.validate()
+
+    def validate(self, where: str = "RefineProblem") -> "RefineProblem":
+        """Check shapes, finiteness and bound consistency; raises ShapeError / ConfigError naming the field."""
+        if not isinstance(self.reference, Trajectory):
+            raise ShapeError(f"{where}: reference must be a Trajectory, got {type(self.reference).__name__}")
+        self.reference.validate(f"{where}.reference")
+        if self.reference.states.ndim != 2:
+            raise ShapeError(f"{where}: reference must be one trajectory [F,{len(PlanState)}], "
+                             f"got shape {self.reference.states.shape}")
+        f = self.num_steps
+        if not isinstance(self.frame, FrenetFrame):
+            raise ShapeError(f"{where}: frame must be a coplan.geometry.FrenetFrame, got {type(self.frame).__name__}")
+
+        def arr(name, shape):
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray):
+                raise ShapeError(f"{where}: {name} must be a numpy array, got {type(a).__name__}")
+            if a.shape != shape:
+                raise ShapeError(f"{where}: {name} must have shape {shape}, got {a.shape}")
+            if a.dtype.kind != "f":
+                raise ShapeError(f"{where}: {name} must be floating point, got {a.dtype}")
+            bad = ~np.isfinite(a)
+            if bad.any():
+                first = tuple(int(i) for i in np.argwhere(bad)[0])
+                raise ShapeError(f"{where}: {name} has {int(bad.sum())} non-finite values, first at index {first}")
+            return a
+
+        arr("current", (len(PlanState),))
+        for name in ("left", "right"):
+            if np.any(arr(name, (f,)) < 0.0):
+                raise ShapeError(f"{where}: {name} half-widths must be >= 0, got min {getattr(self, name).min()}")
+        if self.obstacles.ndim != 3:
+            raise ShapeError(f"{where}: obstacles must be [A,F={f},2], got shape {self.obstacles.shape}")
+        a = self.obstacles.shape[0]
+        arr("obstacles", (a, f, 2))
+        if np.any(arr("obstacle_radii", (a,)) < 0.0):
+            raise ShapeError(f"{where}: obstacle_radii must be >= 0")
+        w = arr("obstacle_weights", (a,))
+        if np.any((w < 0.0) | (w > 1.0)):
+            raise ShapeError(f"{where}: obstacle_weights must lie in [0, 1], got range [{w.min()}, {w.max()}]")
+        if self.frenet is not None:
+            arr("frenet", (f + 1, 2))
+        if self.stop_s is not None and not math.isfinite(self.stop_s):
+            raise ConfigError(f"{where}: stop_s must be finite or None, got {self.stop_s}")
+        if not (math.isfinite(self.speed_limit) and self.speed_limit > 0.0):
+            raise ConfigError(f"{where}: speed_limit must be finite and > 0 m/s, got {self.speed_limit}")
+        if not (math.isfinite(self.accel_min) and math.isfinite(self.accel_max)
+                and self.accel_min <= 0.0 <= self.accel_max):
+            raise ConfigError(f"{where}: need accel_min <= 0 <= accel_max (finite), got "
+                              f"{self.accel_min}, {self.accel_max}")
+        if not (math.isfinite(self.jerk_max) and self.jerk_max > 0.0):
+            raise ConfigError(f"{where}: jerk_max must be finite and > 0 m/s^3, got {self.jerk_max}")
+        return self
+
+
+def covering_radius(length: np.ndarray | float, width: np.ndarray | float, n_circles: int = 1) -> np.ndarray:
+    """Radius [m] of ``n_circles`` equal circles, centred along the box's length, that cover a box.
+
+    Each circle covers a (length/n) x width piece: r = 0.5 * hypot(length/n, width). One circle
+    (half the diagonal) is conservative; three circles fit a car much more tightly.
+    """
+    if int(n_circles) != n_circles or n_circles < 1:
+        raise ConfigError(f"n_circles must be an integer >= 1, got {n_circles}")
+    return 0.5 * np.hypot(np.asarray(length, np.float64) / n_circles, np.asarray(width, np.float64))
+
+
+def obstacles_from_prediction(trajectories: np.ndarray, probabilities: np.ndarray, sizes: np.ndarray, *,
+                              top_k: int = 2, min_probability: float = 0.05,
+                              n_circles: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted circles for the refiners from one candidate's multimodal prediction.
+
+    Args:
+        trajectories:  [A,K,F,2] predicted positions [m] (``Prediction.trajectories`` of the chosen candidate)
+        probabilities: [A,K] mode probabilities
+        sizes:         [A,2+] length, width [m] of each agent (``AgentTracks.sizes``)
+        top_k:         modes kept per agent (the most probable), each above ``min_probability``
+        n_circles:     covering circles per box, spread along the heading of motion
+    Returns:
+        (centres [M,F,2], radii [M], weights [M]) with weight = the mode probability.
+    """
+    tr = np.asarray(trajectories, dtype=np.float64)
+    pr = np.asarray(probabilities, dtype=np.float64)
+    sz = np.asarray(sizes, dtype=np.float64)
+    if tr.ndim != 4 or tr.shape[-1] != 2:
+        raise ShapeError(f"trajectories must be [A,K,F,2], got shape {tr.shape}")
+    a, k, f, _ = tr.shape
+    if pr.shape != (a, k):
+        raise ShapeError(f"probabilities must be [A={a},K={k}], got shape {pr.shape}")
+    if sz.ndim != 2 or sz.shape[0] != a or sz.shape[1] < 2:
+        raise ShapeError(f"sizes must be [A={a},2+] (length, width, ...), got shape {sz.shape}")
+    if not (np.all(np.isfinite(tr)) and np.all(np.isfinite(pr))):
+        raise ShapeError("trajectories and probabilities must be finite (NaN predictions are rejected)")
+    order = np.argsort(-pr, axis=1)[:, :max(int(top_k), 0)]
+    centres, radii, weights = [], [], []
+    for i in range(a):
+        r = float(covering_radius(sz[i, 0], sz[i, 1], n_circles))
+        for j in order[i]:
+            if pr[i, j] < min_probability:
+                continue
+            path = tr[i, j]
+            step = np.diff(path, axis=0, prepend=path[:1])
+            step[0] = step[1] if f > 1 else step[0]
+            heading = np.arctan2(step[:, 1], step[:, 0])
+            direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+            offsets = (np.arange(n_circles) - 0.5 * (n_circles - 1)) * sz[i, 0] / n_circles
+            for off in offsets:
+                centres.append(path + off * direction)
+                radii.append(r)
+                weights.append(float(pr[i, j]))
+    if not centres:
+        return np.zeros((0, f, 2)), np.zeros(0), np.zeros(0)
+    return np.stack(centres), np.asarray(radii), np.clip(np.asarray(weights), 0.0, 1.0)
+
+
+# ------------------------------------------------------------------- Frenet helpers
+_FRAME_CONSTANTS: "weakref.WeakKeyDictionary[FrenetFrame, tuple]" = weakref.WeakKeyDictionary()
+
+
+def _frame_constants(frame: FrenetFrame) -> tuple:
+    """(segment lengths, unit directions, vertex normals, normal change per metre), cached per frame."""
+    cached = _FRAME_CONSTANTS.get(frame)
+    if cached is None:
+        seg = np.diff(frame.points, axis=0)
+        seg_len = np.hypot(seg[:, 0], seg[:, 1])
+        u = seg / seg_len[:, None]
+        # heading_at at a vertex evaluates the blended normal there, i.e. the vertex normal
+        theta_v = frame.heading_at(frame.s)
+        n_v = np.stack([-np.sin(theta_v), np.cos(theta_v)], axis=-1)
+        m = (n_v[1:] - n_v[:-1]) / seg_len[:, None]
+        cached = _FRAME_CONSTANTS[frame] = (seg_len, u, n_v, m)
+    return cached
+
+
+def frenet_jacobian(frame: FrenetFrame, s: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact Jacobian of ``frame.to_cartesian``: s, d [...] -> (dxy/ds [...,2], dxy/dd [...,2]).
+
+    Follows the frame's documented construction: along segment i the point is
+    ``c_i + tau u_i + d N(tau)/|N(tau)|`` with the linearly blended normal
+    ``N(tau) = n_i + tau (n_{i+1} - n_i)/len_i`` (the vertex normals n are read back with
+    ``heading_at`` at the vertices); beyond the ends the frame is straight. At a vertex the
+    derivative along the following segment is returned.
+    """
+    s, d = np.broadcast_arrays(np.asarray(s, np.float64), np.asarray(d, np.float64))
+    seg_len, u, n_v, m = _frame_constants(frame)
+    i = np.clip(np.searchsorted(frame.s, s, side="right") - 1, 0, len(seg_len) - 1)
+    tau = s - frame.s[i]
+    inside = (tau >= 0.0) & (tau < seg_len[i])
+    tau_c = np.clip(tau, 0.0, seg_len[i])
+    mi = m[i]
+    normal = n_v[i] + tau_c[..., None] * mi
+    norm = np.linalg.norm(normal, axis=-1, keepdims=True)
+    unit = normal / norm
+    dunit = (mi - unit * np.sum(unit * mi, axis=-1, keepdims=True)) / norm
+    j_s = u[i] + np.where(inside[..., None], d[..., None] * dunit, 0.0)
+    return j_s, unit
+
+
+def frenet_to_trajectory(frame: FrenetFrame, s: np.ndarray, d: np.ndarray, current: np.ndarray,
+                         dt: float, t0: float = 0.0) -> Trajectory:
+    """``PlanState`` trajectory [F,6] from a Frenet solution s, d [F] (steps t0 + k*dt, k = 1..F).
+
+    Positions come from the frame; velocity is the central difference of the positions with the
+    current position prepended, acceleration the central difference of the velocities with the
+    current velocity prepended (second-order one-sided at the last step); heading, speed, accel
+    and curvature follow with ``plan_from_xy_derivatives``.
+    """
+    xy, _ = frame.to_cartesian(np.asarray(s, np.float64), np.asarray(d, np.float64))
+    cur = np.asarray(current, np.float64)
+    pts = np.vstack([cur[None, :2], xy])  # [F+1,2], index 0 = now
+    heading0 = cur[PlanState.HEADING]
+    vel = np.empty_like(pts)
+    vel[0] = cur[PlanState.SPEED] * np.array([math.cos(heading0), math.sin(heading0)])
+    acc = np.empty_like(xy)
+    if len(xy) > 1:
+        vel[1:-1] = (pts[2:] - pts[:-2]) / (2.0 * dt)
+        vel[-1] = (3.0 * pts[-1] - 4.0 * pts[-2] + pts[-3]) / (2.0 * dt)
+        acc[:-1] = (vel[2:] - vel[:-2]) / (2.0 * dt)
+        acc[-1] = (3.0 * vel[-1] - 4.0 * vel[-2] + vel[-3]) / (2.0 * dt)
+    else:
+        vel[1] = (pts[1] - pts[0]) / dt
+        acc[:] = (vel[1] - vel[0]) / dt
+    vel = vel[1:]
+    states = plan_from_xy_derivatives(xy[:, 0], vel[:, 0], acc[:, 0], xy[:, 1], vel[:, 1], acc[:, 1],
+                                      initial_heading=cur[PlanState.HEADING])
+    return Trajectory(states=states, dt=float(dt), t0=float(t0))
+
+
+class Block(IntEnum):
+    """The F-long variable blocks of the QP, in the order they sit in ``z`` (slacks follow)."""
+
+    S = 0  # [m] arc length s_k
+    SPEED = 1  # [m/s] s'_k = (s_k - s_{k-1}) / dt
+    ACCEL = 2  # [m/s^2] s''_k = (s'_k - s'_{k-1}) / dt
+    JERK = 3  # [m/s^3] s'''_k = (s''_k - s''_{k-1}) / dt
+    D = 4  # [m] lateral offset d_k
+    LATERAL_RATE = 5  # [m/s] d'_k
+    LATERAL_ACCEL = 6  # [m/s^2] d''_k
+
+
+# (state block, its rate block) pairs tied by x_k = x_{k-1} + dt * rate_k, with x_0 the current value
+_CHAINS = ((Block.S, Block.SPEED), (Block.SPEED, Block.ACCEL), (Block.ACCEL, Block.JERK),
+           (Block.D, Block.LATERAL_RATE), (Block.LATERAL_RATE, Block.LATERAL_ACCEL))
+_BOXED = (Block.S, Block.SPEED, Block.ACCEL, Block.JERK, Block.D)  # blocks with bound rows
+# diagonal cost per unit weight: (weight, block)
+_DIAGONAL_COST = ((CostWeight.TRACK_S, Block.S), (CostWeight.TRACK_D, Block.D), (CostWeight.ACCEL, Block.ACCEL),
+                  (CostWeight.JERK, Block.JERK), (CostWeight.LATERAL_OFFSET, Block.D),
+                  (CostWeight.LATERAL_RATE, Block.LATERAL_RATE), (CostWeight.LATERAL_ACCEL, Block.LATERAL_ACCEL))
+
+
+def _halfplane_rows(xp, centres, clearance, p_ref, j_s, j_d, s_ref, d_ref, fixed_dir, fixed):
+    """Coefficients of the linearised clearance rows ``g_s s + g_d d + sigma >= b`` (numpy or torch).
+
+    All arguments are [Q,...] arrays of one backend ``xp`` (the numpy or torch module). The
+    separating direction is ``(p_ref - o)/|p_ref - o|``, or ``fixed_dir`` [Q,2] where ``fixed`` [Q]
+    (a yield / pass / keep-side decision, see ``_linearise``). Returns (g_s [Q], g_d [Q], b [Q]).
+    """
+    delta = p_ref - centres
+    sq = (delta * delta).sum(-1)
+    dist = xp.sqrt(xp.where(fixed, xp.ones_like(sq), sq))
+    normal = xp.where(fixed[..., None], fixed_dir, delta / dist[..., None])
+    along = (normal * delta).sum(-1)  # n . (p_ref - o): |p_ref - o| for the natural direction
+    g_s = (normal * j_s).sum(-1)
+    g_d = (normal * j_d).sum(-1)
+    b = clearance - along + g_s * s_ref + g_d * d_ref
+    return g_s, g_d, b
+
+
+def _slot_rows(xp, lin: "_Linearisation", layout: "_Layout", centres, used: np.ndarray,
+               convert: Callable = lambda a: a):
+    """(g_s, g_d, b) of the used slots ``used`` for obstacle centres [A,F,2] of backend ``xp``."""
+    k = layout.slot_step[used]
+    agents = lin.slot_agent[used]
+    if xp is np:
+        picked = centres[agents, k]
+    else:
+        picked = centres[xp.as_tensor(agents), xp.as_tensor(k)]
+    return _halfplane_rows(xp, picked, convert(lin.slot_clearance[used]), convert(lin.p_ref[k]),
+                           convert(lin.j_s[k]), convert(lin.j_d[k]), convert(lin.s_ref[k]), convert(lin.d_ref[k]),
+                           convert(lin.slot_fixed_dir[used]),
+                           lin.slot_fixed[used] if xp is np else xp.as_tensor(lin.slot_fixed[used]))
+
+
+# ------------------------------------------------------------------- QP structure
+class _Layout:
+    """Fixed QP structure for (F, dt, m): index maps, sparsity patterns and the weight basis of P.
+
+    z = [S, SPEED, ACCEL, JERK, D, LATERAL_RATE, LATERAL_ACCEL (F each), slacks (F*m)].
+    Rows: 5F chain equalities, 5F + F*m bound rows (boxed blocks and slacks), F*m clearance rows.
+    P is diagonal (every cost term is a square of one variable), so its pattern is the diagonal.
+    """
+
+    def __init__(self, f: int, dt: float, m: int):
+        self.f, self.dt, self.m = f, float(dt), m
+        fm = f * m
+        self.n = len(Block) * f + fm
+        self.ix = {b: int(b) * f + np.arange(f) for b in Block}
+        self.ix_s, self.ix_d = self.ix[Block.S], self.ix[Block.D]
+        self.ix_sl = len(Block) * f + np.arange(fm)
+        # ---------------------------------------------------------------- P (diagonal)
+        n = self.n
+        self.p_rows = self.p_cols = np.arange(n)
+        self.p_indptr = np.arange(n + 1)
+        self.p_basis = np.zeros((len(CostWeight), n))
+        for weight, block in _DIAGONAL_COST:
+            self.p_basis[weight, self.ix[block]] += 2.0
+        self.p_const = np.zeros(n)
+        self.p_const[self.ix_sl] = 1.0  # times slack_quadratic
+        # ---------------------------------------------------------------- A
+        rows, cols, vals = [], [], []
+        k = np.arange(f)
+        self.r_chain = {}
+        r0 = 0
+        for x_block, v_block in _CHAINS:
+            r = r0 + k
+            self.r_chain[(x_block, v_block)] = r
+            rows += [r, r[1:], r]
+            cols += [self.ix[x_block], self.ix[x_block][:-1], self.ix[v_block]]
+            vals += [np.ones(f), -np.ones(f - 1), -dt * np.ones(f)]
+            r0 += f
+        self.r_box = {}
+        for block in _BOXED:
+            r = r0 + k
+            self.r_box[block] = r
+            rows.append(r)
+            cols.append(self.ix[block])
+            vals.append(np.ones(f))
+            r0 += f
+        self.r_slack = r0 + np.arange(fm)
+        rows.append(self.r_slack)
+        cols.append(self.ix_sl)
+        vals.append(np.ones(fm))
+        r0 += fm
+        self.r_obs = r0 + np.arange(fm)
+        self.slot_step = np.repeat(k, m)  # [F*m] step of each slot
+        rows += [self.r_obs, self.r_obs, self.r_obs]
+        cols += [self.ix_s[self.slot_step], self.ix_d[self.slot_step], self.ix_sl]
+        vals += [np.zeros(fm), np.zeros(fm), np.ones(fm)]  # g_s, g_d are filled per problem
+        self.num_rows = r0 + fm
+        rows, cols, vals = (np.concatenate(x) for x in (rows, cols, vals))
+        order = np.lexsort((rows, cols))  # CSC data order: by column, then row
+        self.a_rows, self.a_cols, self.a_const = rows[order], cols[order], vals[order].astype(np.float64)
+        self.a_indptr = np.concatenate([[0], np.cumsum(np.bincount(self.a_cols, minlength=n))])
+        position = np.empty(order.size, dtype=np.int64)
+        position[order] = np.arange(order.size)
+        n_chain, n_box = len(_CHAINS) * (3 * f - 1), len(_BOXED) * f + fm  # entries before the clearance rows
+        base = n_chain + n_box
+        self.a_pos_gs = position[base:base + fm]  # [F*m] data index of each slot's g_s
+        self.a_pos_gd = position[base + fm:base + 2 * fm]
+        self.equality = np.zeros(self.num_rows, dtype=bool)
+        self.equality[:len(_CHAINS) * f] = True
+
+    def p_matrix(self, values: np.ndarray) -> sp.csc_matrix:
+        return sp.csc_matrix((values, self.p_rows.copy(), self.p_indptr.copy()), shape=(self.n, self.n))
+
+    def a_matrix(self, values: np.ndarray) -> sp.csc_matrix:
+        return sp.csc_matrix((values, self.a_rows.copy(), self.a_indptr.copy()), shape=(self.num_rows, self.n))
+
+
+@dataclass(frozen=True)
+class _Linearisation:
+    """Per-problem quantities of the QP (numpy): Frenet reference, current Frenet state, obstacle slots."""
+
+    s_ref: np.ndarray  # [F]
+    d_ref: np.ndarray  # [F]
+    initial: dict  # chain -> x_0 (current s, s', s'', d, d')
+    p_ref: np.ndarray  # [F,2] Cartesian point of (s_ref, d_ref)
+    j_s: np.ndarray  # [F,2]
+    j_d: np.ndarray  # [F,2]
+    slot_agent: np.ndarray  # [F*m] obstacle index per slot, -1 when unused
+    slot_weight: np.ndarray  # [F*m] obstacle weight (1 for unused slots)
+    slot_clearance: np.ndarray  # [F*m] [m]
+    slot_fixed: np.ndarray  # [F*m] bool: the separating direction is decided, not (p_ref - o)/|.|
+    slot_fixed_dir: np.ndarray  # [F*m,2] that direction
+
+
+def _linearise(problem: RefineProblem, layout: _Layout, config: RefineConfig,
+               obstacles: np.ndarray | None = None) -> _Linearisation:
+    frame, f, m = problem.frame, layout.f, layout.m
+    centres = problem.obstacles if obstacles is None else obstacles
+    cur = problem.current
+    if problem.frenet is None:
+        s_all, d_all = frame.project(np.vstack([cur[None, :2], problem.reference.xy]))
+    else:
+        s_all, d_all = problem.frenet[:, 0], problem.frenet[:, 1]
+    s0, d0, s_ref, d_ref = float(s_all[0]), float(d_all[0]), s_all[1:], d_all[1:]
+    dtheta = float(wrap_angle(cur[PlanState.HEADING] - frame.heading_at(s0)))
+    kappa0 = float(frame.curvature_at(s0))
+    v0, a0 = float(cur[PlanState.SPEED]), float(cur[PlanState.ACCEL])
+    scale = max(1.0 - kappa0 * d0, 0.1)
+    initial = {(Block.S, Block.SPEED): s0, (Block.SPEED, Block.ACCEL): v0 * math.cos(dtheta) / scale,
+               (Block.ACCEL, Block.JERK): a0 * math.cos(dtheta), (Block.D, Block.LATERAL_RATE): d0,
+               (Block.LATERAL_RATE, Block.LATERAL_ACCEL): v0 * math.sin(dtheta)}
+    p_ref, _ = frame.to_cartesian(s_ref, d_ref)
+    j_s, j_d = frenet_jacobian(frame, s_ref, d_ref)
+    slot_agent = np.full(f * m, -1, dtype=np.int64)
+    slot_weight = np.ones(f * m)
+    slot_clearance = np.zeros(f * m)
+    slot_fixed = np.zeros(f * m, dtype=bool)
+    slot_fixed_dir = np.zeros((f * m, 2))
+    if problem.num_obstacles and m:
+        clearance_all = problem.obstacle_radii + config.ego_radius + config.safety_margin  # [A]
+        dist_all = np.linalg.norm(p_ref[None] - centres, axis=-1)  # [A,F]
+        # only obstacles that come within the activation distance can get a slot (a decided
+        # direction needs the reference inside the clearance, which is closer still)
+        relevant = np.flatnonzero(((dist_all - clearance_all[:, None]).min(axis=1) < config.activation_distance)
+                                  & (problem.obstacle_weights > 0.0))
+        clearance = clearance_all[relevant]
+        dist = dist_all[relevant]
+        if np.any(dist < np.maximum(clearance[:, None], _DEGENERATE_DISTANCE)):  # entered: decide directions
+            sub = centres[relevant]
+            fixed, fixed_dir = _decided_directions(sub, clearance, p_ref, j_s, j_d, d_ref, problem.left,
+                                                   problem.right)
+            along = np.where(fixed, np.einsum("afk,afk->af", fixed_dir, p_ref[None] - sub), dist)
+        else:
+            fixed, fixed_dir = np.zeros(dist.shape, dtype=bool), np.zeros(dist.shape + (2,))
+            along = dist
+        gap = along - clearance[:, None]  # how far the reference keeps (> 0) or violates (< 0) the half-plane
+        eligible = gap < config.activation_distance
+        gap = np.where(eligible, gap, np.inf)
+        order = np.argsort(gap, axis=0, kind="stable")[:m]  # [min(m, R), F] the m most violated
+        steps = np.arange(f)
+        # within a step, fill the slots in obstacle order: similar problems then keep each
+        # obstacle in the same row, and the warm-started duals stay meaningful
+        key = np.where(np.isfinite(gap[order, steps]), order, gap.shape[0] + order)
+        order = np.take_along_axis(order, np.argsort(key, axis=0, kind="stable"), axis=0)
+        for j in range(order.shape[0]):
+            rows = order[j]
+            ok = np.isfinite(gap[rows, steps])
+            slots = steps[ok] * m + j
+            chosen = rows[ok]
+            slot_agent[slots] = relevant[chosen]
+            slot_weight[slots] = problem.obstacle_weights[relevant[chosen]]
+            slot_clearance[slots] = clearance[chosen]
+            slot_fixed[slots] = fixed[chosen, steps[ok]]
+            slot_fixed_dir[slots] = fixed_dir[chosen, steps[ok]]
+    return _Linearisation(s_ref=s_ref, d_ref=d_ref, initial=initial, p_ref=p_ref, j_s=j_s, j_d=j_d,
+                          slot_agent=slot_agent, slot_weight=slot_weight, slot_clearance=slot_clearance,
+                          slot_fixed=slot_fixed, slot_fixed_dir=slot_fixed_dir)
+
+
+def _decided_directions(centres: np.ndarray, clearance: np.ndarray, p_ref: np.ndarray, j_s: np.ndarray,
+                        j_d: np.ndarray, d_ref: np.ndarray, left: np.ndarray,
+                        right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Separating directions decided per obstacle where the reference itself runs into it.
+
+    Per step, the natural direction points from the obstacle centre to the reference point. When
+    the reference enters an obstacle's clearance, that direction swings from "behind" to "ahead"
+    as the reference passes, and, when it passes close to the centre, consecutive half-planes can
+    only be met by jumping over the obstacle between two samples. So an obstacle whose clearance
+    the reference enters (first at step k0) gets one decision:
+
+    * side-step, when the corridor leaves room on the side away from the obstacle for the missing
+      clearance (r - |lateral offset| at the closest approach): while the reference overlaps the
+      obstacle along the path (|along| < r) the direction is the path normal pointing away from
+      the obstacle's side; elsewhere it stays natural;
+    * otherwise yield (stay behind, direction -tangent) when the obstacle was ahead of the
+      reference at k0, or pass (stay ahead, +tangent) when it was behind, for every step from k0
+      on while the obstacle is laterally within r of the reference point, and "keep to my side"
+      (the normal away from it) once it is laterally clear.
+
+    Reference points that coincide with an obstacle centre (< 1 mm) take -tangent.
+    Returns (fixed [A,F] bool, fixed_dir [A,F,2]).
+    """
+    tangent = j_s / np.maximum(np.linalg.norm(j_s, axis=-1, keepdims=True), 1e-12)  # [F,2]
+    normal = j_d  # unit normal of the frame (left)
+    rel = centres - p_ref[None]  # [A,F,2] reference -> obstacle
+    along = np.einsum("afk,fk->af", rel, tangent)
+    lateral = np.einsum("afk,fk->af", rel, normal)
+    dist = np.hypot(rel[..., 0], rel[..., 1])
+    r = clearance[:, None]
+    inside = dist < r
+    f = inside.shape[1]
+    steps = np.arange(f)
+    entered = inside.any(axis=1)
+    k0 = np.where(entered, np.argmax(inside, axis=1), f)  # [A] first step inside, f if never
+    after = steps[None, :] >= k0[:, None]
+    # closest approach and the room on the side away from the obstacle there
+    kc = np.argmin(np.where(inside, dist, np.inf), axis=1)  # [A]
+    lat_c = np.take_along_axis(lateral, kc[:, None], axis=1)[:, 0]
+    obstacle_left = lat_c >= 0.0
+    room = np.where(obstacle_left, d_ref[kc] + right[kc], left[kc] - d_ref[kc])
+    side_step = entered & (room >= clearance - np.abs(lat_c))
+    away = np.where(obstacle_left, -1.0, 1.0)[:, None, None] * normal[None]  # [A,F,2]
+    overlap = np.abs(along) < r
+    # yield / pass
+    ahead_at_entry = np.take_along_axis(along, np.minimum(k0, f - 1)[:, None], axis=1)[:, 0] >= 0.0
+    sign = np.where(ahead_at_entry, -1.0, 1.0)[:, None, None]
+    blocking = np.abs(lateral) < r
+    keep_side = -np.where(lateral >= 0.0, 1.0, -1.0)[..., None] * normal[None]
+    yield_dir = np.where(blocking[..., None], sign * tangent[None], keep_side)
+    side = side_step[:, None]
+    fixed = np.where(side, after & overlap, after)
+    fixed_dir = np.where(side[..., None], away, yield_dir)
+    degenerate = (dist < _DEGENERATE_DISTANCE) & ~fixed
+    fixed_dir = np.where(degenerate[..., None], -tangent[None], fixed_dir)
+    return fixed | degenerate, fixed_dir
+
+
+def _q_basis(lin: _Linearisation, layout: _Layout) -> np.ndarray:
+    """[W, n] linear cost per unit weight: q = weights @ q_basis."""
+    q = np.zeros((len(CostWeight), layout.n))
+    q[CostWeight.TRACK_S, layout.ix_s] = -2.0 * lin.s_ref
+    q[CostWeight.TRACK_D, layout.ix_d] = -2.0 * lin.d_ref
+    q[CostWeight.SLACK, layout.ix_sl] = lin.slot_weight
+    return q
+
+
+def _bounds(problem: RefineProblem, lin: _Linearisation, layout: _Layout) -> tuple[np.ndarray, np.ndarray]:
+    """(l, u) [rows] without the clearance rows' lower bounds (those are set by the half-planes)."""
+    l = np.full(layout.num_rows, -np.inf)
+    u = np.full(layout.num_rows, np.inf)
+    for chain, rows in layout.r_chain.items():
+        l[rows] = u[rows] = 0.0
+        l[rows[0]] = u[rows[0]] = lin.initial[chain]
+    box = layout.r_box
+    if problem.stop_s is not None:
+        u[box[Block.S]] = problem.stop_s
+    speed_max, accel_lo, accel_hi = _reachable_bounds(problem, lin, layout)
+    l[box[Block.SPEED]], u[box[Block.SPEED]] = 0.0, speed_max
+    l[box[Block.ACCEL]], u[box[Block.ACCEL]] = accel_lo, accel_hi
+    l[box[Block.JERK]], u[box[Block.JERK]] = -problem.jerk_max, problem.jerk_max
+    l[box[Block.D]], u[box[Block.D]] = -problem.right, problem.left
+    l[layout.r_slack] = 0.0
+    return l, u
+
+
+def _reachable_bounds(problem: RefineProblem, lin: _Linearisation, layout: _Layout):
+    """Speed and acceleration bounds [F], relaxed where the current state already violates them.
+
+    An ego above the speed limit (or outside the acceleration bounds) cannot satisfy them at the
+    first step; the bounds then follow the jerk-limited profile that returns to them fastest
+    (braking at accel_min reached at jerk_max), so the QP stays feasible and the plan comes back
+    within the limits as quickly as the bounds allow.
+    """
+    f, dt = layout.f, layout.dt
+    v = lin.initial[(Block.SPEED, Block.ACCEL)]
+    a = lin.initial[(Block.ACCEL, Block.JERK)]
+    step = problem.jerk_max * dt * np.arange(1, f + 1)
+    accel_hi = np.maximum(problem.accel_max, a - step)
+    accel_lo = np.minimum(problem.accel_min, a + step)
+    speed_max = np.full(f, problem.speed_limit)
+    if v > problem.speed_limit:
+        brake = np.maximum(problem.accel_min, a - step)  # the lowest reachable accelerations
+        profile = v + dt * np.cumsum(brake)
+        speed_max = np.maximum(speed_max, profile + 1e-9)
+    return speed_max, accel_lo, accel_hi
+
+
+def _reference_primal(lin: _Linearisation, layout: _Layout) -> np.ndarray:
+    """z of the reference itself (rates by the same backward differences), slacks 0: a warm start."""
+    z = np.zeros(layout.n)
+    z[layout.ix_s], z[layout.ix_d] = lin.s_ref, lin.d_ref
+    for (x_block, v_block), x0 in lin.initial.items():
+        x = z[layout.ix[x_block]]
+        z[layout.ix[v_block]] = np.diff(x, prepend=x0) / layout.dt
+    return z
+
+
+@dataclass(frozen=True)
+class _QPData:
+    """Numerical QP data ``min 0.5 z'Pz + q'z  s.t.  l <= Az <= u`` on a layout's fixed patterns."""
+
+    layout: _Layout
+    lin: _Linearisation
+    p_values: np.ndarray  # [nnzP] upper triangle, CSC order
+    q: np.ndarray  # [n]
+    a_values: np.ndarray  # [nnzA] CSC order
+    l: np.ndarray  # [rows]
+    u: np.ndarray  # [rows]
+    q_basis: np.ndarray  # [W, n]
+
+
+def _assemble(problem: RefineProblem, layout: _Layout, config: RefineConfig,
+              weights: np.ndarray | None = None, obstacles: np.ndarray | None = None) -> _QPData:
+    """QP data of ``problem``; ``weights`` [W] and ``obstacles`` [A,F,2] override the config's / problem's."""
+    w = config.weight_vector() if weights is None else np.asarray(weights, np.float64)
+    centres_all = problem.obstacles if obstacles is None else np.asarray(obstacles, np.float64)
+    lin = _linearise(problem, layout, config, centres_all)
+    qb = _q_basis(lin, layout)
+    p_values = w @ layout.p_basis + config.slack_quadratic * layout.p_const
+    q = w @ qb
+    l, u = _bounds(problem, lin, layout)
+    a_values = layout.a_const.copy()
+    used = np.flatnonzero(lin.slot_agent >= 0)
+    if used.size:
+        g_s, g_d, b = _slot_rows(np, lin, layout, centres_all, used)
+        a_values[layout.a_pos_gs[used]] = g_s
+        a_values[layout.a_pos_gd[used]] = g_d
+        l[layout.r_obs[used]] = b
+    return _QPData(layout=layout, lin=lin, p_values=p_values, q=q, a_values=a_values, l=l, u=u, q_basis=qb)
+
+
+def kkt_matrix(data: _QPData, active: np.ndarray) -> sp.csc_matrix:
+    """Sparse KKT matrix ``[[P, A_a'], [A_a, 0]]`` of the rows ``active`` (indices) of ``data``."""
+    layout = data.layout
+    n = layout.n
+    row_of = np.full(layout.num_rows, -1, dtype=np.int64)
+    row_of[active] = n + np.arange(active.size)
+    keep = row_of[layout.a_rows] >= 0
+    a_r, a_c, a_v = row_of[layout.a_rows[keep]], layout.a_cols[keep], data.a_values[keep]
+    pr, pc, pv = layout.p_rows, layout.p_cols, data.p_values
+    off = pr != pc
+    rows = np.concatenate([pr, pc[off], a_r, a_c])
+    cols = np.concatenate([pc, pr[off], a_c, a_r])
+    vals = np.concatenate([pv, pv[off], a_v, a_v])
+    size = n + active.size
+    return sp.csc_matrix((vals, (rows, cols)), shape=(size, size))
+
+
+def kkt_solve(kkt: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
+    """Solve the (symmetric, indefinite) KKT system: sparse LU, dense least squares when it is singular
+    (dependent active rows; the primal part of the solution is still unique)."""
+    try:
+        sol = spla.splu(kkt).solve(rhs)
+        if np.all(np.isfinite(sol)) and np.linalg.norm(kkt @ sol - rhs) <= 1e-8 * max(1.0, np.linalg.norm(rhs)):
+            return sol
+    except RuntimeError:  # "Factor is exactly singular"
+        pass
+    return np.linalg.lstsq(kkt.toarray(), rhs, rcond=None)[0]
+
+
+def active_set_solve(data: _QPData, z: np.ndarray, y: np.ndarray, tol: float = 1e-9):
+    """Exact solution on the active set guessed from an approximate OSQP (z, y).
+
+    The active set follows OSQP's polishing rule (row i is at its lower bound when
+    ``(Az)_i - l_i < -y_i``, at its upper bound when ``u_i - (Az)_i < y_i``; equality rows always);
+    the equality-constrained KKT system of those rows is solved directly. Returns
+    ``(z, y, ok)``; ``ok`` is False (and the input z, y come back) when the result is not primal
+    feasible, not stationary, or has multipliers of the wrong sign.
+    """
+    layout = data.layout
+    a = layout.a_matrix(data.a_values)
+    az = a @ z
+    eq = layout.equality
+    lower = ((az - data.l < -y) & np.isfinite(data.l)) | eq
+    upper = (data.u - az < y) & np.isfinite(data.u) & ~lower
+    active = np.flatnonzero(lower | upper)
+    b = np.where(lower, data.l, data.u)[active]
+    kkt = kkt_matrix(data, active)
+    rhs = np.concatenate([-data.q, b])
+    sol = kkt_solve(kkt, rhs)
+    z_new = sol[:layout.n]
+    y_new = np.zeros(layout.num_rows)
+    y_new[active] = sol[layout.n:]
+    az = a @ z_new
+    finite_l, finite_u = np.isfinite(data.l), np.isfinite(data.u)
+    scale = max(1.0, float(np.max(np.abs(data.l[finite_l]), initial=0.0)), float(np.max(np.abs(data.u[finite_u]), initial=0.0)))
+    feasible = bool(np.all(az >= data.l - tol * scale) and np.all(az <= data.u + tol * scale))
+    y_scale = max(1.0, float(np.max(np.abs(y_new))))
+    ineq = ~eq
+    signs = bool(np.all(y_new[lower & ineq] <= tol * y_scale) and np.all(y_new[upper] >= -tol * y_scale))
+    p_full = kkt[:layout.n, :layout.n]
+    stationary = np.linalg.norm(p_full @ z_new + data.q + a.T @ y_new) <= 1e-7 * max(1.0, np.linalg.norm(data.q))
+    if feasible and signs and stationary and np.all(np.isfinite(z_new)):
+        return z_new, y_new, True
+    return z, y, False
+
+
+# ------------------------------------------------------------------------- refiner
+@dataclass(frozen=True)
+class QPSolution:
+    """A QP refinement in Frenet coordinates (``QPRefiner.solve``); arrays are [F] unless noted.
+
+    Fields:
+        s, d                 arc length and lateral offset [m] (the reference's when the solve failed)
+        speed, accel, jerk   path rate s' [m/s], s'' [m/s^2], s''' [m/s^3] (NaN when the solve failed)
+        slack                [F*m] clearance slacks [m] (> 0: that clearance could not be kept)
+        z, y                 primal [n] and dual [rows] OSQP solution (finite only when ``ok``)
+        info                 SolverInfo
+    """
+
+    s: np.ndarray
+    d: np.ndarray
+    speed: np.ndarray
+    accel: np.ndarray
+    jerk: np.ndarray
+    slack: np.ndarray
+    z: np.ndarray
+    y: np.ndarray
+    info: SolverInfo
+
+    @property
+    def ok(self) -> bool:
+        return self.info.fallback_reason is None
+
+
+class _Workspace:
+    """One OSQP solver on a fixed layout, and what it last solved."""
+
+    def __init__(self, layout: _Layout, data: _QPData, settings: dict):
+        self.layout = layout
+        self.solver = osqp.OSQP()
+        self.solver.setup(layout.p_matrix(data.p_values), data.q, layout.a_matrix(data.a_values),
+                          data.l, data.u, **settings)
+        self.p_values = data.p_values.copy()
+        self.a_values = data.a_values.copy()
+        self.last_frame_id: int | None = None
+
+    def update(self, data: _QPData) -> None:
+        """Vectors always; matrices only when their numbers changed (a matrix update refactorises)."""
+        kwargs = dict(q=data.q, l=data.l, u=data.u)
+        if not np.array_equal(data.p_values, self.p_values):
+            kwargs["Px"] = data.p_values
+            self.p_values = data.p_values.copy()
+        if not np.array_equal(data.a_values, self.a_values):
+            kwargs["Ax"] = data.a_values
+            self.a_values = data.a_values.copy()
+        self.solver.update(**kwargs)
+
+
+def _osqp_settings(config: RefineConfig) -> dict:
+    settings = dict(verbose=False, eps_abs=config.eps_abs, eps_rel=config.eps_rel, max_iter=int(config.max_iter),
+                    polishing=bool(config.polish), warm_starting=bool(config.warm_start),
+                    check_termination=int(config.check_termination))
+    if config.time_limit > 0.0:
+        settings["time_limit"] = float(config.time_limit)
+    return settings
+
+
+def _finite_data(data: _QPData) -> str | None:
+    for name in ("p_values", "q", "a_values"):
+        if not np.all(np.isfinite(getattr(data, name))):
+            return f"non-finite QP data in {name}"
+    if np.any(np.isnan(data.l)) or np.any(np.isnan(data.u)):
+        return "non-finite QP data in bounds"
+    if np.any(data.l > data.u):
+        rows = np.flatnonzero(data.l > data.u)
+        return f"QP bounds inconsistent (l > u) in {rows.size} rows, first row {int(rows[0])}"
+    return None
+
+
+class QPRefiner:
+    """Refines a candidate with the QP of this module through the direct OSQP API.
+
+    Built once; ``refine`` only updates the numbers of a fixed-structure OSQP workspace (one per
+    horizon length and step) and warm-starts from the previous solve (from the reference when the
+    Frenet frame changed, since that moves the s origin). A failed or infeasible solve returns the
+    reference with ``SolverInfo.fallback_reason`` set; nothing raises from inside the solver. Not
+    thread-safe (the workspace is reused); use one refiner per thread.
+
+    Example:
+        >>> refiner = QPRefiner(RefineConfig(jerk=0.2))
+        >>> trajectory, info = refiner.refine(problem)     # problem: RefineProblem
+        >>> if info.fallback_reason: log.warning("kept the candidate: %s", info.fallback_reason)
+    """
+
+    def __init__(self, config: RefineConfig | None = None):
+        self.config = RefineConfig() if config is None else config
+        if not isinstance(self.config, RefineConfig):
+            raise ConfigError(f"QPRefiner expects a RefineConfig, got {type(self.config).__name__}")
+        self._settings = _osqp_settings(self.config)
+        self._layouts: dict[tuple[int, float], _Layout] = {}
+        self._workspaces: dict[tuple[int, float], _Workspace] = {}
+
+    def layout(self, num_steps: int, dt: float) -> _Layout:
+        key = (int(num_steps), round(float(dt), 12))
+        if key not in self._layouts:
+            self._layouts[key] = _Layout(int(num_steps), float(dt), int(self.config.obstacles_per_step))
+        return self._layouts[key]
+
+    def reset(self) -> None:
+        """Forget the warm start: the next solve starts from zero (a truly cold start)."""
+        if not self.config.warm_start:
+            return  # every solve starts cold already (and OSQP's warm_start() would switch warm starting on)
+        for ws in self._workspaces.values():
+            ws.solver.warm_start(x=np.zeros(ws.layout.n), y=np.zeros(ws.layout.num_rows))
+            ws.last_frame_id = -1
+
+    def assemble(self, problem: RefineProblem, weights: np.ndarray | None = None,
+                 obstacles: np.ndarray | None = None) -> _QPData:
+        """The QP data of ``problem`` (``weights`` [W] / ``obstacles`` [A,F,2] override config / problem)."""
+        return _assemble(problem, self.layout(problem.num_steps, problem.dt), self.config, weights, obstacles)
+
+    def solve_data(self, data: _QPData, frame: FrenetFrame | None = None):
+        """Solve assembled QP data on the cached workspace: (z [n], y [rows], SolverInfo, polished)."""
+        layout = data.layout
+        key = (layout.f, round(layout.dt, 12))
+        t_start = time.perf_counter()
+        reason = _finite_data(data)
+        if reason is not None:
+            return self._failed(layout, "invalid", reason, t_start)
+        try:
+            ws = self._workspaces.get(key)
+            if ws is None:
+                ws = self._workspaces[key] = _Workspace(layout, data, self._settings)
+            else:
+                ws.update(data)
+            if self.config.warm_start and ws.last_frame_id != -1 and (ws.last_frame_id is None
+                                                                      or ws.last_frame_id != id(frame)):
+                # new workspace, new frame (the s origin moved) or a failed last solve:
+                # start the primal at the reference, keep the duals (the active set carries over)
+                ws.solver.warm_start(x=_reference_primal(data.lin, layout))
+            res = ws.solver.solve(raise_error=False)
+        except Exception as exc:  # noqa: BLE001 -- a solver failure must become a fallback
+            self._workspaces.pop(key, None)
+            return self._failed(layout, "error", f"osqp raised {type(exc).__name__}: {exc}", t_start)
+        elapsed = time.perf_counter() - t_start
+        info = res.info
+        z, y = np.asarray(res.x, np.float64), np.asarray(res.y, np.float64)
+        status = str(info.status)
+        reason = None
+        if info.status_val != osqp.SolverStatus.OSQP_SOLVED:
+            reason = f"osqp status '{status}' after {info.iter} iterations"
+        elif not (np.all(np.isfinite(z)) and np.all(np.isfinite(y))):
+            reason = "osqp returned a non-finite solution"
+        if reason is not None:
+            if self.config.warm_start:  # do not carry a failed iterate into the next solve
+                ws.solver.warm_start(x=_reference_primal(data.lin, layout), y=np.zeros(layout.num_rows))
+            ws.last_frame_id = -1
+        else:
+            ws.last_frame_id = None if frame is None else id(frame)
+        out = SolverInfo(solver="osqp", status=status, converged=reason is None, iterations=int(info.iter),
+                         residual=float(max(info.prim_res, info.dual_res)), solve_time=elapsed,
+                         fallback_reason=reason)
+        return z, y, out, bool(info.status_polish == 1)
+
+    def _failed(self, layout: _Layout, status: str, reason: str, t_start: float):
+        info = SolverInfo(solver="osqp", status=status, converged=False, solve_time=time.perf_counter() - t_start,
+                          fallback_reason=reason)
+        return np.full(layout.n, np.nan), np.full(layout.num_rows, np.nan), info, False
+
+    def solve(self, problem: RefineProblem) -> QPSolution:
+        """Solve in Frenet coordinates; on failure s, d are the reference's and ``info.fallback_reason`` says why."""
+        problem.validate()
+        data = self.assemble(problem)
+        z, y, info, _ = self.solve_data(data, frame=problem.frame)
+        ix = data.layout.ix
+        if info.fallback_reason is None:
+            return QPSolution(s=z[ix[Block.S]], d=z[ix[Block.D]], speed=z[ix[Block.SPEED]], accel=z[ix[Block.ACCEL]],
+                              jerk=z[ix[Block.JERK]], slack=z[data.layout.ix_sl], z=z, y=y, info=info)
+        logger.info("QP refinement fell back to the reference: %s", info.fallback_reason)
+        nan = np.full(data.layout.f, np.nan)
+        return QPSolution(s=data.lin.s_ref.copy(), d=data.lin.d_ref.copy(), speed=nan, accel=nan, jerk=nan,
+                          slack=np.zeros(data.layout.ix_sl.size), z=z, y=y, info=info)
+
+    def refine(self, problem: RefineProblem) -> tuple[Trajectory, SolverInfo]:
+        """The refined trajectory [F,6] (or the reference on failure) and what the solver did."""
+        sol = self.solve(problem)
+        if not sol.ok:
+            return problem.reference, sol.info
+        traj = frenet_to_trajectory(problem.frame, sol.s, sol.d, problem.current, problem.dt, problem.reference.t0)
+        try:
+            traj.validate("QPRefiner output")
+        except ShapeError as exc:
+            return problem.reference, _with_reason(sol.info, f"refined trajectory invalid: {exc}")
+        return traj, sol.info
+
+
+def _with_reason(info: SolverInfo, reason: str) -> SolverInfo:
+    return SolverInfo(solver=info.solver, status=info.status, converged=False, iterations=info.iterations,
+                      residual=info.residual, solve_time=info.solve_time, fallback_reason=reason)
+
+
+# ---------------------------------------------------------------------------- cvxpy
+class QPVariables(NamedTuple):
+    """The cvxpy variables of :func:`build_cvxpy_problem` ([F] each, slack [F*m])."""
+
+    s: Any  # arc length [m]
+    d: Any  # lateral offset [m]
+    slack: Any  # clearance slacks [m]
+    speed: Any  # s' [m/s]
+    accel: Any  # s'' [m/s^2]
+    jerk: Any  # s''' [m/s^3]
+    lateral_rate: Any  # d' [m/s]
+    lateral_accel: Any  # d'' [m/s^2]
+
+
+def build_cvxpy_problem(problem: RefineProblem, config: RefineConfig | None = None, *,
+                        extra_cost: Callable[[QPVariables], Any] | None = None,
+                        extra_constraints: Callable[[QPVariables], list] | None = None):
+    """The refinement QP stated in cvxpy: ``(cvxpy.Problem, QPVariables)``.
+
+    This is the readable reference of what :class:`QPRefiner` solves (same variables, same
+    linearisation, same slots; a test checks both agree to 1e-6) and the place to add your own
+    terms. cvxpy problems are immutable (``problem.constraints += [...]`` raises AttributeError in
+    cvxpy 1.9: the property has no setter); add terms through the hooks, or build a new problem
+    from the parts:
+
+        >>> prob, v = build_cvxpy_problem(p, cfg,
+        ...     extra_cost=lambda v: 5.0 * cp.sum_squares(v.d[-5:]),          # settle laterally
+        ...     extra_constraints=lambda v: [v.s[-1] >= v.s[0] + 20.0])       # progress >= 20 m
+        >>> prob.solve(solver=cp.CLARABEL)
+        >>> # the same without hooks:
+        >>> prob2 = cp.Problem(cp.Minimize(prob.objective.expr + 5.0 * cp.sum_squares(v.d[-5:])),
+        ...                    prob.constraints + [v.s[-1] >= v.s[0] + 20.0])
+        >>> traj = frenet_to_trajectory(p.frame, v.s.value, v.d.value, p.current, p.dt)
+
+    (:func:`refine_cvxpy` builds, solves and converts in one call.)
+    """
+    import cvxpy as cp
+
+    config = RefineConfig() if config is None else config
+    problem.validate()
+    f, dt, m = problem.num_steps, problem.dt, int(config.obstacles_per_step)
+    layout = _Layout(f, dt, m)
+    lin = _linearise(problem, layout, config)
+    s, speed, accel, jerk = (cp.Variable(f, name=name) for name in ("s", "speed", "accel", "jerk"))
+    d, lat_rate, lat_accel = (cp.Variable(f, name=name) for name in ("d", "lateral_rate", "lateral_accel"))
+    slack = cp.Variable(max(f * m, 1), name="slack")
+    v = QPVariables(s, d, slack, speed, accel, jerk, lat_rate, lat_accel)
+    x0 = {chain[0]: value for chain, value in lin.initial.items()}  # current s, s', s'', d, d'
+    # speed_limit / accel bounds, relaxed where the current state already violates them
+    speed_max, accel_lo, accel_hi = _reachable_bounds(problem, lin, layout)
+
+    def integrates(x, rate, block):
+        """x_k = x_{k-1} + dt * rate_k for k = 1..F, x_0 the current value."""
+        return x == cp.hstack([np.array([x0[block]]), x[:-1]]) + dt * rate
+
+    cost = (config.track_s * cp.sum_squares(s - lin.s_ref) + config.track_d * cp.sum_squares(d - lin.d_ref)
+            + config.accel * cp.sum_squares(accel) + config.jerk * cp.sum_squares(jerk)
+            + config.lateral_offset * cp.sum_squares(d) + config.lateral_rate * cp.sum_squares(lat_rate)
+            + config.lateral_accel * cp.sum_squares(lat_accel))
+    if f * m:
+        cost = cost + config.slack * (lin.slot_weight @ slack) + 0.5 * config.slack_quadratic * cp.sum_squares(slack)
+    constraints = [
+        integrates(s, speed, Block.S), integrates(speed, accel, Block.SPEED), integrates(accel, jerk, Block.ACCEL),
+        integrates(d, lat_rate, Block.D), integrates(lat_rate, lat_accel, Block.LATERAL_RATE),
+        speed >= 0.0, speed <= speed_max,
+        accel >= accel_lo, accel <= accel_hi,
+        cp.abs(jerk) <= problem.jerk_max,
+        d >= -problem.right, d <= problem.left,
+        slack >= 0.0,
+    ]
+    if problem.stop_s is not None:
+        constraints.append(s <= problem.stop_s)
+    used = np.flatnonzero(lin.slot_agent >= 0)
+    if used.size:
+        k = layout.slot_step[used]
+        g_s, g_d, b = _slot_rows(np, lin, layout, problem.obstacles, used)
+        constraints.append(cp.multiply(g_s, s[k]) + cp.multiply(g_d, d[k]) + slack[used] >= b)
+    if extra_cost is not None:
+        cost = cost + extra_cost(v)
+    if extra_constraints is not None:
+        constraints += list(extra_constraints(v))
+    return cp.Problem(cp.Minimize(cost), constraints), v
+
+
+def refine_cvxpy(problem: RefineProblem, config: RefineConfig | None = None, *, solver: str | None = None,
+                 extra_cost: Callable[[QPVariables], Any] | None = None,
+                 extra_constraints: Callable[[QPVariables], list] | None = None,
+                 **solve_kwargs: Any) -> tuple[Trajectory, SolverInfo]:
+    """Build, solve (default solver CLARABEL) and convert the cvxpy statement; falls back like ``QPRefiner``."""
+    import cvxpy as cp
+
+    t_start = time.perf_counter()
+    prob, v = build_cvxpy_problem(problem, config, extra_cost=extra_cost, extra_constraints=extra_constraints)
+    solver = cp.CLARABEL if solver is None else solver
+    name = f"cvxpy-{str(solver).lower()}"
+    try:
+        prob.solve(solver=solver, **solve_kwargs)
+    except Exception as exc:  # noqa: BLE001 -- a solver failure must become a fallback
+        info = SolverInfo(solver=name, status="error", converged=False, solve_time=time.perf_counter() - t_start,
+                          fallback_reason=f"cvxpy raised {type(exc).__name__}: {exc}")
+        return problem.reference, info
+    stats = prob.solver_stats
+    iters = int(stats.num_iters) if stats is not None and stats.num_iters is not None else 0
+    elapsed = time.perf_counter() - t_start
+    ok = prob.status == cp.OPTIMAL and v.s.value is not None and bool(np.all(np.isfinite(v.s.value)))
+    if not ok:
+        return problem.reference, SolverInfo(solver=name, status=str(prob.status), converged=False, iterations=iters,
+                                             solve_time=elapsed, fallback_reason=f"cvxpy status '{prob.status}'")
+    traj = frenet_to_trajectory(problem.frame, v.s.value, v.d.value, problem.current, problem.dt, problem.reference.t0)
+    return traj, SolverInfo(solver=name, status=str(prob.status), converged=True, iterations=iters, solve_time=elapsed)

@@ -1,0 +1,162 @@
+"""Tests of planners.refine_nlp: the kinematic-bicycle NLP refiner (CasADi + ipopt)."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from coplan.errors import ConfigError
+from coplan.geometry import FrenetFrame
+from coplan.types import PlanState, Trajectory
+from planners.refine_nlp import NLPConfig, NLPRefiner
+from planners.refine_qp import RefineProblem
+
+F, DT = 25, 0.2
+UTM = np.array([426000.0, 4736000.0])
+CFG = NLPConfig()
+
+
+def bicycle_rollout(current: np.ndarray, accel: np.ndarray, steer: np.ndarray, wheelbase=2.8) -> Trajectory:
+    """A dynamically feasible reference: the NLP's own model integrated with fine Euler steps."""
+    x, y, h, v = current[0], current[1], current[PlanState.HEADING], current[PlanState.SPEED]
+    out = np.zeros((F, len(PlanState)))
+    sub = 50
+    for k in range(F):
+        for _ in range(sub):
+            dt = DT / sub
+            x, y = x + v * np.cos(h) * dt, y + v * np.sin(h) * dt
+            h, v = h + v * np.tan(steer[k]) / wheelbase * dt, v + accel[k] * dt
+        out[k] = [x, y, np.arctan2(np.sin(h), np.cos(h)), v, accel[min(k + 1, F - 1)],
+                  np.tan(steer[min(k + 1, F - 1)]) / wheelbase]
+    return Trajectory(out, DT)
+
+
+def route_along(traj: Trajectory, current: np.ndarray) -> FrenetFrame:
+    heading = current[PlanState.HEADING]
+    back = current[:2] - 10.0 * np.array([np.cos(heading), np.sin(heading)])
+    end_h = traj.states[-1, PlanState.HEADING]
+    ahead = traj.xy[-1] + 30.0 * np.array([np.cos(end_h), np.sin(end_h)])
+    return FrenetFrame(np.vstack([back, current[:2], traj.xy, ahead]))
+
+
+def make_problem(origin=np.zeros(2), speed=9.0, steer=0.04, **kwargs):
+    current = np.array([origin[0], origin[1], 0.3, speed, 0.0, np.tan(steer) / 2.8])
+    ref = bicycle_rollout(current, np.zeros(F), np.full(F, steer))
+    kwargs.setdefault("left", 2.0)
+    kwargs.setdefault("right", 2.0)
+    return RefineProblem.create(ref, current, frame=route_along(ref, current), **kwargs)
+
+
+def test_nlp_config_rejects_bad_values():
+    with pytest.raises(ConfigError, match="wheelbase must be finite and > 0"):
+        NLPConfig(wheelbase=0.0)
+    with pytest.raises(ConfigError, match="max_obstacles must be a non-negative integer"):
+        NLPConfig(max_obstacles=-2)
+
+
+@pytest.mark.parametrize("origin", [np.zeros(2), UTM])
+def test_nlp_follows_a_feasible_reference_closely(origin):
+    p = make_problem(origin)
+    traj, info = NLPRefiner().refine(p)
+    assert info.fallback_reason is None and info.converged and info.solver == "casadi"
+    assert info.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    # the control-effort terms trade a little tracking for smoothness; centimetres, not metres
+    assert np.abs(traj.xy - p.reference.xy).max() < 0.15
+    np.testing.assert_allclose(traj.column(PlanState.SPEED), 9.0, atol=0.05)
+    np.testing.assert_allclose(traj.column(PlanState.CURVATURE), np.tan(0.04) / 2.8, atol=3e-3)
+    traj.validate()
+
+
+def test_nlp_respects_speed_accel_and_steering_bounds():
+    current = np.array([0.0, 0.0, 0.0, 10.0, 0.0, 0.0])
+    # a reference that speeds up beyond the limit and turns harder than the steering allows
+    ref = bicycle_rollout(current, np.full(F, 2.5), np.full(F, 0.9))
+    p = RefineProblem.create(ref, current, frame=route_along(ref, current), left=30.0, right=30.0,
+                             speed_limit=13.0, accel_min=-3.0, accel_max=1.5, jerk_max=4.0)
+    cfg = NLPConfig(steer_max=0.4)
+    traj, info = NLPRefiner(cfg).refine(p)
+    assert info.fallback_reason is None
+    tol = 1e-5
+    assert traj.column(PlanState.SPEED).max() <= 13.0 + tol
+    assert traj.column(PlanState.ACCEL).max() <= 1.5 + tol and traj.column(PlanState.ACCEL).min() >= -3.0 - tol
+    assert np.abs(traj.column(PlanState.CURVATURE)).max() <= np.tan(0.4) / 2.8 + tol
+    jerk = np.diff(traj.column(PlanState.ACCEL)) / DT
+    assert np.abs(jerk).max() <= 4.0 + 1e-4
+
+
+def test_nlp_avoids_an_obstacle_placed_on_the_reference_path():
+    p0 = make_problem(speed=9.0, steer=0.0, left=4.0, right=4.0)
+    centre = p0.reference.xy[12] + np.array([-0.3, 0.25])  # (almost) on the path, half-way
+    obstacles = np.repeat(centre[None, None], F, axis=1)
+    p = dataclasses.replace(p0, obstacles=obstacles, obstacle_radii=np.array([1.0]), obstacle_weights=np.array([1.0]))
+    traj, info = NLPRefiner(NLPConfig(collision=2000.0)).refine(p)
+    assert info.fallback_reason is None
+    clearance = 1.0 + CFG.ego_radius + CFG.safety_margin
+    dist = np.linalg.norm(traj.xy - centre, axis=-1)
+    assert np.linalg.norm(p.reference.xy - centre, axis=-1).min() < 0.5
+    assert dist.min() >= clearance - 0.1  # a soft penalty: a few centimetres inside at most
+
+
+def test_nlp_stops_before_the_stop_line():
+    p = make_problem(speed=8.0, steer=0.0, stop_s=30.0, accel_min=-6.0, jerk_max=20.0)
+    traj, info = NLPRefiner().refine(p)
+    assert info.fallback_reason is None
+    s, _ = p.frame.project(traj.xy)
+    assert s.max() <= 30.0 + 1e-4
+
+
+def test_nlp_falls_back_cleanly_on_an_infeasible_problem():
+    p = make_problem(speed=20.0, speed_limit=5.0, accel_min=-2.0)  # cannot be below 5 m/s in time
+    traj, info = NLPRefiner(NLPConfig(max_iter=100)).refine(p)
+    assert traj is p.reference
+    assert not info.converged and info.fallback_reason.startswith("ipopt status")
+
+
+def test_nlp_falls_back_when_iterations_run_out():
+    p = make_problem(obstacles=np.zeros((1, F, 2)), obstacle_radii=2.0)
+    traj, info = NLPRefiner(NLPConfig(max_iter=1)).refine(p)
+    assert traj is p.reference
+    assert "Maximum_Iterations_Exceeded" in info.fallback_reason
+
+
+def test_nlp_falls_back_when_the_time_limit_is_hit():
+    p = make_problem(obstacles=np.zeros((1, F, 2)), obstacle_radii=2.0)
+    traj, info = NLPRefiner(NLPConfig(time_limit=1e-6)).refine(p)
+    assert traj is p.reference
+    assert "WallTime" in info.fallback_reason or "CpuTime" in info.fallback_reason
+
+
+def test_nlp_falls_back_when_the_solver_raises(monkeypatch):
+    refiner = NLPRefiner()
+    p = make_problem()
+    nlp = refiner.nlp(F, DT)
+
+    def broken(**_):
+        raise RuntimeError("simulated ipopt crash")
+
+    monkeypatch.setattr(nlp, "solver", broken)
+    traj, info = refiner.refine(p)
+    assert traj is p.reference
+    assert info.fallback_reason == "casadi/ipopt raised RuntimeError: simulated ipopt crash"
+
+
+def test_nlp_is_built_once_and_only_solved_afterwards():
+    refiner = NLPRefiner()
+    p = make_problem()
+    refiner.refine(p)
+    solver = refiner.nlp(F, DT).solver
+    refiner.refine(dataclasses.replace(p, left=np.full(F, 1.5)))
+    assert refiner.nlp(F, DT).solver is solver and len(refiner._nlps) == 1
+
+
+def test_nlp_keeps_the_closest_obstacles_when_there_are_more_than_slots():
+    p = make_problem()
+    far = np.full((5, F, 2), 500.0)
+    near = np.repeat(p.reference.xy[None, 10:11] + np.array([0.0, 3.0]), F, axis=1)
+    obstacles = np.concatenate([far, near])
+    p = dataclasses.replace(p, obstacles=obstacles, obstacle_radii=np.ones(6), obstacle_weights=np.ones(6))
+    refiner = NLPRefiner(NLPConfig(max_obstacles=2))
+    chosen = refiner._select_obstacles(p)
+    assert 5 in chosen.tolist() and len(chosen) == 2
+    assert refiner.refine(p)[1].fallback_reason is None

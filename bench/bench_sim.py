@@ -21,8 +21,8 @@ from coplan.data.inspect import inspect_dataset
 from coplan.sim.dataset import SimDatasetConfig, simulate_dataset
 
 
-def _cross_view(fragment, result, truth: dict[str, str], t0: float, obs: int) -> tuple[float, float]:
-    """Association precision/recall over (vehicle track, infrastructure track) pairs.
+def _cross_view(fragment, result, truth: dict[str, str], t0: float, obs: int, keep=None) -> np.ndarray:
+    """Counts (correctly fused, fused, should be fused) over (vehicle track, infrastructure track) pairs.
 
     A pair *should* be fused when both are the same true agent and share at least 3
     observed frames; it *is* fused when both map to one unified id.
@@ -41,7 +41,7 @@ def _cross_view(fragment, result, truth: dict[str, str], t0: float, obs: int) ->
     av = set(fragment.vehicle.loc[fragment.vehicle["tag"] == 0, "id"])
     should = fused = both = 0
     for v, v_frames in fv.items():
-        if v in av:
+        if v in av or (keep is not None and v not in keep):
             continue
         for r, r_frames in fr.items():
             same = v in truth and r in truth and truth[v] == truth[r] and len(v_frames & r_frames) >= 3
@@ -49,14 +49,16 @@ def _cross_view(fragment, result, truth: dict[str, str], t0: float, obs: int) ->
             should += same
             fused += joined
             both += same and joined
-    return (both / fused if fused else 1.0), (both / should if should else 1.0)
+    return np.array([both, fused, should])
 
 
 def fusion_accuracy(root: Path) -> dict[str, tuple[float, float]]:
     """Mean stitched-identity precision/recall per scene, truth from the cooperative view.
 
     Only source ids with a row in the observed part (the first 5 s, where fusion runs) are
-    scored; ``vehicles`` keeps the VEHICLE-type agents, ``all`` every type.
+    scored. "ids": pairwise over every source id of a true agent (a track break that neither
+    view bridges counts as a miss); "cross-view pairs": (vehicle track, infrastructure track)
+    pairs of one true agent sharing >= 3 observed frames, per class.
     """
     from coplan.config import TimeConfig
     from coplan.data.fusion import frame_index
@@ -64,7 +66,9 @@ def fusion_accuracy(root: Path) -> dict[str, tuple[float, float]]:
 
     ds = TFDDataset(root)
     obs = TimeConfig().observed_frames
-    scores: dict[str, list[tuple[float, float]]] = {"all": [], "vehicles": [], "cross-view pairs": []}
+    groups = {"vehicles": {AgentType.VEHICLE}, "cyclists": {AgentType.BICYCLE}, "pedestrians": {AgentType.PEDESTRIAN}}
+    scores: dict[str, list[tuple[float, float]]] = {"all ids": [], "vehicle ids": []}
+    counts = {g: np.zeros(3, dtype=np.int64) for g in groups}
     for split in ds.splits:
         for sid in ds.scene_ids(split):
             f = ds.load(sid, split)
@@ -81,11 +85,17 @@ def fusion_accuracy(root: Path) -> dict[str, tuple[float, float]]:
                 kind.update(dict(zip(rows[side], rows["type"])))
             truth = {k: v for k, v in truth.items() if k in observed}
             result = fuse(f.vehicle, f.infrastructure)
-            scores["all"].append(identity_precision_recall(result, truth))
-            scores["cross-view pairs"].append(_cross_view(f, result, truth, t0, obs))
-            scores["vehicles"].append(identity_precision_recall(
+            scores["all ids"].append(identity_precision_recall(result, truth))
+            scores["vehicle ids"].append(identity_precision_recall(
                 result, {k: v for k, v in truth.items() if kind[k] == AgentType.VEHICLE}))
-    return {k: tuple(np.mean(v, axis=0).tolist()) for k, v in scores.items()}
+            for g, types in groups.items():
+                keep = {k for k in truth if kind[k] in types}
+                counts[g] += _cross_view(f, result, truth, t0, obs, keep)
+    out = {k: tuple(np.mean(v, axis=0).tolist()) for k, v in scores.items()}
+    for g, (both, fused, should) in counts.items():
+        out[f"cross-view pairs, {g} ({should} pairs)"] = (float(both / fused) if fused else float("nan"),
+                                                          float(both / should) if should else float("nan"))
+    return out
 
 
 def main() -> None:

@@ -1,0 +1,61 @@
+"""Config presets, ablation variants, validation, serialisation."""
+import dataclasses
+
+import pytest
+
+from coplan.config import TimeConfig
+from coplan.errors import ConfigError
+from predictors.comtp import VARIANTS, AgentView, CoMTPConfig, GraphConfig
+
+
+def test_presets():
+    small, paper = CoMTPConfig.small(), CoMTPConfig.paper()
+    assert (paper.hidden, paper.num_layers, paper.num_heads, paper.refine_stages) == (256, 6, 8, 5)
+    assert paper.refine_dilations == (1, 2, 5, 1)
+    assert small.hidden == 64 and 2 <= small.num_layers <= 3 and small.num_heads == 4
+    assert 1 <= small.refine_stages <= 2
+    assert small.num_modes == paper.num_modes == 6
+    assert small.history_steps == TimeConfig().history_steps and small.future_steps == TimeConfig().future_steps
+    assert (small.cls_weight, small.reg_weight) == (0.1, 10.0)
+    assert small.graph.max_in_edges == 32
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_variant_presets(name):
+    cfg = CoMTPConfig.variant(name)
+    view, infra, plan, future = VARIANTS[name]
+    assert cfg.variant == name and cfg.agent_view is view
+    assert (cfg.use_infra_nodes, cfg.use_ego_plan, cfg.use_others_future) == (infra, plan, future)
+    assert cfg.hidden == CoMTPConfig.small().hidden
+    assert CoMTPConfig.variant(name, base="paper").hidden == 256
+
+
+def test_variant_rows_of_the_ablation():
+    assert CoMTPConfig.variant("vehicle_only").agent_view is AgentView.VEHICLE
+    assert CoMTPConfig.variant("infra_only").agent_view is AgentView.INFRASTRUCTURE
+    co_http = CoMTPConfig.variant("co_http")
+    assert not co_http.use_infra_nodes and co_http.use_ego_plan and co_http.use_others_future
+    assert CoMTPConfig.variant("co_mtp") == CoMTPConfig.variant("full")
+    assert CoMTPConfig().variant == "full" and CoMTPConfig.variant("stitch", hidden=32).hidden == 32
+
+
+def test_bad_values_are_rejected():
+    with pytest.raises(ConfigError, match="unknown Co-MTP variant 'nope'"):
+        CoMTPConfig.variant("nope")
+    with pytest.raises(ConfigError, match="divisible by num_heads"):
+        CoMTPConfig(hidden=30, num_heads=4)
+    with pytest.raises(ConfigError, match="max_in_edges"):
+        GraphConfig(max_in_edges=0)
+    with pytest.raises(ConfigError, match="future_mode"):
+        GraphConfig(future_mode="median")
+    with pytest.raises(ConfigError, match="wta_metric"):
+        CoMTPConfig(wta_metric="best")
+
+
+def test_round_trip_and_fingerprint():
+    cfg = CoMTPConfig.variant("co_http", base="paper", dropout=0.0)
+    again = CoMTPConfig.from_dict(cfg.to_dict())
+    assert again == cfg and again.fingerprint() == cfg.fingerprint()
+    assert dataclasses.replace(cfg, hidden=128).fingerprint() != cfg.fingerprint()
+    with pytest.raises(ConfigError, match="unknown CoMTPConfig fields"):
+        CoMTPConfig.from_dict({**cfg.to_dict(), "width": 3})

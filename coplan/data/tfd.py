@@ -498,6 +498,13 @@ def read_traffic_light_csv(path: str | Path, *, _exact: bool = False) -> pd.Data
 # ---------------------------------------------------------------------- in-memory tables
 def _as_table(frame: pd.DataFrame, spec: tuple[_Col, ...], what: str, path: Path | None) -> pd.DataFrame:
     """Copy of ``frame`` coerced to the schema dtypes; DataFormatError naming the row and field."""
+    data, lines = _coerce_table(frame, spec, what, path)
+    return _frame(data, spec, lines)
+
+
+def _coerce_table(frame: pd.DataFrame, spec: tuple[_Col, ...], what: str, path: Path | None
+                  ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The checks and coercions of ``_as_table``: (column name -> array with the schema dtype, lines)."""
     if not isinstance(frame, pd.DataFrame):
         raise _err(f"expected a pandas DataFrame ({what} table), got {type(frame).__name__}", path)
     names = [c.name for c in spec]
@@ -527,7 +534,10 @@ def _as_table(frame: pd.DataFrame, spec: tuple[_Col, ...], what: str, path: Path
             if v.dtype.kind in "iu":
                 c = v.astype(np.int64)
                 valid = sorted(set(col.codes.values()) | ({col.empty_code} if col.empty_code is not None else set()))
-                bad = ~np.isin(c, valid)
+                known = np.zeros(valid[-1] - valid[0] + 1, dtype=bool)  # codes are small ints
+                known[np.asarray(valid) - valid[0]] = True
+                inside = (c >= valid[0]) & (c <= valid[-1])
+                bad = ~(inside & known[np.where(inside, c - valid[0], 0)])
                 if bad.any():
                     i, _, k = _first_bad(bad, rows)
                     raise _err(f"{where}: code {int(c[i])} at row {i} is not one of {valid} "
@@ -554,7 +564,7 @@ def _as_table(frame: pd.DataFrame, spec: tuple[_Col, ...], what: str, path: Path
         lines = frame[schema.LINE_COLUMN].to_numpy().astype(np.int64)
     else:
         lines = np.full(len(frame), -1, dtype=np.int64)
-    return _frame(data, spec, lines)
+    return data, lines
 
 
 def _schema_problem(table: object, spec: tuple[_Col, ...]) -> tuple[str, str | None] | None:
@@ -611,24 +621,289 @@ def tables_equal(a: pd.DataFrame | None, b: pd.DataFrame | None) -> bool:
     return bool(a.equals(b))
 
 
+# ------------------------------------------------------------------ bulk float formatting
+# The writer writes every float as ``repr`` does: the shortest decimal string that reads back
+# to the same float64 (of several that short, the nearest to it), positional for decimal point
+# positions -4 < point <= 16 and with an exponent otherwise. Calling repr per value dominated
+# writing; ``_float_cells`` spells the same strings for a whole column at once, the digits
+# from integer and error-free float arithmetic (``_shortest_digits``). Values where that
+# arithmetic could be off by a hair (near-ties, powers of two, subnormals and extreme
+# magnitudes) are left to repr itself, so the text is repr's byte for byte (tested against
+# repr in tests/coplan/test_tfd.py).
+_FMT_EPS = 1e-9  # [units of the last of 17 or 18 digits] margin for the exactness of the arithmetic path
+_POW10_I64 = 10 ** np.arange(19, dtype=np.int64)
+_SPLITTER = 134217729.0  # 2**27 + 1 (Dekker)
+_LOG10_2 = 0.30102999566398120
+_QUADS = np.frombuffer("".join(f"{i:04d}" for i in range(10000)).encode("ascii"), dtype="<u4")  # "0000".."9999"
+_pow10_table: tuple[np.ndarray, ...] | None = None
+
+
+def _pow10_neg() -> tuple[np.ndarray, ...]:
+    """(hi, lo, hi_head, hi_tail, offset): ``10**-s == hi[s + offset] + lo[s + offset]`` to
+    ~2**-106 relative, ``hi == hi_head + hi_tail`` split in 26-bit halves (Dekker)."""
+    global _pow10_table
+    if _pow10_table is None:
+        offset = 360
+        hi, lo = np.ones(2 * offset + 1), np.zeros(2 * offset + 1)
+        for s in range(-300, 301):  # others are never looked up
+            num, den = (10 ** -s, 1) if s <= 0 else (1, 10 ** s)
+            h = num / den  # int true division: correctly rounded
+            hn, hd = h.as_integer_ratio()
+            hi[s + offset], lo[s + offset] = h, (num * hd - hn * den) / (den * hd)  # the rest, rounded
+        t = _SPLITTER * hi
+        head = t - (t - hi)
+        _pow10_table = (hi, lo, head, hi - head, offset)
+    return _pow10_table
+
+
+def _shortest_digits(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Shortest round-trip digits of finite non-zero ``v`` [n] (as repr chooses them).
+
+    Returns (digits int64 [n], decimal exponent int64 [n]: |v| = digits * 10**exponent,
+    number of digits [n], ok bool [n]); where ``ok`` is False the arithmetic could not decide
+    and the caller uses repr.
+
+    With |v| = m * 2**q (2**52 <= m < 2**53), y = |v| * 10**-s has 17 or 18 digits before the
+    point and is known as a + b + c to ~1e-13 (Dekker's exact product with 10**-s held as a
+    double-double). The floats next to v are 2**q away (for m = 2**52 the one below is only
+    2**(q-1) away: left to repr), so the decimals that read back as v are the integers strictly
+    within w = 2**(q-1) * 10**-s = y / (2 m) of y. Of these, repr takes one with the most
+    trailing zeros, the nearest to y. Any decision within ``_FMT_EPS`` of a boundary (a
+    decimal on the edge of that interval, two equally near ones) is left to repr.
+    """
+    bits = np.abs(v).view(np.uint64)
+    biased = (bits >> np.uint64(52)).astype(np.int64)  # 0 for subnormals
+    mant = bits & np.uint64((1 << 52) - 1)
+    ok = (biased > 200) & (biased < 1848) & (mant != 0)  # |v| in ~[1e-248, 1e248], not a power of two
+    av = np.where(ok, np.abs(v), 1.5)
+    e2 = np.where(ok, biased - 1022, 1)  # |v| = f * 2**e2, f in [0.5, 1)
+    hi_t, lo_t, head_t, tail_t, offset = _pow10_neg()
+    s = np.floor((e2 - 1) * _LOG10_2).astype(np.int64) - 16  # 10**(s+16) <= |v| < 10**(s+18)
+    idx = s + offset
+    ph, ph_head, ph_tail = hi_t[idx], head_t[idx], tail_t[idx]
+    a = av * ph  # Dekker: av * ph == a + b exactly
+    t = _SPLITTER * av
+    ah = t - (t - av)
+    al = av - ah
+    b = ((ah * ph_head - a) + ah * ph_tail + al * ph_head) + al * ph_tail
+    t = b + av * lo_t[idx]  # y - a; a >= 1e16 > 2**53 is an integer
+    n_frac = np.rint(t)
+    r = t - n_frac  # y = n + r, |r| <= 1/2
+    n = a.astype(np.int64) + n_frac.astype(np.int64)
+    w = a / (2.0 * np.where(ok, (mant | np.uint64(1 << 52)).astype(np.float64), 1.0))  # y / (2 m)
+    lo, hi = r - w, r + w  # the integers n + d with lo < d < hi read back as v
+    lo_f, hi_f = np.floor(lo), np.floor(hi)
+    ok &= (lo - lo_f > _FMT_EPS) & (lo_f + 1.0 - lo > _FMT_EPS) & (hi - hi_f > _FMT_EPS) & \
+        (hi_f + 1.0 - hi > _FMT_EPS)
+    # k: the largest power of ten with a multiple among the integers before+1 .. last (k >= 0
+    # as n itself is one of them). There is one for 10**k exactly when last % 10**k < span =
+    # last - before (at most ~225), which grows with k: count the k where it holds. For k >= 3
+    # that needs last % 1000 < span and k - 3 trailing zeros in last // 1000.
+    before, last = n + lo_f.astype(np.int64), n + hi_f.astype(np.int64)
+    span = last - before
+    q3 = last // 1000
+    r3 = last - q3 * 1000
+    r2 = r3 - r3 // 100 * 100
+    k = (r2 - r2 // 10 * 10 < span).astype(np.int64) + (r2 < span) + (r3 < span)
+    rows = np.flatnonzero(r3 < span)
+    q = q3[rows]
+    for _ in range(15):  # k <= 18
+        tens = q // 10
+        zero = q == tens * 10
+        rows, q = rows[zero], tens[zero]
+        if rows.size == 0:
+            break
+        k[rows] += 1
+    # the multiples of 10**k just below (or at) and above n: quot * p and (quot + 1) * p
+    p = _POW10_I64[k]
+    quot = n // p
+    rem = n - quot * p
+    up = p - rem <= last - n  # (quot + 1) * p qualifies; quot * p does when rem < n - before
+    # the nearer of the two to y = n + r when both qualify (at k = 0 one below n may be as
+    # near as n when y is halfway: left to repr)
+    ok &= ~((k == 0) & (np.abs(np.abs(r) - 0.5) <= _FMT_EPS))
+    both = np.flatnonzero(up & (rem < n - before))
+    if both.size:
+        dn = -rem[both].astype(np.float64) - r[both]  # quot * p - y
+        du = dn + p[both].astype(np.float64)
+        ok[both] &= np.abs(np.abs(dn) - np.abs(du)) > _FMT_EPS
+        up[both] = np.abs(du) < np.abs(dn)
+    digits = quot + up
+    # digits of n (17 or 18) less k, plus one where quot + 1 reaches the next power of ten
+    nd = np.clip(17 + (n >= _POW10_I64[17]) - k, 0, 17)
+    nd += digits >= _POW10_I64[nd]
+    ok &= (digits > 0) & (nd <= 17) & (digits % 10 != 0)
+    return np.where(ok, digits, 1), s + k, np.where(ok, nd, 1), ok
+
+
+def _repr_digits(x: float) -> tuple[int, int]:
+    """(digits, exponent) of ``repr(abs(x))``: abs(x) == digits * 10**exponent, no trailing zeros."""
+    text = repr(abs(float(x)))
+    mant, _, exp = text.partition("e")
+    whole, _, frac = mant.partition(".")
+    digits = (whole + frac).lstrip("0").rstrip("0") or "0"
+    trailing = len((whole + frac).lstrip("0")) - len((whole + frac).lstrip("0").rstrip("0"))
+    return int(digits), int(exp or 0) - len(frac) + trailing
+
+
+# The text of a float is laid out in 45 fixed slots, of which the valid ones, in order, spell
+# repr: sign, "0.000" (for 0.000ddd), 17 x (digit, "."), then "e", the exponent's sign and 3 digits.
+_SLOTS = 45
+_SLOT_TEMPLATE = np.frombuffer(b"-0.000" + b"0." * 17 + b"e+000", dtype=np.uint8)
+
+
+def _slot_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Valid-slot patterns: body [18*18, 34] by (digits shown, point after digit + 1),
+    head/tail [2*5*3, 11] by (sign, leading kind, exponent kind); exponent texts [700, 5]."""
+    body = np.zeros((18, 18, 17, 2), dtype=bool)
+    for shown in range(18):
+        body[shown, :, :shown, 0] = True
+        for dot in range(1, 18):
+            body[shown, dot, dot - 1, 1] = True
+    ends = np.zeros((2, 5, 3, 11), dtype=bool)
+    ends[1, :, :, 0] = True  # "-"
+    for zeros in range(4):  # leading kind 1 + zeros: "0." and that many zeros
+        ends[:, 1 + zeros, :, 1:3 + zeros] = True
+    ends[:, :, 1, 6:8] = ends[:, :, 1, 9:11] = True  # "e-05"
+    ends[:, :, 2, 6:11] = True  # "e-100"
+    exps = np.array([list(f"e{e:+03d}".ljust(5, "0").encode()) if abs(e) < 100 else list(f"e{e:+04d}".encode())
+                     for e in range(-350, 350)], dtype=np.uint8)
+    # two-digit exponents are shown as slots "e", sign, (hundreds unused), tens, ones
+    two = np.abs(np.arange(-350, 350)) < 100
+    exps[two, 3:5] = exps[two, 2:4]
+    return body.reshape(18 * 18, 34), ends.reshape(30, 11), exps
+
+
+_SLOT_TABLES = _slot_tables()
+
+
+def _float_cells(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``repr`` of every value of a float64 array, in slots: (chars uint8 [n,45], valid bool [n,45]).
+
+    Row i's text is ``chars[i][valid[i]]``, exactly ``repr(float(v[i]))``; NaN gives no valid
+    slot (an empty cell). The repr digits come from ``_shortest_digits`` (or repr itself where
+    that cannot decide), the layout follows repr's rules: positional for decimal point
+    positions -4 < point <= 16 ("0.0001", "12.5", "120.0"), else "d.ddde+XX".
+    """
+    v = np.asarray(v, dtype=np.float64).ravel()
+    n = v.size
+    finite = np.isfinite(v)
+    digits = np.zeros(n, dtype=np.int64)  # zero: "0.0", as digits 0 with point 1
+    exp10 = np.zeros(n, dtype=np.int64)
+    nd = np.ones(n, dtype=np.int64)
+    todo = np.flatnonzero(finite & (v != 0.0))
+    digits[todo], exp10[todo], nd[todo], ok = _shortest_digits(v[todo])
+    for i in todo[~ok].tolist():  # what the arithmetic left undecided
+        digits[i], exp10[i] = _repr_digits(v[i])
+        nd[i] = len(str(digits[i]))
+    point = nd + exp10  # nd digits, |v| = 0.<digits> * 10**point
+    use_exp = (point <= -4) | (point > 16)
+    positional = ~use_exp
+    chars = np.empty((n, _SLOTS), dtype=np.uint8)
+    chars[:] = _SLOT_TEMPLATE
+    # the digits, left-aligned in 17 places (4 groups of 4 and a first one)
+    left = digits * _POW10_I64[17 - nd]
+    quads = np.empty((n, 5), dtype="<u4")
+    for c, div in enumerate((10 ** 16, 10 ** 12, 10 ** 8, 10 ** 4, 1)):
+        q = left // div
+        quads[:, c] = _QUADS.take(q)
+        left -= q * div
+    chars[:, 6:40:2] = quads.view(np.uint8)[:, 3:]
+    body_t, ends_t, exps_t = _SLOT_TABLES
+    # digit places shown: nd, or up to the "0" after the point of "120.0"; the point follows
+    # digit point-1 (positional, point >= 1) or the first digit (exponent, nd > 1)
+    shown = np.where(positional & (point >= nd), point + 1, nd)
+    dot = np.where(positional, np.maximum(point, 0), (nd > 1).astype(np.int64))
+    lead = np.where(positional & (point <= 0), 1 - point, 0)
+    kind = np.where(use_exp, 1 + (np.abs(point - 1) >= 100), 0)
+    shown[~finite] = dot[~finite] = lead[~finite] = kind[~finite] = 0
+    ei = np.flatnonzero(use_exp & finite)
+    if ei.size:
+        chars[ei, 40:45] = exps_t.take(point[ei] - 1 + 350, axis=0)
+    valid = np.empty((n, _SLOTS), dtype=bool)
+    ends = ends_t.take(((np.signbit(v) & finite) * 5 + lead) * 3 + kind, axis=0)
+    valid[:, :6] = ends[:, :6]
+    valid[:, 6:40] = body_t.take(shown * 18 + dot, axis=0)
+    valid[:, 40:] = ends[:, 6:]
+    return chars, valid
+
+
 # ------------------------------------------------------------------------------ writers
 _NEEDS_QUOTING = re.compile(r'[,"\r\n]')
+_DEDUPE_BELOW = 0.9  # format the distinct values of a float column only when fewer than this share
+_DEDUPE_PROBE = 512  # rows looked at first, to skip counting the distinct values of columns without repeats
+_FMT_BATCH = 8192  # values per _float_cells call (bounds its temporaries)
+
+
+def _text_cells(uniques: list[str], codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """UTF-8 bytes of ``uniques[codes]`` in slots: (chars uint8 [n,W], valid bool [n,W])."""
+    encoded = [u.encode("utf-8") for u in uniques]
+    width = max(1, max(map(len, encoded), default=1))
+    chars = np.frombuffer(b"".join(e.ljust(width, b"\0") for e in encoded), dtype=np.uint8).reshape(-1, width) \
+        if encoded else np.zeros((0, width), dtype=np.uint8)
+    lengths = np.fromiter(map(len, encoded), dtype=np.int64, count=len(encoded))
+    valid = np.arange(width)[None, :] < lengths[:, None]
+    return chars.take(codes, axis=0), valid.take(codes, axis=0)
+
+
+def _float_column_cells(columns: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``_float_cells`` of float64 columns, without the slots no row of a column uses.
+
+    A column's repeated values are formatted once (by bit pattern, so that -0.0 and 0.0 stay
+    apart); all columns go through ``_float_cells`` together, in batches of ``_FMT_BATCH``.
+    """
+    values, codes = [], []
+    for v in columns:
+        bits = v.view(np.uint64)
+        code = None
+        if np.unique(bits[:_DEDUPE_PROBE]).size < _DEDUPE_BELOW * min(v.size, _DEDUPE_PROBE):  # repeats: worth it
+            code, uniq = pd.factorize(bits)
+            if uniq.size < _DEDUPE_BELOW * v.size:
+                v = np.asarray(uniq, dtype=np.uint64).view(np.float64)
+            else:
+                code = None
+        values.append(v)
+        codes.append(code)
+    flat = np.concatenate(values) if values else np.zeros(0)
+    batches = [_float_cells(flat[i:i + _FMT_BATCH]) for i in range(0, flat.size, _FMT_BATCH)]
+    chars = np.concatenate([b[0] for b in batches]) if batches else np.zeros((0, _SLOTS), dtype=np.uint8)
+    valid = np.concatenate([b[1] for b in batches]) if batches else np.zeros((0, _SLOTS), dtype=bool)
+    out, at = [], 0
+    for vals, code in zip(values, codes):
+        c, ok = chars[at:at + vals.size], valid[at:at + vals.size]
+        at += vals.size
+        keep = np.flatnonzero(ok.any(axis=0))
+        c, ok = c[:, keep], ok[:, keep]
+        out.append((c, ok) if code is None else (c.take(code, axis=0), ok.take(code, axis=0)))
+    return out
+
+
+def _cell_strings(chars: np.ndarray, valid: np.ndarray) -> list[str]:
+    """The text of every row of a slot array, as str."""
+    raw = chars[valid].tobytes()
+    ends = np.cumsum(valid.sum(axis=1)).tolist()
+    return [raw[a:b].decode("utf-8") for a, b in zip([0] + ends[:-1], ends)]
 
 
 def _write_table(table: pd.DataFrame, path: str | Path, spec: tuple[_Col, ...], what: str) -> Path:
+    """Write ``table`` as CSV: floats exactly as ``repr`` writes them (``_float_cells``), enum codes
+    as names, text as is (quoted by the csv module when it holds a comma, quote or line break)."""
     path = Path(path)
-    t = _as_table(table, spec, what, path)
-    cells: list[list[str]] = []  # one list of cell strings per column
+    data, _ = _coerce_table(table, spec, what, path)
+    n = len(table)
+    cells: list[tuple[np.ndarray, np.ndarray]] = []  # per column: chars [n,W], valid [n,W]
     quote = False
     for col in spec:
-        v = t[col.name].to_numpy()
+        v = data[col.name]
         if col.kind == _ENUM:
             codes = dict(col.codes)
             if col.empty_code is not None:
                 codes[""] = col.empty_code
-            cells.append(_names_by_code(codes)[v.astype(np.int64)].tolist())
+            names = _names_by_code(codes)
+            cells.append(_text_cells(["" if x is None else x for x in names.tolist()], v.astype(np.int64)))
         elif col.is_text:
-            uniques = pd.unique(v)
+            codes, uniques = pd.factorize(v)
+            uniques = list(uniques)
             padded = [u for u in uniques if u != u.strip()]
             if padded:
                 i = int(np.flatnonzero(v == padded[0])[0])
@@ -636,24 +911,34 @@ def _write_table(table: pd.DataFrame, path: str | Path, spec: tuple[_Col, ...], 
                            f"which the reader strips; it would not survive a round trip",
                            path, None, col.name)
             quote = quote or any(_NEEDS_QUOTING.search(u) for u in uniques)
-            cells.append(v.tolist())
-        else:
-            # repr is the shortest string that reads back to the same float64.
-            text = list(map(repr, v.tolist()))
-            for i in np.flatnonzero(np.isnan(v)).tolist():  # only _FLOAT_OPT columns hold NaN
-                text[i] = ""
-            cells.append(text)
+            cells.append(_text_cells(uniques, codes))
+        else:  # formatted below, all together; NaN (only _FLOAT_OPT columns hold it) gives an empty cell
+            cells.append(None)
+    floats = [k for k, c in enumerate(cells) if c is None]
+    for k, c in zip(floats, _float_column_cells([data[spec[k].name] for k in floats])):
+        cells[k] = c
     header = [c.name for c in spec]
-    with open(path, "w", encoding="utf-8", newline="") as fh:
-        if quote:
+    if quote:
+        with open(path, "w", encoding="utf-8", newline="") as fh:
             writer = csv.writer(fh, lineterminator="\n")
             writer.writerow(header)
-            writer.writerows(zip(*cells))
-        else:
-            fh.write(",".join(header) + "\n")
-            if len(t):
-                fh.write("\n".join(map(",".join, zip(*cells))) + "\n")
-    logger.debug("wrote %d %s rows to %s", len(t), what, path)
+            writer.writerows(zip(*(_cell_strings(c, ok) for c, ok in cells)))
+    else:
+        # every row: the cells' slots, each followed by a separator; its text is the valid slots
+        widths = [c.shape[1] + 1 for c, _ in cells]
+        ends = np.cumsum(widths) - 1  # separator positions
+        chars = np.empty((n, int(ends[-1]) + 1), dtype=np.uint8)
+        valid = np.empty(chars.shape, dtype=bool)
+        for (c, ok), e in zip(cells, ends.tolist()):
+            chars[:, e - c.shape[1]:e] = c
+            valid[:, e - c.shape[1]:e] = ok
+        chars[:, ends] = ord(",")
+        chars[:, ends[-1]] = ord("\n")
+        valid[:, ends] = True
+        body = chars[valid].tobytes()
+        with open(path, "wb") as fh:
+            fh.write((",".join(header) + "\n").encode("utf-8") + body)
+    logger.debug("wrote %d %s rows to %s", n, what, path)
     return path
 
 

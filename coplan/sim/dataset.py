@@ -39,7 +39,7 @@ import numpy as np
 import pandas as pd
 
 from coplan.config import TimeConfig
-from coplan.data.schema import COOPERATIVE_COLUMNS, TRAFFIC_LIGHT_COLUMNS
+from coplan.data.schema import TRAFFIC_LIGHT_COLUMNS
 from coplan.data.tfd import Fragment, as_traffic_light_table, as_trajectory_table, write_fragment
 from coplan.errors import ConfigError
 from coplan.sim.sensors import InfrastructureSensorConfig, VehicleSensorConfig, infrastructure_view, vehicle_view
@@ -116,19 +116,26 @@ def _lights_table(record_lights, start: int, stop: int, lane_end: dict[str, tupl
     # One signal per incoming lane: the first link of the lane (SUMO has one link per movement).
     _, first = np.unique(lanes, return_index=True)
     cols = np.intersect1d(first, np.flatnonzero(keep))
-    if cols.size == 0:
-        return as_traffic_light_table(pd.DataFrame(columns=list(TRAFFIC_LIGHT_COLUMNS)))
+    if cols.size == 0:  # no signalised incoming lane (a priority junction): a header-only file
+        numeric = {"timestamp": np.float64, "x": np.float64, "y": np.float64, "color_1": np.int8,
+                   "remain_1": np.float64, "color_2": np.int8, "remain_2": np.float64, "color_3": np.int8,
+                   "remain_3": np.float64}
+        return as_traffic_light_table(pd.DataFrame({c: pd.Series([], dtype=numeric.get(c, object))
+                                                    for c in TRAFFIC_LIGHT_COLUMNS}))
     t, s = lights.colors.shape[0], cols.size
     lane_ids = lanes[cols]
     pos = np.array([lane_end[l][:2] for l in lane_ids])
     direction = np.array([lane_end[l][2] for l in lane_ids], dtype=object)
-    names = {int(c): c.name for c in LightColor if c is not LightColor.UNKNOWN}
-    colour = np.vectorize(lambda c: names.get(int(c), ""), otypes=[object])(lights.colors[:, cols])
+    # colour codes: a named colour, else UNKNOWN (written as an empty cell)
+    codes = lights.colors[:, cols]
+    named = [int(c) for c in LightColor if c is not LightColor.UNKNOWN]
+    colour = np.where(np.isin(codes, named), codes, int(LightColor.UNKNOWN)).astype(np.int8)
+    unknown = np.full(t * s, int(LightColor.UNKNOWN), dtype=np.int8)
     frame = pd.DataFrame({
         "city": CITY, "timestamp": np.repeat(lights.timestamps, s) + 0.02,
         "x": np.tile(pos[:, 0], t), "y": np.tile(pos[:, 1], t), "direction": np.tile(direction, t),
         "lane_id": np.tile(lane_ids.astype(object), t), "color_1": colour.reshape(-1),
-        "remain_1": lights.remain[:, cols].reshape(-1), "color_2": "", "remain_2": np.nan, "color_3": "",
+        "remain_1": lights.remain[:, cols].reshape(-1), "color_2": unknown, "remain_2": np.nan, "color_3": unknown,
         "remain_3": np.nan, "intersect_id": INTERSECT_ID})
     return as_traffic_light_table(frame)
 
@@ -157,7 +164,7 @@ def _cooperative_table(truth, vdet, rdet, tags: dict[str, Tag]) -> pd.DataFrame:
         "vic_tag": np.where(veh_complete[ai], "car", "vic").astype(object),
         "from_side": np.where(seen_v[ai, fi], "1", "2").astype(object),
         "car_side_id": vid[ai, fi], "road_side_id": rid[ai, fi]})
-    return as_trajectory_table(frame[list(COOPERATIVE_COLUMNS)], cooperative=True)
+    return as_trajectory_table(frame, cooperative=True)  # in the schema's column order
 
 
 def _lane_ends(hdmap) -> dict[str, tuple[float, float, str]]:

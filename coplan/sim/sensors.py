@@ -252,13 +252,14 @@ def _outline_samples(corners: np.ndarray, per_edge: int) -> np.ndarray:
 def _crossings(rays: np.ndarray, e0: np.ndarray, edge: np.ndarray):
     """Sight segments from the origin to ``rays`` [P,S,2] against polygon edges ``e0 + u*edge`` [P,K,2].
 
-    Returns (hit [P,S,K] bool, t [P,S,K]) where t in (0,1) is the crossing's position along
-    the sight segment. The edge parameter u runs over [0, 1) so that a sight line through a
-    shared vertex crosses exactly one of its two edges (parity stays right).
+    Returns (hit [K,P,S] bool, t [K,P,S]) where t in (0,1) is the crossing's position along
+    the sight segment (edge-major, so that reducing over the edges works on whole [P,S]
+    slices). The edge parameter u runs over [0, 1) so that a sight line through a shared
+    vertex crosses exactly one of its two edges (parity stays right).
     """
-    rx, ry = rays[:, :, None, 0], rays[:, :, None, 1]  # [P,S,1]
-    sx, sy = edge[:, None, :, 0], edge[:, None, :, 1]  # [P,1,K]
-    ex, ey = e0[:, None, :, 0], e0[:, None, :, 1]
+    rx, ry = rays[None, :, :, 0], rays[None, :, :, 1]  # [1,P,S]
+    sx, sy = edge[:, :, 0].T[:, :, None], edge[:, :, 1].T[:, :, None]  # [K,P,1]
+    ex, ey = e0[:, :, 0].T[:, :, None], e0[:, :, 1].T[:, :, None]
     denom = rx * sy - ry * sx  # cross(r, s)
     t_num = ex * sy - ey * sx  # cross(e0, s)
     u_num = ex * ry - ey * rx  # cross(e0, r)
@@ -270,15 +271,24 @@ def _crossings(rays: np.ndarray, e0: np.ndarray, edge: np.ndarray):
     return hit, t
 
 
-def _contains_origin(polys: np.ndarray) -> np.ndarray:
-    """[M,K,2] (local frame) -> [M] bool: the origin lies inside the polygon (even-odd rule)."""
+def _contains_origin(polys: np.ndarray, group: np.ndarray | None = None) -> np.ndarray:
+    """[M,K,2] (local frame) -> [M] bool: the origin lies inside the polygon (even-odd rule).
+
+    ``group`` [M] (non-decreasing ints, e.g. frames) gives each polygon the probing ray of its
+    own group, as if every group were tested on its own; None: one group.
+    """
     if polys.shape[0] == 0:
         return np.zeros(0, dtype=bool)
-    far = np.abs(polys).max() * 4.0 + 10.0
-    ray = np.broadcast_to(np.array([far, far * 0.7548776662466927]), (polys.shape[0], 1, 2))  # irrational slope
+    if group is None:
+        far = np.full(polys.shape[0], np.abs(polys).max() * 4.0 + 10.0)
+    else:
+        starts = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
+        peak = np.maximum.reduceat(np.abs(polys).max(axis=(1, 2)), starts)
+        far = np.repeat(peak * 4.0 + 10.0, np.diff(np.r_[starts, group.size]))
+    ray = np.stack([far, far * 0.7548776662466927], axis=-1)[:, None, :]  # irrational slope
     e1 = np.roll(polys, -1, axis=1)
     hit, _ = _crossings(ray, polys, e1 - polys)
-    return (hit.sum(axis=(1, 2)) % 2) == 1
+    return (hit.sum(axis=(0, 2)) % 2) == 1
 
 
 def _angular_extent(polys: np.ndarray):
@@ -294,12 +304,69 @@ def _angular_extent(polys: np.ndarray):
     return ang, half, dist, radius
 
 
+_PAIR_CHUNK = 4096  # (target, occluder) pairs per sight-line batch: bounds the [K,P,S] temporaries
+_WIDE_HALF = 0.3  # [rad] occluders at least this wide (half-angle) are paired with every target of their frame
+
+
+def _bearing_candidates(t_group: np.ndarray, t_ang: np.ndarray, t_half: np.ndarray, o_group: np.ndarray,
+                        o_ang: np.ndarray, o_half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(target, occluder) pairs of the same group whose bearings may overlap, sorted by target.
+
+    A superset of the pairs with ``|wrap(t_ang - o_ang)| <= t_half + o_half``: occluders with
+    ``o_half >= _WIDE_HALF`` go with every target of their group, the others with the targets
+    they lie within ``t_half + _WIDE_HALF`` (plus a margin) of, found by binary search over
+    the occluders sorted by (group, bearing). Groups are non-decreasing ints. Returns
+    (target index, occluder index), the occluders of a target in no particular order.
+    """
+    nt = t_group.size
+    groups = int(max(t_group.max(initial=0), o_group.max(initial=0))) + 1
+    wide = o_half >= _WIDE_HALF
+    w_idx = np.flatnonzero(wide)  # grouped, as o_group is
+    n_idx = np.flatnonzero(~wide)
+    key = o_group[n_idx] * 8.0 + o_ang[n_idx]  # bearings lie in [-pi, pi]: groups stay apart
+    order = np.argsort(key, kind="stable")
+    n_sorted, key = n_idx[order], key[order]
+    source = np.concatenate([w_idx, n_sorted])
+    # up to four ranges of ``source`` per target: its group's wide occluders, then the narrow
+    # ones within the bearing window (wrapped at +-pi: up to three pieces)
+    per_group = np.bincount(o_group[w_idx], minlength=groups)
+    starts = np.zeros((nt, 4), dtype=np.int64)
+    stops = np.zeros((nt, 4), dtype=np.int64)
+    stops[:, 0] = np.cumsum(per_group)[t_group]
+    starts[:, 0] = stops[:, 0] - per_group[t_group]
+    base = t_group * 8.0
+    win = t_half + _WIDE_HALF + 1e-6
+    lo, hi = t_ang - win, t_ang + win
+    whole = win >= np.pi
+    pieces = (
+        (np.where(whole, -4.0, np.maximum(lo, -np.pi)), np.where(whole, 4.0, np.minimum(hi, np.pi)),
+         np.ones(nt, dtype=bool)),
+        (lo + 2.0 * np.pi, np.full(nt, np.pi), ~whole & (lo < -np.pi)),
+        (np.full(nt, -np.pi), hi - 2.0 * np.pi, ~whole & (hi > np.pi)),
+    )
+    for c, (a0, a1, use) in enumerate(pieces, start=1):
+        s0 = np.searchsorted(key, base + a0, side="left")
+        s1 = np.searchsorted(key, base + a1, side="right")
+        starts[:, c] = np.where(use, s0, 0) + w_idx.size
+        stops[:, c] = np.where(use, np.maximum(s1, s0), 0) + w_idx.size
+    lengths = (stops - starts).ravel()
+    total = int(lengths.sum())
+    ai = np.repeat(np.repeat(np.arange(nt), 4), lengths)
+    pos = np.arange(total) - np.repeat(np.cumsum(lengths) - lengths, lengths) + np.repeat(starts.ravel(), lengths)
+    return ai, source[pos]
+
+
 def _visibility_local(targets: np.ndarray, occ: np.ndarray, owner: np.ndarray, per_edge: int,
                       observer_height: float | None, target_heights: np.ndarray | None,
-                      occluder_heights: np.ndarray | None, t_ext=None, o_ext=None) -> np.ndarray:
+                      occluder_heights: np.ndarray | None, t_ext=None, o_ext=None,
+                      t_group: np.ndarray | None = None, o_group: np.ndarray | None = None) -> np.ndarray:
     """Core of ``visible_fraction`` in the observer's frame (observer at the origin). Shapes checked.
 
     ``t_ext`` / ``o_ext`` are the ``_angular_extent`` of targets / occluders when already known.
+    ``t_group`` / ``o_group`` (non-decreasing ints, both or neither) batch independent scenes,
+    e.g. the frames of a run, each in its own observer frame: a target is only tested against
+    the occluders of its own group, and ``owner`` holds target indices over all groups. The
+    result equals one call per group.
     """
     a = targets.shape[0]
     if a == 0:
@@ -311,12 +378,19 @@ def _visibility_local(targets: np.ndarray, occ: np.ndarray, owner: np.ndarray, p
     usable = np.ones(occ.shape[0], dtype=bool)
     maybe = np.flatnonzero(o_dist <= o_rad)  # only these can contain the observer
     if maybe.size:
-        usable[maybe] = ~_contains_origin(occ[maybe])
-    # Candidate (target, occluder) pairs, filtered from the cheapest test on: some part of the
+        usable[maybe] = ~_contains_origin(occ[maybe], None if o_group is None else o_group[maybe])
+    # Candidate (target, occluder) pairs of a group: those whose bearings may overlap
+    # (``_bearing_candidates``), then filtered from the cheapest test on: some part of the
     # occluder is nearer than the farthest part of the target; it is not the target itself;
     # their bearings overlap; and (2.5-D) a sight line can dip below the occluder's top.
     usable_idx = np.flatnonzero(usable)
-    ai, mj = np.nonzero((o_dist - o_rad)[usable_idx][None, :] < (t_dist + t_rad)[:, None])
+    if t_group is None:
+        t_group = np.zeros(a, dtype=np.int64)
+        o_group = np.zeros(occ.shape[0], dtype=np.int64)
+    ai, mj = _bearing_candidates(t_group, t_ang, t_half, o_group[usable_idx], o_ang[usable_idx],
+                                 o_half[usable_idx])
+    near = (o_dist - o_rad)[usable_idx][mj] < (t_dist + t_rad)[ai]
+    ai, mj = ai[near], mj[near]
     mi = usable_idx[mj]
     keep = owner[mi] != ai
     d = t_ang[ai] - o_ang[mi]
@@ -336,19 +410,31 @@ def _visibility_local(targets: np.ndarray, occ: np.ndarray, owner: np.ndarray, p
     new_target = np.r_[True, ai[1:] != ai[:-1]]  # pairs come sorted by target index
     starts = np.flatnonzero(new_target)
     samples = _outline_samples(targets[ai[starts]], per_edge)  # [U,S,2], only targets with candidates
-    e0 = occ[mi]  # [P,K,2]
-    hit, t = _crossings(samples[np.cumsum(new_target) - 1], e0, np.roll(e0, -1, axis=1) - e0)  # [P,S,K]
-    n_hit = hit.sum(axis=-1)  # [P,S]
-    if observer_height is None:
-        blocked = n_hit > 0
-    else:
-        inside = (n_hit % 2) == 1  # the sample point lies within the footprint
-        t_in = np.where(hit, t, np.inf).min(axis=-1)
-        t_out = np.where(inside, 1.0, np.where(hit, t, -np.inf).max(axis=-1))
-        h0 = float(observer_height)
-        slope = (target_heights[ai] - h0)[:, None]  # [P,1]
-        lowest = np.minimum(h0 + slope * np.minimum(t_in, 1.0), h0 + slope * np.maximum(t_out, 0.0))
-        blocked = (n_hit > 0) & (lowest < occluder_heights[mi][:, None])
+    which = np.cumsum(new_target) - 1  # pair -> row of samples
+    edges = np.roll(occ, -1, axis=1) - occ  # [M,K,2]
+    blocked = np.empty((ai.size, samples.shape[1]), dtype=bool)  # [P,S]
+    for lo in range(0, ai.size, _PAIR_CHUNK):
+        sl = slice(lo, lo + _PAIR_CHUNK)
+        m = mi[sl]
+        hit, t = _crossings(samples[which[sl]], occ[m], edges[m])  # [K,p,S]
+        crossed = hit[0].copy()  # any edge crossed [p,S]
+        for h in hit[1:]:
+            crossed |= h
+        if observer_height is None:
+            blocked[sl] = crossed
+        else:
+            inside = hit[0].copy()  # an odd number of edges crossed: the sample point lies within the footprint
+            t_in = np.where(hit[0], t[0], np.inf)  # first and last crossing along the sight line
+            t_out = np.where(hit[0], t[0], -np.inf)
+            for h, tk in zip(hit[1:], t[1:]):
+                inside ^= h
+                np.minimum(t_in, np.where(h, tk, np.inf), out=t_in)
+                np.maximum(t_out, np.where(h, tk, -np.inf), out=t_out)
+            t_out = np.where(inside, 1.0, t_out)
+            h0 = float(observer_height)
+            slope = (target_heights[ai[sl]] - h0)[:, None]  # [p,1]
+            lowest = np.minimum(h0 + slope * np.minimum(t_in, 1.0), h0 + slope * np.maximum(t_out, 0.0))
+            blocked[sl] = crossed & (lowest < occluder_heights[m][:, None])
     # OR over the occluders of each target
     any_blocked = np.logical_or.reduceat(blocked, starts, axis=0)  # [U,S]
     frac = np.ones(a)
@@ -664,58 +750,20 @@ def observe(truth: GroundTruth, observer: Observer, config: SensorConfig, rng: n
     bld_radius = (np.hypot(*(bld - bld_centre[:, None]).transpose(2, 0, 1)).max(axis=1)
                   if bld.shape[0] else np.zeros(0))
 
-    x, y = truth.states[..., AgentState.X], truth.states[..., AgentState.Y]
-    heading = truth.states[..., AgentState.HEADING]
-    length, width, height = truth.sizes[:, 0], truth.sizes[:, 1], truth.sizes[:, 2]
-    sample_h = truth.z + (config.target_height_fraction - 0.5) * height[:, None]  # [A,T]
-    top = truth.z + 0.5 * height[:, None]  # [A,T]
-
     status = np.full((a, t), int(DetectionStatus.ABSENT), dtype=np.int8)
     visible = np.full((a, t), np.nan)
     not_self = np.ones(a, dtype=bool)
     if obs_idx is not None:
         not_self[obs_idx] = False
     dropped = rng.random(t) < config.frame_drop_probability  # [T] one draw per frame, always
-    half_fov = 0.5 * config.fov
-    for f in np.flatnonzero(observer.active):
-        users = np.flatnonzero(truth.present[:, f] & not_self)
-        if users.size == 0:
-            continue
-        if dropped[f]:
-            status[users, f] = DetectionStatus.DROPPED
-            continue
-        origin = observer.xy[f]
-        dx, dy = x[users, f] - origin[0], y[users, f] - origin[1]
-        in_view = np.hypot(dx, dy) <= config.max_range
-        if half_fov < math.pi:
-            in_view &= np.abs(wrap_angle(np.arctan2(dy, dx) - observer.heading[f])) <= half_fov
-        status[users[~in_view], f] = DetectionStatus.OUT_OF_VIEW
-        tgt_u = np.flatnonzero(in_view)  # positions in users
-        if tgt_u.size == 0:
-            continue
-        tgt = users[tgt_u]
-        boxes = _pad_vertices(box_corners(np.stack([dx, dy], axis=-1), heading[users, f], length[users],
-                                          width[users]), k_occ)  # [U,K,2] observer frame
-        parts = [boxes]
-        if bld.shape[0]:
-            near = np.flatnonzero(np.hypot(*(bld_centre - origin).T) - bld_radius <= config.max_range)
-            if near.size:
-                parts.append(bld[near] - origin)
-        else:
-            near = np.zeros(0, dtype=np.int64)
-        polys = np.concatenate(parts, axis=0) if len(parts) > 1 else boxes
-        ext = _angular_extent(polys)
-        first = 0 if config.road_users_occlude else users.size  # occluders are polys[first:]
-        owner = np.full(polys.shape[0], -1, dtype=np.int64)
-        owner[tgt_u] = np.arange(tgt_u.size)
-        occ_heights = np.concatenate([top[users, f], np.full(near.size, config.building_height)])
-        frac = _visibility_local(boxes[tgt_u], polys[first:], owner[first:], config.samples_per_edge,
-                                 config.mount_height, sample_h[tgt, f], occ_heights[first:],
-                                 t_ext=tuple(e[tgt_u] for e in ext), o_ext=tuple(e[first:] for e in ext))
-        visible[tgt, f] = frac
-        seen = frac >= config.min_visible_fraction - 1e-12
-        status[tgt[seen], f] = DetectionStatus.DETECTED
-        status[tgt[~seen], f] = DetectionStatus.OCCLUDED
+    # Every frame is an independent scene (no randomness until the misses below), so all
+    # frames are processed at once: one entry per (frame, road user), frame-major.
+    users = truth.present & not_self[:, None] & np.asarray(observer.active, dtype=bool)[None, :]  # [A,T]
+    status[users & dropped[None, :]] = DetectionStatus.DROPPED
+    e_f, e_a = np.nonzero((users & ~dropped[None, :]).T)  # [E] frame-major, agents ascending
+    if e_f.size:
+        _visibility_over_frames(truth, observer, config, e_f, e_a, bld, bld_centre, bld_radius, k_occ,
+                                status, visible)
 
     # misses: one draw per (agent, frame) that was visible, frame-major order
     cand_f, cand_a = np.nonzero((status == DetectionStatus.DETECTED).T)
@@ -750,9 +798,11 @@ def observe(truth: GroundTruth, observer: Observer, config: SensorConfig, rng: n
         raise ConfigError(f"{type(config).__name__}.id_base={config.id_base} leaves room for {config.id_capacity} "
                           f"sensor ids; this run needs {int(nums.max()) + 1} (observe shorter windows, or "
                           f"use a larger id_base such as {config.id_base * 10})")
-    sensor_id = (nums + int(config.id_base)).astype(str)
-    uniq, first_row = np.unique(sensor_id, return_index=True)
-    truth_of = dict(zip(uniq.tolist(), truth.ids[rows_a[first_row]].astype(str).tolist()))
+    # ids have the digit count of id_base (checked above): numeric order is their string order
+    uniq, first_row, inverse = np.unique(nums, return_index=True, return_inverse=True)
+    uniq_id = (uniq + int(config.id_base)).astype(str)
+    sensor_id = uniq_id[inverse.reshape(-1)]
+    truth_of = dict(zip(uniq_id.tolist(), truth.ids[rows_a[first_row]].astype(str).tolist()))
     logger.debug("%s view: %d rows, %d sensor ids over %d agents x %d frames", config.view, n,
                  len(truth_of), a, t)
     return Detections(frame=rows_f.astype(np.int64), agent=rows_a.astype(np.int64), sensor_id=sensor_id,
@@ -760,6 +810,96 @@ def observe(truth: GroundTruth, observer: Observer, config: SensorConfig, rng: n
                       capture_frame=rows_f.astype(np.int64), status=status, visible=visible,
                       truth_of=truth_of, view=config.view, observer_xy=observer.xy.copy(),
                       observer_index=obs_idx, dt=float(truth.dt))
+
+
+_PAIRS_PER_BATCH = 1 << 17  # candidate (target, occluder) pairs generated per batch of frames
+
+
+def _visibility_over_frames(truth: GroundTruth, observer: Observer, config: SensorConfig, e_f: np.ndarray,
+                            e_a: np.ndarray, bld: np.ndarray, bld_centre: np.ndarray, bld_radius: np.ndarray,
+                            k_occ: int, status: np.ndarray, visible: np.ndarray) -> None:
+    """Field of view and occlusion of every entry (frame ``e_f``, agent ``e_a``), frame-major.
+
+    Fills ``status`` (OUT_OF_VIEW, DETECTED, OCCLUDED) and ``visible`` in place. Each frame is
+    its own scene in the observer's frame, exactly as if the frames were processed one by one:
+    the occluders of a frame are the boxes of all its road users (in view or not; with
+    ``road_users_occlude``) followed by the buildings within range, frames with no target in
+    view are skipped. The frames are batched to keep the numpy calls few and the temporaries
+    bounded.
+    """
+    states = truth.states
+    ox, oy = observer.xy[e_f, 0], observer.xy[e_f, 1]
+    dx, dy = states[e_a, e_f, AgentState.X] - ox, states[e_a, e_f, AgentState.Y] - oy
+    in_view = np.hypot(dx, dy) <= config.max_range
+    half_fov = 0.5 * config.fov
+    if half_fov < math.pi:
+        in_view &= np.abs(wrap_angle(np.arctan2(dy, dx) - observer.heading[e_f])) <= half_fov
+    status[e_a[~in_view], e_f[~in_view]] = DetectionStatus.OUT_OF_VIEW
+    # frames with at least one target in view; ``rank`` numbers them 0..G-1
+    frames = np.unique(e_f[in_view])
+    if frames.size == 0:
+        return
+    rank = np.full(truth.num_frames, -1, dtype=np.int64)
+    rank[frames] = np.arange(frames.size)
+    take = rank[e_f] >= 0
+    e_f, e_a, dx, dy, in_view = e_f[take], e_a[take], dx[take], dy[take], in_view[take]
+    e_g = rank[e_f]  # [E] group (frame) of each entry
+    heights = truth.sizes[:, 2]
+    boxes = _pad_vertices(box_corners(np.stack([dx, dy], axis=-1), states[e_a, e_f, AgentState.HEADING],
+                                      truth.sizes[e_a, 0], truth.sizes[e_a, 1]), k_occ)  # [E,K,2]
+    box_ext = _angular_extent(boxes)
+    top = truth.z[e_a, e_f] + 0.5 * heights[e_a]
+    sample_h = truth.z[e_a, e_f] + (config.target_height_fraction - 0.5) * heights[e_a]
+    if bld.shape[0]:  # buildings within range of the observer, per frame [G,B]
+        fx, fy = observer.xy[frames, 0], observer.xy[frames, 1]
+        near = np.hypot(bld_centre[None, :, 0] - fx[:, None], bld_centre[None, :, 1] - fy[:, None]) \
+            - bld_radius[None, :] <= config.max_range
+        b_g, b_i = np.nonzero(near)  # frame-major
+        b_poly = bld[b_i] - observer.xy[frames[b_g]][:, None, :]
+        b_ext = _angular_extent(b_poly)
+    else:
+        b_g = b_i = np.zeros(0, dtype=np.int64)
+        b_poly, b_ext = np.zeros((0, k_occ, 2)), tuple(np.zeros(0) for _ in range(4))
+    tgt = np.flatnonzero(in_view)  # [N] entries that are targets, frame-major
+    t_index = np.full(e_f.size, -1, dtype=np.int64)
+    t_index[tgt] = np.arange(tgt.size)
+    # the occluders, grouped by frame: the frame's road users (when they occlude), then its buildings
+    if config.road_users_occlude:
+        o_g = np.concatenate([e_g, b_g])
+        o_order = np.argsort(o_g, kind="stable")
+        o_poly = np.concatenate([boxes, b_poly])[o_order]
+        o_ext = tuple(np.concatenate([u, b])[o_order] for u, b in zip(box_ext, b_ext))
+        o_owner = np.concatenate([t_index, np.full(b_g.size, -1, dtype=np.int64)])[o_order]
+        o_h = np.concatenate([top, np.full(b_g.size, config.building_height)])[o_order]
+        o_g = o_g[o_order]
+    else:
+        o_g, o_poly, o_ext = b_g, b_poly, b_ext
+        o_owner, o_h = np.full(b_g.size, -1, dtype=np.int64), np.full(b_g.size, config.building_height)
+    # batches of whole frames with a bounded number of candidate pairs
+    n_t = np.bincount(e_g[tgt], minlength=frames.size)
+    n_o = np.bincount(o_g, minlength=frames.size)
+    cost = np.cumsum(n_t * n_o)
+    t_end, o_end = np.cumsum(n_t), np.cumsum(n_o)
+    frac = np.ones(tgt.size)
+    g0 = 0
+    while g0 < frames.size:
+        base = cost[g0 - 1] if g0 else 0
+        g1 = max(g0 + 1, int(np.searchsorted(cost, base + _PAIRS_PER_BATCH, side="right")))
+        ts, te = (t_end[g0 - 1] if g0 else 0), t_end[g1 - 1]
+        os_, oe = (o_end[g0 - 1] if g0 else 0), o_end[g1 - 1]
+        if te > ts and oe > os_:
+            sel = tgt[ts:te]
+            frac[ts:te] = _visibility_local(
+                boxes[sel], o_poly[os_:oe], o_owner[os_:oe] - np.where(o_owner[os_:oe] >= 0, ts, 0),
+                config.samples_per_edge, config.mount_height, sample_h[sel], o_h[os_:oe],
+                t_ext=tuple(e[sel] for e in box_ext), o_ext=tuple(e[os_:oe] for e in o_ext),
+                t_group=e_g[sel] - g0, o_group=o_g[os_:oe] - g0)
+        g0 = g1
+    ta, tf = e_a[tgt], e_f[tgt]
+    visible[ta, tf] = frac
+    seen = frac >= config.min_visible_fraction - 1e-12
+    status[ta[seen], tf[seen]] = DetectionStatus.DETECTED
+    status[ta[~seen], tf[~seen]] = DetectionStatus.OCCLUDED
 
 
 def _pad_vertices(polys: np.ndarray, k: int) -> np.ndarray:

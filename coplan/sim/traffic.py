@@ -1387,6 +1387,13 @@ def path_conflict(ego_xy: np.ndarray, ego_t: np.ndarray, xy: np.ndarray, t: np.n
     lo, hi = xy.min(axis=0) - cfg.radius, xy.max(axis=0) + cfg.radius
     if (hi < e_jxy.min(axis=0)).any() or (lo > e_jxy.max(axis=0)).any():
         return None  # bounding boxes apart
+    return _conflict_near(ego_xy, e_idx, e_jxy, e_jt, xy, t, cfg)
+
+
+def _conflict_near(ego_xy: np.ndarray, e_idx: np.ndarray, e_jxy: np.ndarray, e_jt: np.ndarray, xy: np.ndarray,
+                   t: np.ndarray, cfg: ConflictConfig) -> tuple[float, float] | None:
+    """The part of ``path_conflict`` after its junction and bounding-box tests: the ego's points
+    in a junction ``e_jxy`` (indices ``e_idx`` into ``ego_xy``) at times ``e_jt``."""
     r2 = cfg.radius ** 2
     d2 = ((e_jxy[:, None, :] - xy[None, :, :]) ** 2).sum(axis=-1)
     gap = np.asarray(t, dtype=np.float64)[None, :] - e_jt[:, None]
@@ -1423,18 +1430,30 @@ def find_conflicts(truth: GroundTruth, ego: int, junctions: dict[str, np.ndarray
     if not e_mask.any():
         return {}
     e_xy, e_t = truth.xy[ego, frames][e_mask], times[e_mask]
-    if not in_junction(e_xy, junctions, cfg.junction_margin).any():
+    e_in = in_junction(e_xy, junctions, cfg.junction_margin)
+    if not e_in.any():
         return {}
+    # path_conflict for every other agent, with the ego's part computed once and the
+    # bounding-box test (min / max over each agent's present points) for all agents at once
+    e_idx = np.flatnonzero(e_in)
+    e_jxy, e_jt = e_xy[e_idx], e_t[e_idx]
+    e_lo, e_hi = e_jxy.min(axis=0), e_jxy.max(axis=0)
     ego_id = truth.ids[ego]
     s_times = src.timestamps[frames]
+    s_present = src.present[:, frames]
+    s_xy = src.xy[:, frames]
+    lo = np.where(s_present[..., None], s_xy, np.inf).min(axis=1) - cfg.radius  # [A,2]
+    hi = np.where(s_present[..., None], s_xy, -np.inf).max(axis=1) + cfg.radius
+    apart = (hi < e_lo).any(axis=1) | (lo > e_hi).any(axis=1)
+    ids = src.ids.tolist()
     out: dict[int, tuple[float, float]] = {}
     for a in (range(src.num_agents) if candidates is None else candidates):
-        if src.ids[a] == ego_id:
+        if ids[a] == ego_id:
             continue
-        m = src.present[a, frames]
-        if not m.any():
+        m = s_present[a]
+        if not m.any() or apart[a]:
             continue
-        c = path_conflict(e_xy, e_t, src.xy[a, frames][m], s_times[m], junctions, cfg)
+        c = _conflict_near(e_xy, e_idx, e_jxy, e_jt, s_xy[a][m], s_times[m], cfg)
         if c is not None:
             out[int(a)] = c
     return out
@@ -1526,7 +1545,8 @@ def cut_scenes(truth: GroundTruth, scene_s: float = 10.0, *, rng: np.random.Gene
         if not cand:
             continue
         order = [cand[k] for k in rng.permutation(len(cand))]
-        reaches = {i: bool(in_junction(w.xy[i], junctions, 0.0).any()) for i in order}
+        inside = in_junction(w.xy[order].reshape(-1, 2), junctions, 0.0).reshape(len(order), -1)
+        reaches = {i: bool(inside[k].any()) for k, i in enumerate(order)}
         order.sort(key=lambda i: not reaches[i])  # stable: junction-reaching first, shuffled within
         chosen, conflicts = None, {}
         for i in order:

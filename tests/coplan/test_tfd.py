@@ -725,3 +725,78 @@ def test_write_fragment_rejects_bad_arguments(tmp_path):
         write_fragment(dataclasses.replace(frag, split="test"), tmp_path)
     with pytest.raises(ConfigError, match="cannot be used as a file name"):
         write_fragment(dataclasses.replace(frag, scene_id="../x"), tmp_path)
+
+
+# ------------------------------------------------------------------ bulk float formatting
+def _hard_floats(seed: int = 0, n: int = 20000) -> np.ndarray:
+    """float64 values that stress a shortest round-trip formatter."""
+    rng = np.random.default_rng(seed)
+    bits = rng.integers(0, 2**63, n, dtype=np.uint64) | (rng.integers(0, 2, n, dtype=np.uint64) << np.uint64(63))
+    random_bits = bits.view(np.float64)
+    parts = [
+        random_bits[np.isfinite(random_bits)],  # every exponent, subnormals included
+        rng.random(n) * 1e-310, -rng.random(200) * 5e-324 * 2**20,  # subnormals
+        np.array([0.0, -0.0, 5e-324, -5e-324, 2.2250738585072014e-308, 2.225073858507201e-308,
+                  1.7976931348623157e308, -1.7976931348623157e308, 0.1, 0.2, 0.3, 1 / 3, 2 / 3,
+                  1e16, 1e-5, 1e-4, 0.0001234, 9999999999999998.0, 1e15, 123456789012345678.0, 1.5e300]),
+        10.0 ** np.arange(-323, 309), 2.0 ** np.arange(-1074, 1024),
+        np.nextafter(10.0 ** np.arange(-300, 300), np.inf), np.nextafter(10.0 ** np.arange(-300, 300), -np.inf),
+        np.nextafter(2.0 ** np.arange(-1000, 1000), np.inf), np.nextafter(2.0 ** np.arange(-1000, 1000), -np.inf),
+        rng.integers(-2**62, 2**62, n).astype(np.float64), rng.integers(-10**6, 10**6, n).astype(np.float64),
+        np.concatenate([np.round(rng.standard_normal(n // 8) * 10.0 ** rng.integers(-12, 20, n // 8), k)
+                        for k in range(8)]),  # short decimals
+        np.array([float(f"{m:.{d}g}") for d in (15, 16, 17)
+                  for m in rng.random(2000) * 10.0 ** rng.integers(-5, 18, 2000)]),
+        np.array([2.0**48 + 0.125 + k for k in range(-500, 500)] + [(2**52 + 2 * k + 1) / 8 for k in range(500)]),
+        T0 + np.arange(n) * 0.1, 400000.0 + rng.random(n) * 100.0, rng.standard_normal(n),  # what a scene holds
+        rng.choice([-1.0, 1.0], n) * 10.0 ** rng.uniform(-300, 300, n),
+    ]
+    return np.concatenate(parts)
+
+
+def test_bulk_float_formatter_spells_repr_exactly():
+    from coplan.data.tfd import _float_cells
+
+    values = _hard_floats()
+    values = np.concatenate([values, -values])
+    chars, valid = _float_cells(values)
+    got = [bytes(c[ok]).decode("ascii") for c, ok in zip(chars, valid)]
+    want = list(map(repr, values.tolist()))
+    bad = [(w, g) for w, g in zip(want, got) if w != g]
+    assert not bad, bad[:10]
+    chars, valid = _float_cells(np.array([np.nan, 1.0, np.nan]))
+    assert valid.sum(axis=1).tolist() == [0, 3, 0]  # NaN: an empty cell
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_writer_floats_read_back_bit_identical_and_as_repr(tmp_path, seed):
+    values = _hard_floats(seed, n=4000)
+    values = values[np.isfinite(values)]
+    n = values.size // 9
+    rng = np.random.default_rng(seed)
+    cols = {c: rng.permutation(values)[:n] for c in ("x", "y", "z", "length", "width", "height", "theta", "v_x", "v_y")}
+    frame = pd.DataFrame({"city": "PEK", "timestamp": T0 + np.arange(n) * 0.1, "id": "7", "type": "VEHICLE",
+                          "sub_type": "CAR", "tag": "OTHERS", **cols, "intersect_id": "yizhuang#4-1"})
+    table = as_trajectory_table(frame)
+    path = write_trajectory_csv(table, tmp_path / "f.csv")
+    for back in (read_trajectory_csv(path), read_trajectory_csv(path, _exact=True)):
+        for c in cols:
+            assert np.array_equal(back[c].to_numpy().view(np.uint64), table[c].to_numpy().view(np.uint64)), c
+    # the same bytes as writing every float with repr
+    lines = [",".join(schema.TRAJECTORY_COLUMNS)]
+    for r in table.itertuples(index=False):
+        d = r._asdict()
+        lines.append(",".join([d["city"], repr(d["timestamp"]), d["id"], "VEHICLE", "CAR", "OTHERS"]
+                              + [repr(float(d[c])) for c in cols] + [d["intersect_id"]]))
+    assert path.read_text(encoding="utf-8") == "\n".join(lines) + "\n"
+
+
+def test_writer_keeps_negative_zero_and_nan_remain_cells(tmp_path):
+    table = _traffic_light_table(4)
+    table.loc[0, "x"] = -0.0
+    table.loc[1, "remain_2"] = -0.0
+    path = write_traffic_light_csv(table, tmp_path / "tl.csv")
+    back = read_traffic_light_csv(path)
+    assert np.signbit(back["x"].iloc[0]) and np.signbit(back["remain_2"].iloc[1])
+    assert tables_equal(back, table)
+    assert path.read_text().splitlines()[1].split(",")[2] == "-0.0"

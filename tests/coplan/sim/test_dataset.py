@@ -95,3 +95,28 @@ def test_bad_configuration_is_rejected():
         dataclasses.replace(CONFIG, val_fraction=1.5)
     with pytest.raises(ConfigError, match="scenes must be >= 1"):
         simulate_dataset("/nonexistent-never-written", 0)
+
+
+def test_lights_table_without_signalised_lanes_is_an_empty_typed_table(tmp_path):
+    """A priority junction has no signalised incoming lane: a header-only traffic-light file."""
+    import pandas as pd
+
+    from coplan.data import Fragment, write_fragment
+    from coplan.data.tfd import as_trajectory_table
+    from coplan.sim.dataset import _lights_table
+    from coplan.sim.traffic import LightStates
+
+    lights = LightStates(tls_ids=np.array(["J0"]), link_index=np.array([0]), lanes=np.array(["not_incoming_0"]),
+                         via_lanes=np.array([""]), timestamps=np.arange(10) * 0.1, colors=np.ones((10, 1), np.int8),
+                         remain=np.ones((10, 1)))
+    table = _lights_table(lights, 0, 10, {"other_lane_0": (0.0, 0.0, "EAST")})
+    assert len(table) == 0 and table["timestamp"].dtype == np.float64 and table["color_1"].dtype == np.int8
+    rows = as_trajectory_table(pd.DataFrame({
+        "city": ["SIM", "SIM"], "timestamp": [1.0, 1.0], "id": ["1", "2"], "type": ["VEHICLE", "VEHICLE"],
+        "sub_type": ["CAR", "CAR"], "tag": ["AV", "TARGET_AGENT"], "x": [0.0, 9.0], "y": [0.0, 0.0],
+        "z": [0.0, 0.0], "length": [4.0, 4.0], "width": [2.0, 2.0], "height": [1.5, 1.5], "theta": [0.0, 0.0],
+        "v_x": [0.0, 0.0], "v_y": [0.0, 0.0], "intersect_id": ["sumo#1-1", "sumo#1-1"]}))
+    write_fragment(Fragment(scene_id="1", split="train", vehicle=rows, infrastructure=rows, cooperative=None,
+                            traffic_lights=table), tmp_path)
+    back = TFDDataset(tmp_path).load("1", "train")
+    assert len(back.traffic_lights) == 0 and back.traffic_lights["color_1"].dtype == np.int8

@@ -482,3 +482,112 @@ def test_bad_buildings_are_rejected_with_their_index():
     with pytest.raises(ShapeError, match=r"buildings\[1\]"):
         vehicle_view(truth, "ego", VehicleSensorConfig(), np.random.default_rng(0),
                      [square(30, 30, 5), np.zeros((2, 2))])
+
+
+# ------------------------------------------------------------- frames batched = frame by frame
+def _frame_by_frame(truth, observer, config, rng, buildings):
+    """Reference for ``observe``'s field-of-view and occlusion stage: one frame at a time, as
+    ``visible_fraction`` would do it in the observer's frame. Returns (status, visible)."""
+    from coplan.geometry import wrap_angle
+    from coplan.sim import sensors as S
+
+    a, t = truth.num_agents, truth.num_frames
+    bld = S.pack_polygons(buildings)
+    k_occ = max(4, bld.shape[1])
+    bld = S._pad_vertices(bld, k_occ)
+    status = np.full((a, t), int(DetectionStatus.ABSENT), dtype=np.int8)
+    visible = np.full((a, t), np.nan)
+    not_self = np.ones(a, dtype=bool)
+    if observer.agent_index is not None:
+        not_self[observer.agent_index] = False
+    dropped = rng.random(t) < config.frame_drop_probability
+    x, y, heading = (truth.states[..., k] for k in (AgentState.X, AgentState.Y, AgentState.HEADING))
+    top = truth.z + 0.5 * truth.sizes[:, 2:3]
+    sample_h = truth.z + (config.target_height_fraction - 0.5) * truth.sizes[:, 2:3]
+    for f in np.flatnonzero(observer.active):
+        users = np.flatnonzero(truth.present[:, f] & not_self)
+        if users.size == 0:
+            continue
+        if dropped[f]:
+            status[users, f] = DetectionStatus.DROPPED
+            continue
+        origin = observer.xy[f]
+        dx, dy = x[users, f] - origin[0], y[users, f] - origin[1]
+        in_view = np.hypot(dx, dy) <= config.max_range
+        if config.fov < 2 * math.pi:
+            in_view &= np.abs(wrap_angle(np.arctan2(dy, dx) - observer.heading[f])) <= 0.5 * config.fov
+        status[users[~in_view], f] = DetectionStatus.OUT_OF_VIEW
+        tgt_u = np.flatnonzero(in_view)
+        if tgt_u.size == 0:
+            continue
+        boxes = S._pad_vertices(box_corners(np.stack([dx, dy], axis=-1), heading[users, f],
+                                            truth.sizes[users, 0], truth.sizes[users, 1]), k_occ)
+        centre = bld.mean(axis=1)
+        radius = np.hypot(*(bld - centre[:, None]).transpose(2, 0, 1)).max(axis=1)
+        near = np.flatnonzero(np.hypot(*(centre - origin).T) - radius <= config.max_range)
+        polys = np.concatenate([boxes, bld[near] - origin])
+        first = 0 if config.road_users_occlude else users.size
+        owner = np.full(polys.shape[0], -1)
+        owner[tgt_u] = np.arange(tgt_u.size)
+        heights = np.concatenate([top[users, f], np.full(near.size, config.building_height)])
+        frac = S._visibility_local(boxes[tgt_u], polys[first:], owner[first:], config.samples_per_edge,
+                                   config.mount_height, sample_h[users[tgt_u], f], heights[first:])
+        visible[users[tgt_u], f] = frac
+        seen = frac >= config.min_visible_fraction - 1e-12
+        status[users[tgt_u][seen], f] = DetectionStatus.DETECTED
+        status[users[tgt_u][~seen], f] = DetectionStatus.OCCLUDED
+    return status, visible
+
+
+@pytest.mark.parametrize("kind, cfg", [
+    ("vehicle", dict()),
+    ("vehicle", dict(fov=2.0, max_range=45.0, samples_per_edge=3)),
+    ("vehicle", dict(road_users_occlude=False, frame_drop_probability=0.2)),
+    ("infrastructure", dict(building_height=4.0, target_height_fraction=0.9)),
+    ("infrastructure", dict(fov=3.5, fov_heading=2.0, mount_height=1.2, frame_drop_probability=0.1)),
+])
+def test_observe_batches_frames_exactly_like_frame_by_frame(kind, cfg):
+    """observe processes all frames at once (in batches); the statuses and visible fractions
+    must be bit-identical to processing the frames one by one."""
+    truth = _busy_truth(agents=30, frames=40, seed=5)
+    buildings = [square(-40, -40, 20), square(20, 20, 20),
+                 np.array([[-5.0, 25.0], [5.0, 25.0], [5.0, 35.0], [0.0, 30.0], [-5.0, 35.0]]) + [X0, Y0]]
+    cfg = dict(cfg, miss_probability=0.0)
+    if kind == "vehicle":
+        config = VehicleSensorConfig(**cfg)
+        observer = Observer.riding(truth, 0)
+    else:
+        config = InfrastructureSensorConfig(**cfg)
+        observer = Observer.fixed(truth, [X0 + 3.0, Y0 - 2.0], config.fov_heading)
+    det = observe(truth, observer, config, np.random.default_rng(3), buildings)
+    status, visible = _frame_by_frame(truth, observer, config, np.random.default_rng(3), buildings)
+    if observer.agent_index is not None:
+        status[observer.agent_index, observer.active & truth.present[observer.agent_index]] = DetectionStatus.SELF
+    np.testing.assert_array_equal(det.status, status)
+    assert np.array_equal(det.visible, visible, equal_nan=True)
+    assert (status == DetectionStatus.OCCLUDED).any() and (status == DetectionStatus.DETECTED).any()
+
+
+def test_bearing_candidates_cover_every_overlapping_pair():
+    """The bearing prefilter may keep extra pairs, never drop one whose bearings overlap
+    (wrap-around at +-pi, wide occluders, several groups)."""
+    from coplan.sim.sensors import _WIDE_HALF, _bearing_candidates
+
+    rng = np.random.default_rng(0)
+    nt, no, groups = 300, 200, 7
+    t_group, o_group = np.sort(rng.integers(0, groups, nt)), np.sort(rng.integers(0, groups, no))
+    t_ang, o_ang = rng.uniform(-np.pi, np.pi, nt), rng.uniform(-np.pi, np.pi, no)
+    t_ang[:10], o_ang[:10] = np.pi, -np.pi  # on the seam
+    t_half = rng.choice([0.01, 0.2, 1.0, np.pi], nt)
+    o_half = rng.choice([0.01, 0.1, _WIDE_HALF - 1e-12, _WIDE_HALF, 2.0, np.pi], no)
+    ai, mi = _bearing_candidates(t_group, t_ang, t_half, o_group, o_ang, o_half)
+    assert (np.diff(ai) >= 0).all()
+    got = set(zip(ai.tolist(), mi.tolist()))
+    assert len(got) == ai.size  # no pair twice
+    d = t_ang[:, None] - o_ang[None, :]
+    overlap = (np.abs(np.mod(d + np.pi, 2.0 * np.pi) - np.pi) <= t_half[:, None] + o_half[None, :] + 1e-9) & \
+        (t_group[:, None] == o_group[None, :])
+    want = set(zip(*(k.tolist() for k in np.nonzero(overlap))))
+    assert want <= got
+    assert all(t_group[i] == o_group[j] for i, j in got)
+    assert len(got) < 0.8 * (t_group[:, None] == o_group[None, :]).sum()  # and it does prune

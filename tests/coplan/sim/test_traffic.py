@@ -295,3 +295,29 @@ def test_demand_seed_fixes_demand_but_not_drivers(nets, tmp_path):
     who2, types2 = parse(2)
     assert who1 == who2 and len(who1) > 20  # same road users, departures and routes
     assert types1 != types2  # other drivers
+
+
+def test_find_conflicts_equals_path_conflict_agent_by_agent(long_run, nets):
+    """find_conflicts computes the ego's part once and a bounding-box test for all agents at
+    once; it must give exactly what path_conflict gives for each agent on its own."""
+    from coplan.sim.traffic import find_conflicts, path_conflict
+    truth = long_run.truth
+    junctions = net_info(nets["signalised_4way"]).junctions
+    checked = found = 0
+    for start in range(0, truth.num_frames - 100, 300):
+        w = truth.window(start, start + 100)
+        for ego in range(0, w.num_agents, 3):
+            got = find_conflicts(w, ego, junctions)
+            m = w.present[ego]
+            want = {}
+            for a in range(w.num_agents):
+                if a == ego or not w.present[a].any():
+                    continue
+                c = path_conflict(w.xy[ego][m], w.timestamps[m], w.xy[a][w.present[a]], w.timestamps[w.present[a]],
+                                  junctions)
+                if c is not None:
+                    want[a] = c
+            assert got == want
+            checked += 1
+            found += bool(want)
+    assert checked > 20 and found > 3

@@ -634,7 +634,8 @@ _FMT_EPS = 1e-9  # [units of the last of 17 or 18 digits] margin for the exactne
 _POW10_I64 = 10 ** np.arange(19, dtype=np.int64)
 _SPLITTER = 134217729.0  # 2**27 + 1 (Dekker)
 _LOG10_2 = 0.30102999566398120
-_QUADS = np.frombuffer("".join(f"{i:04d}" for i in range(10000)).encode("ascii"), dtype="<u4")  # "0000".."9999"
+# _QUADS[i]: the 4 ASCII digits of i ("0000".."9999") as one little-endian uint32
+_QUADS = (48 + np.arange(10000)[:, None] // 10 ** np.arange(3, -1, -1) % 10).astype(np.uint8).view("<u4")[:, 0]
 _pow10_table: tuple[np.ndarray, ...] | None = None
 
 

@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coplan.data import TFDDataset, build_samples, segment_map
+from coplan.data import TFDDataset, segment_map
 from coplan.errors import ConfigError, ShapeError
 from coplan.geometry import FrenetFrame
 from coplan.types import (AgentState, AgentTracks, AgentType, MapData, PlanState, Prediction, Provenance, Scene,
@@ -61,17 +61,6 @@ def straight_agents(a=4, speed=(3.0, -1.5), seed=0):
 @pytest.fixture(scope="module")
 def fixture_map() -> MapData:
     return segment_map(TFDDataset(FIXTURE).hdmap("yizhuang#1-1"))
-
-
-@pytest.fixture(scope="module")
-def fixture_samples():
-    ds = TFDDataset(FIXTURE)
-    out = []
-    for split in ("train", "val"):
-        for sid in ds.scene_ids(split):
-            frag = ds.load(sid, split)
-            out += build_samples(frag, segment_map(ds.hdmap(frag.intersect_id))).samples
-    return out
 
 
 def lane_chain(map_data: MapData, lane_ids) -> np.ndarray:

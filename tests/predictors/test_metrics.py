@@ -1,19 +1,16 @@
 """Prediction metrics: both protocols against hand computations, accumulation, evaluation."""
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from coplan.data import TFDDataset, build_samples, segment_map
 from coplan.errors import ConfigError, ShapeError
 from coplan.types import AgentType
 from predictors.base import predicted_agents
 from predictors.baselines import ConstantVelocity, ConstantVelocityLane
 from predictors.metrics import PredictionMetrics, ade_fde, evaluate_predictor, min_ade_fde_mr, one_hz_steps
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "tfd_mini"
 F = 25
 ONE_HZ = [4, 9, 14, 19, 24]
 
@@ -33,17 +30,6 @@ def random_batch(n=12, k=3, seed=0):
     valid[0] = False  # nothing to score
     types = rng.integers(0, 3, size=n)
     return pred, target, prob, valid, types
-
-
-@pytest.fixture(scope="module")
-def fixture_samples():
-    ds = TFDDataset(FIXTURE)
-    out = []
-    for split in ("train", "val"):
-        for sid in ds.scene_ids(split):
-            frag = ds.load(sid, split)
-            out += build_samples(frag, segment_map(ds.hdmap(frag.intersect_id))).samples
-    return out
 
 
 # ---------------------------------------------------------------- pure functions

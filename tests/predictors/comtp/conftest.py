@@ -2,18 +2,15 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
-from coplan.data import TFDDataset, build_samples, segment_map
 from coplan.types import AgentTracks, AgentType, MapData, Provenance, Scene, Tag, TrafficLights
 from predictors.comtp import CoMTPConfig
 
-FIXTURE = Path(__file__).resolve().parents[2] / "fixtures" / "tfd_mini"
 T, F, DT, W = 16, 25, 0.2, 21
 
 
@@ -24,15 +21,9 @@ def _seed():
 
 
 @pytest.fixture(scope="session")
-def samples():
-    """The 80 fixture samples (4 fragments x 20), train then val."""
-    ds = TFDDataset(FIXTURE)
-    out = []
-    for split in ("train", "val"):
-        for sid in ds.scene_ids(split):
-            fragment = ds.load(sid, split)
-            out += build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id))).samples
-    return out
+def samples(fixture_samples):
+    """The 80 fixture samples (tests/conftest.py), under this package's name."""
+    return fixture_samples
 
 
 @pytest.fixture
@@ -115,7 +106,6 @@ def crowd(samples, count: int = 30) -> Scene:
     """A ~``count``-agent scene: the first fixture sample plus agents of the other fragments (same map)."""
     base = samples[0].scene
     extra = [s.scene for s in samples[20::20]]
-    ids, keep = [], []
     parts = []
     need = count - base.fused.num_agents
     for k, sc in enumerate(extra):

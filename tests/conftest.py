@@ -18,3 +18,14 @@ def fixture_samples():
             fragment = ds.load(sid, split)
             out += build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id))).samples
     return out
+
+
+@pytest.fixture(scope="session")
+def sim_dataset(tmp_path_factory):
+    """A tiny simulated TFD dataset (4 scenes, seed 7, train and val, with intentions): (root, SimReport)."""
+    pytest.importorskip("libsumo")
+    from coplan.sim.dataset import SimDatasetConfig, simulate_dataset
+
+    out = tmp_path_factory.mktemp("sim") / "ds"
+    config = SimDatasetConfig(scenes_per_run=2, warmup=40.0, val_fraction=0.5)
+    return out, simulate_dataset(out, 4, seed=7, config=config)

@@ -43,6 +43,7 @@ Choices where the paper, the reference code (xiaomiaozhang/Co-MTP) and this code
   applied +0.2 m / +0.2 rad noise in training and validation alike);
 * ``map_point_stride`` (small: 2) lets the PointNet read every other map point on CPU.
 """
+from predictors.comtp.checkpoint import CheckpointError, load_model, load_pretrained, save_checkpoint
 from predictors.comtp.config import VARIANTS, AgentView, CoMTPConfig, GraphConfig
 from predictors.comtp.graph import (AgentFeature, EdgeSet, FutureFeature, FutureSource, GraphBatch, LaneAttribute,
                                     LaneFeature, LightFeature, OthersFuture, PlanInputs, RelPose, TargetBatch,
@@ -53,6 +54,7 @@ from predictors.comtp.predictor import (CoMTPPredictor, GroundTruthSource, Infra
                                         output_to_global, scene_future_source)
 
 __all__ = [
+    "CheckpointError", "load_model", "load_pretrained", "save_checkpoint",
     "VARIANTS", "AgentView", "CoMTPConfig", "GraphConfig", "AgentFeature", "EdgeSet", "FutureFeature",
     "FutureSource", "GraphBatch", "LaneAttribute", "LaneFeature", "LightFeature", "OthersFuture", "PlanInputs",
     "RelPose", "TargetBatch", "attach_plans", "build_graph", "build_targets", "ground_truth_future", "LossOutput",

@@ -17,10 +17,9 @@ CONFIG = SimDatasetConfig(scenes_per_run=2, warmup=40.0, val_fraction=0.5)
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim") / "ds"
-    report = simulate_dataset(out, 4, seed=7, config=CONFIG)
-    return out, report
+def dataset(sim_dataset):
+    """The session's simulated dataset (tests/conftest.py), written with ``CONFIG``."""
+    return sim_dataset
 
 
 def test_simulated_dataset_reads_back_through_the_data_path(dataset):
@@ -120,3 +119,57 @@ def test_lights_table_without_signalised_lanes_is_an_empty_typed_table(tmp_path)
                             traffic_lights=table), tmp_path)
     back = TFDDataset(tmp_path).load("1", "train")
     assert len(back.traffic_lights) == 0 and back.traffic_lights["color_1"].dtype == np.int8
+
+
+def _first_sample_with_intentions(out):
+    ds = TFDDataset(out)
+    for split in ds.splits:
+        for sid in ds.scene_ids(split):
+            fragment = ds.load(sid, split)
+            samples = build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id))).samples
+            intents = read_intentions(out, split, sid)
+            for sample in samples:
+                ids, xy = intents[sample.frame]
+                if len(ids):
+                    return sample, ids, xy
+    raise AssertionError("no intentions in the simulated dataset")
+
+
+def test_attach_intentions_renames_infrastructure_ids_to_fused_tracks(dataset):
+    from coplan.sim.dataset import attach_intentions
+
+    out, _ = dataset
+    sample, ids, xy = _first_sample_with_intentions(out)
+    scene = attach_intentions(sample.scene, ids, xy)
+    pred = scene.infra_prediction
+    assert pred is not None and pred.trajectories.shape[1:] == (1, 25, 2)
+    fused_ids = list(scene.fused.ids)
+    infra_ids = list(scene.infrastructure.ids)
+    for name, traj in zip(pred.agent_ids, pred.trajectories[:, 0]):
+        row = fused_ids.index(name)
+        assert row != scene.ego_index
+        partner = scene.infra_partner[row]
+        assert partner >= 0
+        k = list(ids).index(infra_ids[partner])  # the intention of the stitched infrastructure track
+        np.testing.assert_array_equal(traj, xy[k])
+    # Every intention whose infrastructure track is stitched in this scene is kept.
+    stitched = {infra_ids[p] for p in scene.infra_partner if p >= 0}
+    assert len(pred.agent_ids) == len(set(ids) & stitched - {infra_ids[scene.infra_partner[scene.ego_index]]}
+                                      if scene.infra_partner[scene.ego_index] >= 0 else set(ids) & stitched)
+    assert pred.t0 == scene.timestamp and pred.dt == scene.dt
+
+
+def test_attach_intentions_rejects_bad_arrays(dataset):
+    from coplan.errors import ShapeError
+    from coplan.sim.dataset import attach_intentions
+
+    out, _ = dataset
+    sample, ids, xy = _first_sample_with_intentions(out)
+    with pytest.raises(ShapeError, match="intentions must be"):
+        attach_intentions(sample.scene, ids[:-1], xy)
+    bad = xy.copy()
+    bad[0, 3, 0] = np.nan
+    with pytest.raises(ShapeError, match="non-finite"):
+        attach_intentions(sample.scene, ids, bad)
+    none = attach_intentions(sample.scene, np.array(["no-such-id"]), xy[:1])
+    assert none.infra_prediction is None

@@ -17,7 +17,7 @@ def test_presets():
     assert small.num_modes == paper.num_modes == 6
     assert small.history_steps == TimeConfig().history_steps and small.future_steps == TimeConfig().future_steps
     assert (small.cls_weight, small.reg_weight) == (0.1, 10.0)
-    assert small.graph.max_in_edges == 32
+    assert small.graph.max_in_edges == 16 and paper.graph.max_in_edges == 32
 
 
 @pytest.mark.parametrize("name", sorted(VARIANTS))

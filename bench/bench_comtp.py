@@ -1,0 +1,310 @@
+"""Co-MTP figures: accuracy vs the baselines, ablation, robustness, conditioning, speed.
+
+    python bench/bench_comtp.py accuracy     --ckpt CKPT --heldout D1 D2 D3
+    python bench/bench_comtp.py robustness   --ckpt CKPT --heldout D1 D2 D3
+    python bench/bench_comtp.py conditioning --ckpt CKPT --heldout D1 D2 D3
+    python bench/bench_comtp.py ablation     --train T1 T2 ... --heldout D1 D2 D3 --samples 6000 --out runs/ablation
+    python bench/bench_comtp.py speed        [--ckpt CKPT] --heldout D1
+
+Data: simulated (SUMO through coplan's sensor and V2X models, ``coplan simulate``); the
+held-out roots are other seeds than the training roots, every split of them is used.
+CKPT defaults to the shipped checkpoint. Protocols: ``devkit`` (the TARGET_AGENT, 5 s) and
+``comtp-paper`` (every predicted agent, 1-5 s, averaged over types) from ``predictors.metrics``.
+Figures are printed (and written as JSON with ``--json``), never asserted.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from coplan.sim.v2x import V2XLinkConfig
+from coplan.types import PlanState
+from predictors.baselines import ConstantVelocity, ConstantVelocityLane
+from predictors.base import predicted_agents
+from predictors.comtp import CoMTPConfig, load_pretrained
+from predictors.comtp.training import TrainConfig, _spaced, batch_inputs, evaluate_model, format_report, train
+from predictors.data import SampleSet
+from predictors.metrics import evaluate_predictor
+
+HELDOUT_SPLITS = ("train", "val")
+PROTOCOLS = ("devkit", "comtp-paper")
+
+
+def _short(r: dict) -> str:
+    return f"minADE {r['minADE']:.3f}  minFDE {r['minFDE']:.3f}  MR {r['MR']:.3f}  (n={r['count']})"
+
+
+def _heldout(args, link=None) -> SampleSet:
+    data = SampleSet(args.heldout, HELDOUT_SPLITS, link=link, seed=args.seed, limit=args.limit, workers=args.workers)
+    print(f"held-out: {len(data)} samples, {data.num_fragments} fragments from {len(args.heldout)} root(s)"
+          + (f", V2X {link}" if link else "") + (f", {data.dropped} without delayed intentions left out"
+                                                 if data.dropped else ""))
+    return data
+
+
+def _predictor(args):
+    return load_pretrained(path=args.ckpt)
+
+
+# ------------------------------------------------------------------ sections
+def accuracy(args) -> dict:
+    data = _heldout(args)
+    predictor = _predictor(args)
+    out = {"comtp": evaluate_model(predictor, data, protocols=PROTOCOLS, progress=False)}
+    print(format_report(out["comtp"], f"Co-MTP {predictor.config.variant} (simulated held-out)"))
+    for name, base in (("cv", ConstantVelocity(6)), ("cv_lane", ConstantVelocityLane(6))):
+        out[name] = {p: evaluate_predictor(base, data, p) for p in PROTOCOLS}
+        print(format_report(out[name], name))
+    for p in PROTOCOLS:
+        gain = 1.0 - out["comtp"][p]["minFDE"] / out["cv"][p]["minFDE"]
+        print(f"[{p}] Co-MTP minFDE {out['comtp'][p]['minFDE']:.3f} m vs CV {out['cv'][p]['minFDE']:.3f} m: "
+              f"{100 * gain:.1f} % lower (target >= 40 %)")
+        out[f"gain_{p}"] = gain
+    # Input ablation of the one model (trained with input dropout): which inputs carry the accuracy.
+    rows = {"history only (no plan, no others' future)": dict(plans=False, others="none"),
+            "+ ego plan": dict(plans=True, others="none"),
+            "+ others' future": dict(plans=False, others="intentions_only"),
+            "+ both (full)": dict(plans=True, others="intentions_only")}
+    out["inputs"] = {}
+    print("input ablation of the shipped model (same weights, inputs withheld):")
+    for name, kw in rows.items():
+        r = evaluate_model(predictor, data, protocols=PROTOCOLS, progress=False, **kw)
+        out["inputs"][name] = r
+        print(f"  {name:<45} devkit {_short(r['devkit'])} | comtp-paper {_short(r['comtp-paper'])}")
+    return out
+
+
+def robustness(args) -> dict:
+    predictor = _predictor(args)
+    out = {}
+    clean_data = None
+    for name, link in (("clean", None), ("noise 0.2 m", V2XLinkConfig(position_noise=0.2)),
+                       ("delay 0.5 s", V2XLinkConfig(delay=0.5))):
+        data = _heldout(args, link)
+        clean_data = data if link is None else clean_data
+        r = evaluate_model(predictor, data, protocols=PROTOCOLS, progress=False)
+        out[name] = r
+        print(f"  {name:<12} devkit {_short(r['devkit'])} | comtp-paper {_short(r['comtp-paper'])}")
+    # The delay leaves out the first 0.5 s of current frames (no stored intentions that early):
+    # its clean reference is the clean run on exactly those samples.
+    clean_delay = evaluate_model(predictor, _Matching(clean_data, data), protocols=PROTOCOLS, progress=False)
+    out["clean (same samples as delay)"] = clean_delay
+    print(f"  {'clean, the delay row samples':<12} devkit {_short(clean_delay['devkit'])} | "
+          f"comtp-paper {_short(clean_delay['comtp-paper'])}")
+    for p in PROTOCOLS:
+        base = out["clean"][p]["minADE"]
+        print(f"[{p}] minADE cost: noise 0.2 m {100 * (out['noise 0.2 m'][p]['minADE'] / base - 1):+.1f} %, "
+              f"delay 0.5 s {100 * (out['delay 0.5 s'][p]['minADE'] / clean_delay[p]['minADE'] - 1):+.1f} % "
+              f"(target <= +10 %)")
+    return out
+
+
+class _Matching:
+    """The samples of ``full`` whose (root, scene, frame) also appear in ``ref``."""
+
+    def __init__(self, full: SampleSet, ref: SampleSet):
+        want = {ref.key(i) for i in range(len(ref))}
+        self.items = [i for i in range(len(full)) if full.key(i) in want]
+        self.full = full
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.full[self.items[i]]
+
+
+class _Pick:
+    def __init__(self, data, items):
+        self.data, self.items = data, list(items)
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.data[self.items[i]]
+
+
+def _conflict_ids(root: Path) -> set[str]:
+    meta = json.loads((Path(root) / "simulation.json").read_text())
+    return {s["id"] for run in meta["runs"] for s in run["scenes"] if s.get("target_conflicts")}
+
+
+def _yield_plan(plan: np.ndarray, decel: float = 3.0, dt: float = 0.2) -> np.ndarray:
+    """The same path as ``plan`` [F,6] driven with a constant-deceleration stop (yielding)."""
+    xy = plan[:, :2]
+    v0 = float(plan[0, PlanState.SPEED])
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    s_path = np.concatenate([[0.0], np.cumsum(seg)])
+    t = dt * np.arange(1, len(plan) + 1)
+    t_stop = v0 / decel
+    s = np.where(t < t_stop, v0 * t - 0.5 * decel * t ** 2, 0.5 * v0 ** 2 / decel)
+    s = np.minimum(s, s_path[-1])
+    out = plan.copy()
+    out[:, PlanState.X] = np.interp(s, s_path, xy[:, 0])
+    out[:, PlanState.Y] = np.interp(s, s_path, xy[:, 1])
+    out[:, PlanState.SPEED] = np.maximum(v0 - decel * t, 0.0)
+    out[:, PlanState.ACCEL] = np.where(t < t_stop, -decel, 0.0)
+    return out
+
+
+def conditioning(args) -> dict:
+    predictor = _predictor(args)
+    data = _heldout(args)
+    conflicts = {(str(r), sid) for r in args.heldout for sid in _conflict_ids(r)}
+    idx = [i for i in range(len(data)) if data.key(i)[:2] in conflicts]
+    sub = _Pick(data, idx)
+    print(f"conflict scenes (the TARGET_AGENT's path conflicts with the AV's, from simulation.json): "
+          f"{len(idx)} samples")
+    out = {}
+    for name, plans in (("no plan", False), ("true ego plan", True)):
+        r = evaluate_model(predictor, sub, protocols=("devkit",), plans=plans, progress=False)["devkit"]
+        out[name] = r
+        print(f"  {name:<14} devkit (TARGET_AGENT) {_short(r)}")
+    print(f"  conditioning on the true plan changes minFDE by "
+          f"{out['true ego plan']['minFDE'] - out['no plan']['minFDE']:+.3f} m")
+    # Yield vs go: the same scene, two candidates in one call; how far the target's prediction moves.
+    shifts, fde_shift, placebo = [], [], []
+    for i in range(0, len(sub), max(1, len(sub) // 300)):
+        sample = sub[i]
+        go = sample.ego_plan.states
+        if go[0, PlanState.SPEED] < 2.0:  # a standing ego has no "go vs yield" difference to make
+            continue
+        plans = np.stack([go, _yield_plan(go), go])
+        pred = predictor.predict(sample.scene, plans)
+        row = list(pred.agent_ids).index(sample.scene.fused.ids[sample.scene.target_indices[0]])
+        mean = np.einsum("ck,ckfd->cfd", pred.probabilities[:, row], pred.trajectories[:, row])  # [3,F,2]
+        shifts.append(float(np.linalg.norm(mean[0] - mean[1], axis=-1).mean()))
+        fde_shift.append(float(np.linalg.norm(mean[0, -1] - mean[1, -1])))
+        placebo.append(float(np.abs(mean[0] - mean[2]).max()))
+    shifts, fde_shift = np.asarray(shifts), np.asarray(fde_shift)
+    out["yield_vs_go"] = {"samples": int(shifts.size), "mean_shift": float(shifts.mean()),
+                          "median_shift": float(np.median(shifts)), "p90_shift": float(np.percentile(shifts, 90)),
+                          "final_shift_mean": float(fde_shift.mean()), "share_over_0.5m": float((shifts > 0.5).mean()),
+                          "placebo_max": float(max(placebo))}
+    y = out["yield_vs_go"]
+    print(f"  yield vs go ({y['samples']} moving-ego conflict samples): the TARGET_AGENT's probability-weighted "
+          f"mean prediction moves {y['mean_shift']:.3f} m on average over 5 s (median {y['median_shift']:.3f}, "
+          f"p90 {y['p90_shift']:.3f}; at 5 s {y['final_shift_mean']:.3f} m); {100 * y['share_over_0.5m']:.1f} % "
+          f"of samples move > 0.5 m; placebo (same plan twice) max {y['placebo_max']:.2e} m")
+    return out
+
+
+def ablation(args) -> dict:
+    from predictors.comtp.config import VARIANTS
+
+    train_all = SampleSet(args.train, "train", workers=args.workers)
+    subset = _spaced(train_all, args.samples)
+    data = _heldout(args)
+    print(f"ablation: every variant trained from scratch on the same {len(subset)} training samples "
+          f"(1 epoch, batch 16, seed {args.seed}), evaluated on the held-out set")
+    out = {}
+    names = args.variants or list(VARIANTS)
+    for name in names:
+        cfg = CoMTPConfig.variant(name)
+        run = Path(args.out) / name
+        tc = TrainConfig(epochs=1, warmup_steps=min(100, len(subset) // 64), seed=args.seed, threads=args.threads,
+                         val_samples=None)
+        t0 = time.perf_counter()
+        path = run / "last.pt"
+        if path.exists():
+            model = load_pretrained(path=path).model
+        else:
+            model = train(cfg, subset, None, tc, out_dir=run, progress=False).model
+        seconds = time.perf_counter() - t0
+        r = evaluate_model(model, data, protocols=PROTOCOLS, progress=False)
+        out[name] = {"all": r, "train_seconds": seconds}
+        print(f"  {name:<18} devkit {_short(r['devkit'])} | comtp-paper {_short(r['comtp-paper'])} "
+              f"[{seconds / 60:.1f} min]", flush=True)
+        if cfg.agent_view.value != "fused":  # agents its view never saw are predicted from the fused pose
+            r_obs = evaluate_model(model, data, protocols=PROTOCOLS, progress=False, observed_only=True)
+            out[name]["observed"] = r_obs
+            print(f"  {'  (seen agents only)':<18} devkit {_short(r_obs['devkit'])} | comtp-paper "
+                  f"{_short(r_obs['comtp-paper'])}", flush=True)
+    for name, base in (("cv", ConstantVelocity(6)), ("cv_lane", ConstantVelocityLane(6))):
+        out[name] = {"all": {p: evaluate_predictor(base, data, p) for p in PROTOCOLS}}
+        print(f"  {name:<18} devkit {_short(out[name]['all']['devkit'])} | comtp-paper "
+              f"{_short(out[name]['all']['comtp-paper'])}")
+    return out
+
+
+def speed(args) -> dict:
+    threads = torch.get_num_threads()
+    data = SampleSet(args.heldout, HELDOUT_SPLITS, limit=args.limit or 6)
+    counts = np.array([len(predicted_agents(data[i].scene)) for i in range(len(data))])
+    pick = int(np.argmin(np.abs(counts - 30)))
+    sample = data[pick]
+    predictor = _predictor(args)
+    print(f"torch threads {threads}; scene {sample.scene.scene_id} with {counts[pick]} predicted agents")
+    out = {"agents": int(counts[pick]), "threads": threads}
+    go = sample.ego_plan.states
+    for refine in (True, False):
+        predictor.refine = refine
+        for c in (1, 8, 32):
+            plans = np.repeat(go[None], c, axis=0)
+            times = []
+            for _ in range(args.repeats + 1):
+                t = time.perf_counter()
+                predictor.predict(sample.scene, plans)
+                times.append(time.perf_counter() - t)
+            times = 1000 * np.asarray(times[1:])
+            out[f"C{c}_refine{refine}"] = {"p50_ms": float(np.median(times)), "p95_ms": float(np.percentile(times, 95))}
+            print(f"  conditioned prediction C={c:<3} refine={refine!s:<5}: p50 {np.median(times):.1f} ms, "
+                  f"p95 {np.percentile(times, 95):.1f} ms")
+    predictor.refine = True
+    # Training throughput: small config, batch 16, forward + backward + AdamW step.
+    cfg = predictor.config
+    model = type(predictor.model)(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    from predictors.comtp.loss import comtp_loss
+
+    train_set = SampleSet(args.heldout, HELDOUT_SPLITS, limit=args.limit or 6)
+    n, t = 0, None
+    for step in range(args.repeats + 2):
+        batch = [train_set[(16 * step + j) % len(train_set)] for j in range(16)]
+        if step == 2:
+            t = time.perf_counter()
+        graph, targets = batch_inputs(batch, cfg, rng=np.random.default_rng(step))
+        loss = comtp_loss(model(graph), targets, cfg)
+        opt.zero_grad()
+        loss.total.backward()
+        opt.step()
+        n += 16 if step >= 2 else 0
+    rate = n / (time.perf_counter() - t)
+    out["train_samples_per_s"] = rate
+    print(f"  training (small, batch 16, graph build included): {rate:.1f} samples/s with {threads} thread(s)")
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("section", choices=("accuracy", "robustness", "conditioning", "ablation", "speed"))
+    parser.add_argument("--ckpt", default=None, help="checkpoint (default: the shipped one)")
+    parser.add_argument("--heldout", nargs="+", required=True, help="held-out TFD roots (every split used)")
+    parser.add_argument("--train", nargs="+", help="training roots (ablation)")
+    parser.add_argument("--samples", type=int, default=6000, help="ablation: training samples per variant")
+    parser.add_argument("--variants", nargs="*", default=None)
+    parser.add_argument("--out", default="runs/ablation")
+    parser.add_argument("--limit", type=int, default=None, help="fragments per root and split")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    result = globals()[args.section](args)
+    print(f"[{args.section}: {time.perf_counter() - t0:.0f} s]")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,146 @@
+"""Co-MTP checkpoints: save, load with compatibility checks, and the shipped pretrained model.
+
+    save_checkpoint(path, model, meta={...})            # weights + config + metadata (+ optimiser state)
+    model, ckpt = load_model(path)                        # CheckpointError on any mismatch
+    predictor = load_pretrained()                         # the shipped small model, trained on simulated data
+    predictor.checkpoint["meta"]["eval"]                  # its evaluation report
+
+A checkpoint is a ``torch.save`` dict of plain types and tensors, read back with
+``weights_only=True`` (no code runs on load):
+
+    format          "coplan.comtp"
+    format_version  ``FORMAT_VERSION``: bumped whenever the model's parameters or the meaning
+                    of its inputs change; a checkpoint of another version is refused
+    config          ``CoMTPConfig.to_dict()``; ``fingerprint`` its hash (integrity check)
+    state_dict      the model's weights
+    meta            training config, data (roots, seeds), metrics, evaluation report ...
+    training        optional: optimiser / scheduler / RNG states, epoch, step (for resume)
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from coplan.errors import ConfigError
+from predictors.comtp.config import CoMTPConfig
+from predictors.comtp.model import CoMTPModel
+
+FORMAT = "coplan.comtp"
+FORMAT_VERSION = 1
+PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
+PRETRAINED = {"small": "comtp_small_sim.pt"}
+
+
+class CheckpointError(ConfigError):
+    """A checkpoint that cannot be used: unreadable, another format version, config or weights mismatch."""
+
+
+def save_checkpoint(path: str | Path, model: CoMTPModel, *, meta: dict | None = None,
+                    training: dict | None = None) -> Path:
+    """Write ``model`` (weights + config) with ``meta`` (JSON-ready) and optional ``training`` state, atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model = getattr(model, "module", model)  # DistributedDataParallel
+    blob = {"format": FORMAT, "format_version": FORMAT_VERSION, "config": model.config.to_dict(),
+            "fingerprint": model.config.fingerprint(),
+            "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+            "meta": json.loads(json.dumps(meta or {}, default=str))}
+    if training is not None:
+        blob["training"] = training
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+    return path
+
+
+def read_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load and check a checkpoint's header (format, version, config integrity); see ``load_model``."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        blob = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises several types for corrupt or foreign files
+        raise CheckpointError(f"{path}: not a readable Co-MTP checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: field 'format' is {blob.get('format') if isinstance(blob, dict) else None!r}, "
+                              f"expected {FORMAT!r} (not a coplan Co-MTP checkpoint)")
+    version = blob.get("format_version")
+    if version != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: field 'format_version' is {version!r} but this code reads version "
+                              f"{FORMAT_VERSION}; the model's code changed since it was saved: retrain it, or "
+                              f"install the coplan version that wrote it")
+    for name in ("config", "fingerprint", "state_dict"):
+        if name not in blob:
+            raise CheckpointError(f"{path}: field {name!r} is missing")
+    try:
+        config = CoMTPConfig.from_dict(blob["config"])
+    except (ConfigError, TypeError) as exc:
+        raise CheckpointError(f"{path}: field 'config' does not describe a CoMTPConfig of this version: {exc}") from exc
+    if config.fingerprint() != blob["fingerprint"]:
+        raise CheckpointError(f"{path}: field 'fingerprint' {blob['fingerprint']} does not match its config "
+                              f"({config.fingerprint()}): the file was edited or corrupted")
+    blob["config_object"] = config
+    return blob
+
+
+def load_model(path: str | Path, *, expect: CoMTPConfig | None = None, map_location: str | torch.device = "cpu"
+               ) -> tuple[CoMTPModel, dict[str, Any]]:
+    """(model with the checkpoint's weights, the checkpoint dict).
+
+    ``expect``: refuse a checkpoint whose config differs (the differing fields are named).
+    Raises ``CheckpointError`` on another format version, a config mismatch, or weights that
+    do not fit the model built from the config (missing / unexpected / misshapen tensors).
+    """
+    blob = read_checkpoint(path, map_location=map_location)
+    config: CoMTPConfig = blob["config_object"]
+    if expect is not None and expect != config:
+        diff = [f.name for f in dataclasses.fields(CoMTPConfig) if getattr(expect, f.name) != getattr(config, f.name)]
+        raise CheckpointError(f"{path}: field 'config' differs from the expected config in {diff}")
+    model = CoMTPModel(config)
+    own = model.state_dict()
+    state = blob["state_dict"]
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    misshapen = sorted(k for k in set(own) & set(state) if tuple(own[k].shape) != tuple(state[k].shape))
+    if missing or unexpected or misshapen:
+        raise CheckpointError(f"{path}: field 'state_dict' does not fit CoMTPModel({config.variant}): missing "
+                              f"{missing[:5]}, unexpected {unexpected[:5]}, misshapen {misshapen[:5]}")
+    model.load_state_dict(state)
+    return model.eval(), blob
+
+
+def pretrained_path(name: str = "small") -> Path:
+    """Path of a shipped checkpoint (``PRETRAINED``)."""
+    if name not in PRETRAINED:
+        raise CheckpointError(f"no pretrained Co-MTP named {name!r}; available: {sorted(PRETRAINED)}")
+    path = PRETRAINED_DIR / PRETRAINED[name]
+    if not path.is_file():
+        raise CheckpointError(f"{path}: the shipped checkpoint is missing from this installation "
+                              f"(package data not installed?)")
+    return path
+
+
+def load_pretrained(name: str = "small", *, path: str | Path | None = None, device: str | torch.device = "cpu",
+                    refine: bool = True, others_future=None):
+    """The shipped Co-MTP (or the checkpoint at ``path``) as a ``CoMTPPredictor``.
+
+    ``name="small"``: the small config trained on simulated SUMO data (its training config,
+    data seeds and evaluation report are in ``predictor.checkpoint["meta"]``).
+    ``others_future``: the others'-future source (default: ``scene.infra_prediction``).
+    """
+    from predictors.comtp.predictor import CoMTPPredictor
+
+    model, blob = load_model(path if path is not None else pretrained_path(name), map_location=device)
+    predictor = CoMTPPredictor(model, others_future=others_future, device=device, refine=refine)
+    blob.pop("training", None)
+    predictor.checkpoint = blob
+    return predictor
+
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "CheckpointError", "save_checkpoint", "read_checkpoint", "load_model",
+           "load_pretrained", "pretrained_path"]

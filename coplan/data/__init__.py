@@ -6,8 +6,13 @@ The usual entry points::
     ds = TFDDataset(root)
     fragment = ds.load(ds.scene_ids("train")[0], "train")
     samples = build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id)))
+
+CommonRoad scenarios (optional extra ``commonroad``) enter through ``coplan.data.commonroad``::
+
+    scene = scenario_to_scene("USA_Lanker-1_1_T-1.xml")
 """
 from coplan.data.cache import load_samples, preprocess
+from coplan.data.commonroad import load_recording, scenario_scenes, scenario_to_scene
 from coplan.data.fusion import FusionResult, fuse
 from coplan.data.hdmap import HDMap, Lane, read_hdmap, write_hdmap
 from coplan.data.mapfeatures import crop_map, segment_map
@@ -16,6 +21,6 @@ from coplan.data.tfd import Fragment, TFDDataset, read_traffic_light_csv, read_t
 
 __all__ = [
     "Fragment", "FragmentSamples", "FusionResult", "HDMap", "Lane", "Sample", "TFDDataset", "build_samples",
-    "crop_map", "fuse", "load_samples", "preprocess", "read_hdmap", "read_traffic_light_csv",
-    "read_trajectory_csv", "segment_map", "write_fragment", "write_hdmap",
+    "crop_map", "fuse", "load_recording", "load_samples", "preprocess", "read_hdmap", "read_traffic_light_csv",
+    "read_trajectory_csv", "scenario_scenes", "scenario_to_scene", "segment_map", "write_fragment", "write_hdmap",
 ]

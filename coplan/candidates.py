@@ -406,6 +406,21 @@ class LatticeConfig:
 
     With the defaults a moving ego gets 14 terminal speeds x 5 offsets x 3 horizons = 210
     keep candidates, 15 stops per stop point and the emergency stop.
+
+    Presets by candidate count (the count C drives the cost of conditioned prediction and
+    scoring; :attr:`max_candidates` is the exact upper bound, reached when the current speed
+    is off the speed grid and there are ``max_stop_points`` stop points ahead):
+
+    ============================  ======================================================  =========
+    preset                        keep (speeds x offsets x horizons) + stops + emergency  C <=
+    ============================  ======================================================  =========
+    ``LatticeConfig.compact()``   8 x 3 x 1 + 2 points x 1 offset x 3 times + 1           31
+    ``LatticeConfig.standard()``  12 x 5 x 2 + 2 points x 1 offset x 3 times + 1          127
+    ``LatticeConfig()``           14 x 5 x 3 + every point x 5 offsets x 3 times + 1      unbounded
+    ============================  ======================================================  =========
+
+    e.g. ``coplan.PlanConfig(lattice=LatticeConfig.compact())`` plans with about 32 candidates.
+    The emergency stop is in every lattice.
     """
 
     lateral_offsets: tuple[float, ...] = (-1.0, -0.5, 0.0, 0.5, 1.0)  # [m] terminal d (left > 0)
@@ -430,6 +445,7 @@ class LatticeConfig:
     max_stop_horizon: float = 10.0  # [s]
     stop_lateral_offsets: tuple[float, ...] | None = None  # [m]; None: ``lateral_offsets``
     include_conflict_stops: bool = True  # stops before junction / crosswalk entries (route.conflict_s)
+    max_stop_points: int | None = None  # keep the nearest this many stop points (the red-light line first); None: all
     # slow candidates (terminal speed below slow_speed, all stops) finish their lateral move
     # at slow_lateral_fraction x horizon, while still rolling: a lateral shift that ends
     # exactly when the car stops has unbounded curvature.
@@ -462,6 +478,42 @@ class LatticeConfig:
         if not 0.0 < self.slow_lateral_fraction <= 1.0:
             raise ConfigError(f"LatticeConfig.slow_lateral_fraction must be in (0, 1], "
                               f"got {self.slow_lateral_fraction}")
+        if self.max_stop_points is not None and (int(self.max_stop_points) != self.max_stop_points
+                                                 or self.max_stop_points < 0):
+            raise ConfigError(f"LatticeConfig.max_stop_points must be None or an integer >= 0, "
+                              f"got {self.max_stop_points!r}")
+        if self.stop_lateral_offsets is not None and not self.stop_lateral_offsets:
+            raise ConfigError("LatticeConfig.stop_lateral_offsets must be None or non-empty")
+
+    # ---------------------------------------------------------------- presets
+    @classmethod
+    def compact(cls, **overrides) -> "LatticeConfig":
+        """At most 31 candidates (about 32): 7 grid speeds + the current one, 3 offsets, one 4 s horizon;
+        stops before the 2 nearest stop points on the lane centre at 3 stop times; the emergency stop.
+
+        For a predictor whose cost grows with C (Co-MTP decodes every candidate). ``overrides``
+        replace fields, e.g. ``LatticeConfig.compact(max_decel=5.0)``.
+        """
+        base = dict(lateral_offsets=(-0.5, 0.0, 0.5), num_speeds=7, horizons=(4.0,), stop_lateral_offsets=(0.0,),
+                    max_stop_points=2)
+        return cls(**{**base, **overrides})
+
+    @classmethod
+    def standard(cls, **overrides) -> "LatticeConfig":
+        """At most 127 candidates (about 128): 11 grid speeds + the current one, 5 offsets, 3 s and 5 s
+        horizons; stops before the 2 nearest stop points on the lane centre at 3 stop times; the emergency stop."""
+        base = dict(num_speeds=11, horizons=(3.0, 5.0), stop_lateral_offsets=(0.0,), max_stop_points=2)
+        return cls(**{**base, **overrides})
+
+    @property
+    def max_candidates(self) -> int | None:
+        """Upper bound of the candidate count C (None when the stop points are not capped)."""
+        if self.max_stop_points is None:
+            return None
+        speeds = len(self.terminal_speeds) if self.terminal_speeds is not None else self.num_speeds + 1
+        stop_offsets = self.stop_lateral_offsets if self.stop_lateral_offsets is not None else self.lateral_offsets
+        keep = speeds * len(self.lateral_offsets) * len(self.horizons)
+        return keep + int(self.max_stop_points) * len(stop_offsets) * len(self.stop_time_factors) + 1
 
     @property
     def times(self) -> np.ndarray:
@@ -704,7 +756,12 @@ def generate_candidates(scene: Scene, route: Route, config: LatticeConfig = Latt
         front = st.s + half_length
         targets.extend(float(c) for c in route.conflict_s if front < c <= front + cfg.stop_lookahead)
     centre = np.asarray(targets, dtype=np.float64) - cfg.stop_margin - half_length  # where the centre rests
-    centre = np.unique(centre[centre > st.s + 1e-3])
+    centre = centre[centre > st.s + 1e-3]
+    if cfg.max_stop_points is not None:
+        # ``targets`` lists the red-light line first and the conflict points in route order, so the
+        # cap keeps the line and then the nearest conflicts (what a plan must be able to stop for next)
+        centre = centre[:int(cfg.max_stop_points)]
+    centre = np.unique(centre)
     stop_offsets = np.asarray(cfg.lateral_offsets if cfg.stop_lateral_offsets is None else cfg.stop_lateral_offsets,
                               dtype=np.float64)
     factors = np.asarray(cfg.stop_time_factors, dtype=np.float64)

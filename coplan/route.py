@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import heapq
 import logging
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -193,8 +194,12 @@ def _crossings(route: np.ndarray, route_s: np.ndarray, others: np.ndarray) -> li
     if n_p == 0:
         return []
     ref = route[0]
-    p = route[:-1] - ref
-    r = np.diff(route, axis=0)  # [S,2]
+    # only route segments whose bounding box meets some polyline's can cross it (1 mm slack)
+    seg_lo, seg_hi = np.minimum(route[:-1], route[1:]), np.maximum(route[:-1], route[1:])  # [S,2]
+    lo, hi = others.min(axis=1) - 1e-3, others.max(axis=1) + 1e-3  # [P,2]
+    rows = np.flatnonzero(((seg_lo[:, None] <= hi[None]) & (seg_hi[:, None] >= lo[None])).all(-1).any(-1))
+    p = route[rows] - ref
+    r = route[rows + 1] - route[rows]  # [S',2]
     q = (others[:, :-1] - ref).reshape(-1, 2)  # [P*E,2]
     e = np.diff(others, axis=1).reshape(-1, 2)
     denom = r[:, None, 0] * e[None, :, 1] - r[:, None, 1] * e[None, :, 0]  # [S,PE]
@@ -205,8 +210,9 @@ def _crossings(route: np.ndarray, route_s: np.ndarray, others: np.ndarray) -> li
     u = (qp[..., 0] * r[:, None, 1] - qp[..., 1] * r[:, None, 0]) / safe  # along the other edge
     tol = 1e-9
     hit = ok & (t >= -tol) & (t <= 1 + tol) & (u >= -tol) & (u <= 1 + tol)
-    si, ei = np.nonzero(hit)
-    s_all = route_s[si] + np.clip(t[si, ei], 0.0, 1.0) * (route_s[si + 1] - route_s[si])
+    ri, ei = np.nonzero(hit)
+    si = rows[ri]
+    s_all = route_s[si] + np.clip(t[ri, ei], 0.0, 1.0) * (route_s[si + 1] - route_s[si])
     owner = ei // (n_m - 1)
     out = []
     for k in range(n_p):
@@ -250,6 +256,25 @@ class _LaneGraph:
                     self.pred[a].append(b)
                 if a not in self.succ[b]:
                     self.succ[b].append(a)
+
+
+# The lane graph and segment lengths of the last few maps: a planner calls ego_route on the same
+# (cropped) map at every step. Keyed by id() and checked with a weak reference (a reused id of a
+# dead map never hits).
+_GRAPH_CACHE: dict[int, tuple["weakref.ref[MapData]", _LaneGraph, np.ndarray]] = {}
+_GRAPH_CACHE_SIZE = 8
+
+
+def _lane_graph(map_data: MapData) -> tuple[_LaneGraph, np.ndarray]:
+    """(successor / predecessor lists, segment lengths [L] [m]) of ``map_data``, cached per map object."""
+    hit = _GRAPH_CACHE.get(id(map_data))
+    if hit is not None and hit[0]() is map_data:
+        return hit[1], hit[2]
+    entry = (weakref.ref(map_data), _LaneGraph(map_data), _segment_lengths(map_data.lane_segments))
+    if len(_GRAPH_CACHE) >= _GRAPH_CACHE_SIZE:
+        _GRAPH_CACHE.pop(next(iter(_GRAPH_CACHE)))
+    _GRAPH_CACHE[id(map_data)] = entry
+    return entry[1], entry[2]
 
 
 def _branch_key(map_data: MapData, current: int, nxt: int, forward: bool) -> tuple[int, float]:
@@ -349,8 +374,7 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
                          f"{np.degrees(config.max_heading_error):.0f} deg away from the ego heading {heading:.2f} rad")
     cost = np.where(ok, cost, np.inf)
     order = np.argsort(cost)
-    graph = _LaneGraph(m)
-    seg_len = _segment_lengths(m.lane_segments)
+    graph, seg_len = _lane_graph(m)
 
     # 2. segment sequence
     if goal_xy is not None:

@@ -84,7 +84,7 @@ def _kkt_backward(data, z, y, grad_z):
     lower = (y < -_ACTIVE_TOL * scale) & ~eq
     active = np.flatnonzero(upper | lower | eq)
     kkt = kkt_matrix(data, active)
-    sol = kkt_solve(kkt, np.concatenate([grad_z, np.zeros(active.size)]))
+    sol = kkt_solve(kkt, np.concatenate([grad_z, np.zeros(active.size)]), num_primal=n)
     w_z = sol[:n]
     w_y = np.zeros(layout.num_rows)
     w_y[active] = sol[n:]
@@ -174,6 +174,24 @@ def frenet_to_cartesian(frame: FrenetFrame, s: torch.Tensor, d: torch.Tensor) ->
 
 
 # ------------------------------------------------------------------- the layer
+def _check_obstacle_weights(obstacle_weights, obstacles, problem: RefineProblem):
+    a = problem.num_obstacles
+    if not isinstance(obstacle_weights, torch.Tensor):
+        raise ShapeError(f"obstacle_weights must be a torch.Tensor [A={a}], got {type(obstacle_weights).__name__}")
+    if tuple(obstacle_weights.shape) != (a,):
+        raise ShapeError(f"obstacle_weights must have shape [A={a}] (one per obstacle), "
+                         f"received shape {list(obstacle_weights.shape)}")
+    if obstacle_weights.dtype != obstacles.dtype:
+        raise ShapeError(f"obstacle_weights must have the dtype of obstacles ({obstacles.dtype}), "
+                         f"received {obstacle_weights.dtype}")
+    w = obstacle_weights.detach()
+    if not bool(torch.isfinite(w).all()) or bool(((w < 0) | (w > 1)).any()):
+        raise ShapeError(f"obstacle_weights must be finite and in [0, 1], received {w.tolist()}")
+    if not np.array_equal(w.cpu().double().numpy() > 0, problem.obstacle_weights > 0):
+        raise ShapeError("obstacle_weights must be zero exactly where problem.obstacle_weights is zero "
+                         "(the zero rows are left out of the QP)")
+
+
 def _check_inputs(weights, obstacles, problem: RefineProblem):
     if not isinstance(problem, RefineProblem):
         raise ShapeError(f"problem must be a RefineProblem, got {type(problem).__name__}")
@@ -204,7 +222,8 @@ def _check_inputs(weights, obstacles, problem: RefineProblem):
 
 def refine_differentiable(weights: torch.Tensor, obstacles: torch.Tensor, problem: RefineProblem,
                           config: RefineConfig | None = None, *, output: str = "xy",
-                          refiner: QPRefiner | None = None, return_info: bool = False):
+                          refiner: QPRefiner | None = None, return_info: bool = False,
+                          obstacle_weights: torch.Tensor | None = None):
     """Refine ``problem`` with the QP and return a plan torch can differentiate.
 
     Args:
@@ -218,6 +237,9 @@ def refine_differentiable(weights: torch.Tensor, obstacles: torch.Tensor, proble
         output:    ``"xy"`` -> [F,2] global positions [m]; ``"sd"`` -> [F,2] Frenet (s, d) [m].
         refiner:   reuse a :class:`~planners.refine_qp.QPRefiner` (its OSQP workspace and warm start).
         return_info: also return the SolverInfo.
+        obstacle_weights: [A] weights in [0, 1] (e.g. the mode probabilities) replacing
+                   ``problem.obstacle_weights`` in the slack prices, so gradients reach them too;
+                   zero exactly where the problem's are. None: the problem's, no gradient.
     Returns:
         [F,2] tensor of the dtype of ``weights`` (and the SolverInfo). When the solve fails the
         reference is returned with zero gradients and the info's ``fallback_reason`` says why.
@@ -232,6 +254,8 @@ def refine_differentiable(weights: torch.Tensor, obstacles: torch.Tensor, proble
     """
     problem.validate()
     _check_inputs(weights, obstacles, problem)
+    if obstacle_weights is not None:
+        _check_obstacle_weights(obstacle_weights, obstacles, problem)
     if output not in ("xy", "sd"):
         raise ShapeError(f"output must be 'xy' or 'sd', received {output!r}")
     if refiner is None:
@@ -250,6 +274,11 @@ def refine_differentiable(weights: torch.Tensor, obstacles: torch.Tensor, proble
     a_values = as_t(data.a_values)
     l = as_t(data.l)
     used = np.flatnonzero(lin.slot_agent >= 0)
+    if used.size and obstacle_weights is not None:
+        # slot j's slack price is w_slack * weight of its obstacle (q_basis holds the numpy weights)
+        slot_w = as_t(lin.slot_weight).index_put((torch.as_tensor(used),),
+                                                 obstacle_weights[torch.as_tensor(lin.slot_agent[used])])
+        q = q.index_put((torch.as_tensor(layout.ix_sl),), weights[CostWeight.SLACK] * slot_w)
     if used.size:
         g_s, g_d, b = _slot_rows(torch, lin, layout, obstacles, used, convert=as_t)
         a_values = a_values.index_put((torch.as_tensor(layout.a_pos_gs[used]),), g_s)

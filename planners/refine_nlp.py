@@ -187,11 +187,19 @@ class _NLP:
         self.g_fun = ca.Function("g", [w, p], [g])
 
 
+def _same_frame(a, b) -> bool:
+    """Whether two FrenetFrames are the same polyline (routes are rebuilt at every planning call)."""
+    return a is b or (a.points.shape == b.points.shape and np.array_equal(a.points, b.points))
+
+
 class NLPRefiner:
     """Refines a candidate with the kinematic-bicycle NLP (ipopt through CasADi).
 
     Built once; each call to ``refine`` fills the parameter vector and solves, warm-started from
-    the reference. An unsuccessful solve (ipopt status other than Solve_Succeeded /
+    the reference -- or, when the ego's current state and the route frame are (by value) those
+    of the previous successful solve (re-planning the same instant, e.g. with another candidate
+    or a new prediction), from that solve's solution, which typically cuts ipopt's iterations
+    from ~20 to ~6. Not thread-safe (the last solution is kept); use one refiner per thread. An unsuccessful solve (ipopt status other than Solve_Succeeded /
     Solved_To_Acceptable_Level, a non-finite or infeasible result, or an exception) returns the
     reference with ``SolverInfo.fallback_reason`` set; nothing raises from inside the solver.
 
@@ -205,6 +213,12 @@ class NLPRefiner:
         if not isinstance(self.config, NLPConfig):
             raise ConfigError(f"NLPRefiner expects an NLPConfig, got {type(self.config).__name__}")
         self._nlps: dict[tuple[int, float], _NLP] = {}
+        # (n, dt) -> (current state, frame, solution w) of the last successful solve: a primal warm start
+        self._last: dict[tuple[int, float], tuple[np.ndarray, object, np.ndarray]] = {}
+
+    def reset(self) -> None:
+        """Forget the last solution: the next solve starts from the reference (a cold start)."""
+        self._last.clear()
 
     def nlp(self, num_steps: int, dt: float) -> _NLP:
         key = (int(num_steps), round(float(dt), 12))
@@ -254,7 +268,8 @@ class NLPRefiner:
         p[pl.slices["clear"]] = clear
         p[pl.slices["obs_w"]] = obs_w
         frame = problem.frame
-        s_ref, _ = frame.project(ref[:, :2])
+        # the route arc length of each reference point: given by the caller (the lattice's s) or projected
+        s_ref = problem.frenet[1:, 0] if problem.frenet is not None else frame.project(ref[:, :2])[0]
         centre_xy, heading = frame.to_cartesian(s_ref, np.zeros_like(s_ref))
         rel = heading - theta0
         p[pl.slices["centre"]] = loc(centre_xy).ravel()
@@ -285,13 +300,21 @@ class NLPRefiner:
         return p, lbx, ubx, lbg, ubg, w0, origin, theta0
 
     # ------------------------------------------------------------------- solve
-    def refine(self, problem: RefineProblem) -> tuple[Trajectory, SolverInfo]:
-        """The refined trajectory [F,6] (or the reference on failure) and what ipopt did."""
-        problem.validate()
+    def refine(self, problem: RefineProblem, *, validate: bool = True) -> tuple[Trajectory, SolverInfo]:
+        """The refined trajectory [F,6] (or the reference on failure) and what ipopt did.
+
+        ``validate=False`` skips ``problem.validate()`` for a problem already validated (``RefineProblem.create``).
+        """
+        if validate:
+            problem.validate()
         t_start = time.perf_counter()
         nlp = self.nlp(problem.num_steps, problem.dt)
         n = nlp.n
         p, lbx, ubx, lbg, ubg, w0, origin, theta0 = self._inputs(problem, nlp)
+        key = (problem.num_steps, round(problem.dt, 12))
+        last = self._last.get(key)
+        if last is not None and np.array_equal(last[0], problem.current) and _same_frame(last[1], problem.frame):
+            w0 = np.clip(last[2], lbx, ubx)  # the same instant again: start from the previous solution
         try:
             sol = nlp.solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
             stats = nlp.solver.stats()
@@ -319,7 +342,9 @@ class NLPRefiner:
                           residual=residual, solve_time=elapsed, fallback_reason=reason)
         if reason is not None:
             logger.info("NLP refinement fell back to the reference: %s", reason)
+            self._last.pop(key, None)
             return problem.reference, info
+        self._last[key] = (problem.current.copy(), problem.frame, w)
         X = w[:n * _STATE].reshape(n, _STATE)
         U = w[n * _STATE:].reshape(n, _CONTROL)
         U_at = np.vstack([U[1:], U[-1:]])  # the control applied from t_k on (held at the last step)

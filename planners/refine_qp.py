@@ -107,7 +107,7 @@ from coplan.types import PlanState, SolverInfo, Trajectory
 
 __all__ = [
     "CostWeight", "Block", "RefineConfig", "RefineProblem", "QPSolution", "QPRefiner", "QPVariables",
-    "build_cvxpy_problem", "refine_cvxpy", "covering_radius", "obstacles_from_prediction",
+    "build_cvxpy_problem", "refine_cvxpy", "covering_radius", "obstacles_from_prediction", "select_obstacle_modes",
     "path_frame", "frenet_jacobian", "frenet_to_trajectory", "active_set_solve",
 ]
 
@@ -153,6 +153,8 @@ class RefineConfig:
     activation_distance: float = 6.0  # [m] gap below which an obstacle step gets a constraint
     obstacles_per_step: int = 2  # constraint slots per step (fixes the QP structure)
     # OSQP settings
+    rho: float = 0.1  # OSQP's initial ADMM step (adapted during the solve); 0.01 halves cold iterations on
+    #                   intersection scenes but leaves polishing (the gradients' exact active set) more often undone
     eps_abs: float = 1e-4
     eps_rel: float = 1e-4
     max_iter: int = 4000
@@ -174,6 +176,8 @@ class RefineConfig:
         if int(self.obstacles_per_step) != self.obstacles_per_step or self.obstacles_per_step < 0:
             raise ConfigError(f"RefineConfig.obstacles_per_step must be an integer >= 0, "
                               f"got {self.obstacles_per_step}")
+        if not (math.isfinite(self.rho) and self.rho > 0.0):
+            raise ConfigError(f"RefineConfig.rho must be finite and > 0, got {self.rho}")
         if not (self.eps_abs > 0.0 and self.eps_rel >= 0.0):
             raise ConfigError(f"RefineConfig eps_abs must be > 0 and eps_rel >= 0, got {self.eps_abs}, {self.eps_rel}")
         for name in ("max_iter", "check_termination"):
@@ -362,6 +366,22 @@ def covering_radius(length: np.ndarray | float, width: np.ndarray | float, n_cir
     return 0.5 * np.hypot(np.asarray(length, np.float64) / n_circles, np.asarray(width, np.float64))
 
 
+def select_obstacle_modes(probabilities: np.ndarray, *, top_k: int = 2,
+                          min_probability: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """(agent [M], mode [M]) indices of the modes :func:`obstacles_from_prediction` turns into circles.
+
+    Per agent the ``top_k`` most probable modes of probabilities [A,K] whose probability is at
+    least ``min_probability``; agent-major, most probable first. The differentiable layer
+    gathers the same modes from torch predictions with these indices.
+    """
+    pr = np.asarray(probabilities, dtype=np.float64)
+    if pr.ndim != 2:
+        raise ShapeError(f"probabilities must be [A,K], got shape {pr.shape}")
+    order = np.argsort(-pr, axis=1)[:, :max(int(top_k), 0)]  # [A,k] most probable modes first
+    agent, slot = np.nonzero(np.take_along_axis(pr, order, axis=1) >= min_probability)  # agent-major
+    return agent, order[agent, slot]
+
+
 def obstacles_from_prediction(trajectories: np.ndarray, probabilities: np.ndarray, sizes: np.ndarray, *,
                               top_k: int = 2, min_probability: float = 0.05,
                               n_circles: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -388,26 +408,26 @@ def obstacles_from_prediction(trajectories: np.ndarray, probabilities: np.ndarra
         raise ShapeError(f"sizes must be [A={a},2+] (length, width, ...), got shape {sz.shape}")
     if not (np.all(np.isfinite(tr)) and np.all(np.isfinite(pr))):
         raise ShapeError("trajectories and probabilities must be finite (NaN predictions are rejected)")
-    order = np.argsort(-pr, axis=1)[:, :max(int(top_k), 0)]
-    centres, radii, weights = [], [], []
-    for i in range(a):
-        r = float(covering_radius(sz[i, 0], sz[i, 1], n_circles))
-        for j in order[i]:
-            if pr[i, j] < min_probability:
-                continue
-            path = tr[i, j]
-            step = np.diff(path, axis=0, prepend=path[:1])
-            step[0] = step[1] if f > 1 else step[0]
-            heading = np.arctan2(step[:, 1], step[:, 0])
-            direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-            offsets = (np.arange(n_circles) - 0.5 * (n_circles - 1)) * sz[i, 0] / n_circles
-            for off in offsets:
-                centres.append(path + off * direction)
-                radii.append(r)
-                weights.append(float(pr[i, j]))
-    if not centres:
+    agent, mode = select_obstacle_modes(pr, top_k=top_k, min_probability=min_probability)
+    if agent.size == 0:
         return np.zeros((0, f, 2)), np.zeros(0), np.zeros(0)
-    return np.stack(centres), np.asarray(radii), np.clip(np.asarray(weights), 0.0, 1.0)
+    paths = tr[agent, mode]  # [M,F,2]
+    n = int(n_circles)
+    radius = covering_radius(sz[agent, 0], sz[agent, 1], n)  # [M]
+    if n > 1:  # circles spread along the heading of motion (the first step takes the second's direction)
+        step = np.diff(paths, axis=1, prepend=paths[:, :1])
+        if f > 1:
+            step[:, 0] = step[:, 1]
+        heading = np.arctan2(step[..., 1], step[..., 0])
+        direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # [M,F,2]
+        offsets = (np.arange(n) - 0.5 * (n - 1))[None, :] * (sz[agent, 0] / n)[:, None]  # [M,n]
+        paths = paths[:, None] + offsets[..., None, None] * direction[:, None]  # [M,n,F,2]
+    else:
+        paths = paths[:, None]
+    centres = paths.reshape(-1, f, 2)
+    radii = np.repeat(radius, n)
+    weights = np.clip(np.repeat(pr[agent, mode], n), 0.0, 1.0)
+    return centres, radii, weights
 
 
 # ------------------------------------------------------------------- Frenet helpers
@@ -865,16 +885,53 @@ def kkt_matrix(data: _QPData, active: np.ndarray) -> sp.csc_matrix:
     return sp.csc_matrix((vals, (rows, cols)), shape=(size, size))
 
 
-def kkt_solve(kkt: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
-    """Solve the (symmetric, indefinite) KKT system: sparse LU, dense least squares when it is singular
-    (dependent active rows; the primal part of the solution is still unique)."""
+def kkt_solve(kkt: sp.csc_matrix, rhs: np.ndarray, num_primal: int | None = None, *,
+              dense_fallback: bool = True) -> np.ndarray | None:
+    """Solve the (symmetric, indefinite) KKT system ``[[P, A'], [A, 0]] x = rhs`` (P: the first ``num_primal`` rows).
+
+    With ``num_primal`` the dual block is regularised, ``[[P, A'], [A, -delta I]]`` (quasi-definite
+    since P > 0, so its sparse LU is stable whatever the active rows), factorised once and
+    iteratively refined against the exact matrix: this solves the regular case to machine
+    precision in one or two refinement steps and the singular one (linearly dependent active
+    rows, e.g. the stop line and the speed bound at once; the primal part is still unique)
+    without factorising a singular matrix. Without ``num_primal``: plain sparse LU. When
+    neither reaches the tolerance: dense least squares (QR with pivoting) of the whole system,
+    or None with ``dense_fallback=False`` (an inconsistent system, e.g. a wrongly guessed
+    active set).
+    """
+    tol = 1e-8 * max(1.0, float(np.linalg.norm(rhs)))
+
+    def good(x):
+        return np.all(np.isfinite(x)) and np.linalg.norm(kkt @ x - rhs) <= tol
+
     try:
-        sol = spla.splu(kkt).solve(rhs)
-        if np.all(np.isfinite(sol)) and np.linalg.norm(kkt @ sol - rhs) <= 1e-8 * max(1.0, np.linalg.norm(rhs)):
+        if num_primal is not None and kkt.shape[0] > num_primal:
+            diag = np.zeros(kkt.shape[0])
+            diag[num_primal:] = -1e-9 * max(1.0, float(abs(kkt).max()))
+            lu = spla.splu((kkt + sp.diags(diag)).tocsc())
+            sol = lu.solve(rhs)
+            # iterative refinement against the exact (possibly singular) matrix, to machine precision
+            # (the duals are gradients too: stopping at the acceptance tolerance would cost them digits)
+            res = np.linalg.norm(kkt @ sol - rhs)
+            for _ in range(30):
+                if not np.isfinite(res) or res <= 1e-15 * max(1.0, float(np.linalg.norm(rhs))):
+                    break
+                step = sol + lu.solve(rhs - kkt @ sol)
+                res_new = np.linalg.norm(kkt @ step - rhs)
+                if not res_new < res:
+                    break
+                sol, res = step, res_new
+        else:
+            sol = spla.splu(kkt).solve(rhs)
+        if good(sol):
             return sol
     except RuntimeError:  # "Factor is exactly singular"
         pass
-    return np.linalg.lstsq(kkt.toarray(), rhs, rcond=None)[0]
+    if not dense_fallback:
+        return None
+    import scipy.linalg
+
+    return scipy.linalg.lstsq(kkt.toarray(), rhs, lapack_driver="gelsy")[0]
 
 
 def active_set_solve(data: _QPData, z: np.ndarray, y: np.ndarray, tol: float = 1e-9):
@@ -896,7 +953,9 @@ def active_set_solve(data: _QPData, z: np.ndarray, y: np.ndarray, tol: float = 1
     b = np.where(lower, data.l, data.u)[active]
     kkt = kkt_matrix(data, active)
     rhs = np.concatenate([-data.q, b])
-    sol = kkt_solve(kkt, rhs)
+    sol = kkt_solve(kkt, rhs, num_primal=layout.n, dense_fallback=False)
+    if sol is None:  # the guessed active set admits no KKT point
+        return z, y, False
     z_new = sol[:layout.n]
     y_new = np.zeros(layout.num_rows)
     y_new[active] = sol[layout.n:]
@@ -952,7 +1011,17 @@ class _Workspace:
                           data.l, data.u, **settings)
         self.p_values = data.p_values.copy()
         self.a_values = data.a_values.copy()
-        self.last_frame_id: int | None = None
+        self.last_frame: FrenetFrame | None = None  # the frame of the last successful solve
+        self.primal_valid = False  # the solver's current iterate is that solve's solution
+        self.cold = False  # reset(): the next solve starts from zero, not from the reference
+
+    def same_frame(self, frame: FrenetFrame | None) -> bool:
+        """Whether ``frame`` is (by value) the frame of the last successful solve (its primal is a valid warm start)."""
+        last = self.last_frame
+        if not self.primal_valid or frame is None or last is None:
+            return False
+        # routes are rebuilt every planning call: compare the polylines, not the objects
+        return frame is last or (frame.points.shape == last.points.shape and np.array_equal(frame.points, last.points))
 
     def update(self, data: _QPData) -> None:
         """Vectors always; matrices only when their numbers changed (a matrix update refactorises)."""
@@ -967,7 +1036,8 @@ class _Workspace:
 
 
 def _osqp_settings(config: RefineConfig) -> dict:
-    settings = dict(verbose=False, eps_abs=config.eps_abs, eps_rel=config.eps_rel, max_iter=int(config.max_iter),
+    settings = dict(verbose=False, rho=float(config.rho), eps_abs=config.eps_abs, eps_rel=config.eps_rel,
+                    max_iter=int(config.max_iter),
                     polishing=bool(config.polish), warm_starting=bool(config.warm_start),
                     check_termination=int(config.check_termination))
     if config.time_limit > 0.0:
@@ -1022,7 +1092,7 @@ class QPRefiner:
             return  # every solve starts cold already (and OSQP's warm_start() would switch warm starting on)
         for ws in self._workspaces.values():
             ws.solver.warm_start(x=np.zeros(ws.layout.n), y=np.zeros(ws.layout.num_rows))
-            ws.last_frame_id = -1
+            ws.primal_valid, ws.cold = False, True
 
     def assemble(self, problem: RefineProblem, weights: np.ndarray | None = None,
                  obstacles: np.ndarray | None = None) -> _QPData:
@@ -1043,11 +1113,11 @@ class QPRefiner:
                 ws = self._workspaces[key] = _Workspace(layout, data, self._settings)
             else:
                 ws.update(data)
-            if self.config.warm_start and ws.last_frame_id != -1 and (ws.last_frame_id is None
-                                                                      or ws.last_frame_id != id(frame)):
+            if self.config.warm_start and not ws.same_frame(frame) and not ws.cold:
                 # new workspace, new frame (the s origin moved) or a failed last solve:
                 # start the primal at the reference, keep the duals (the active set carries over)
                 ws.solver.warm_start(x=_reference_primal(data.lin, layout))
+            ws.cold = False
             res = ws.solver.solve(raise_error=False)
         except Exception as exc:  # noqa: BLE001 -- a solver failure must become a fallback
             self._workspaces.pop(key, None)
@@ -1064,9 +1134,9 @@ class QPRefiner:
         if reason is not None:
             if self.config.warm_start:  # do not carry a failed iterate into the next solve
                 ws.solver.warm_start(x=_reference_primal(data.lin, layout), y=np.zeros(layout.num_rows))
-            ws.last_frame_id = -1
+            ws.primal_valid = False
         else:
-            ws.last_frame_id = None if frame is None else id(frame)
+            ws.last_frame, ws.primal_valid = frame, frame is not None
         out = SolverInfo(solver="osqp", status=status, converged=reason is None, iterations=int(info.iter),
                          residual=float(max(info.prim_res, info.dual_res)), solve_time=elapsed,
                          fallback_reason=reason)
@@ -1077,9 +1147,13 @@ class QPRefiner:
                           fallback_reason=reason)
         return np.full(layout.n, np.nan), np.full(layout.num_rows, np.nan), info, False
 
-    def solve(self, problem: RefineProblem) -> QPSolution:
-        """Solve in Frenet coordinates; on failure s, d are the reference's and ``info.fallback_reason`` says why."""
-        problem.validate()
+    def solve(self, problem: RefineProblem, *, validate: bool = True) -> QPSolution:
+        """Solve in Frenet coordinates; on failure s, d are the reference's and ``info.fallback_reason`` says why.
+
+        ``validate=False`` skips ``problem.validate()`` for a problem already validated (``RefineProblem.create``).
+        """
+        if validate:
+            problem.validate()
         data = self.assemble(problem)
         z, y, info, _ = self.solve_data(data, frame=problem.frame)
         ix = data.layout.ix
@@ -1091,9 +1165,12 @@ class QPRefiner:
         return QPSolution(s=data.lin.s_ref.copy(), d=data.lin.d_ref.copy(), speed=nan, accel=nan, jerk=nan,
                           slack=np.zeros(data.layout.ix_sl.size), z=z, y=y, info=info)
 
-    def refine(self, problem: RefineProblem) -> tuple[Trajectory, SolverInfo]:
-        """The refined trajectory [F,6] (or the reference on failure) and what the solver did."""
-        sol = self.solve(problem)
+    def refine(self, problem: RefineProblem, *, validate: bool = True) -> tuple[Trajectory, SolverInfo]:
+        """The refined trajectory [F,6] (or the reference on failure) and what the solver did.
+
+        ``validate``: see :meth:`solve`.
+        """
+        sol = self.solve(problem, validate=validate)
         if not sol.ok:
             return problem.reference, sol.info
         traj = frenet_to_trajectory(problem.frame, sol.s, sol.d, problem.current, problem.dt, problem.reference.t0)

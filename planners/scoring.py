@@ -249,7 +249,7 @@ def _stop_line_applies(route: Route, start_s: float, speed: float, config: Scori
 
 
 def score_candidates(candidates: CandidateSet, scene: Scene, route: Route, prediction: Prediction,
-                     config: ScoringConfig = ScoringConfig()) -> ScoreTable:
+                     config: ScoringConfig = ScoringConfig(), *, validated: bool = False) -> ScoreTable:
     """Score every candidate against the (candidate-conditioned) prediction of the others.
 
     Args:
@@ -259,6 +259,8 @@ def score_candidates(candidates: CandidateSet, scene: Scene, route: Route, predi
         prediction: ``Prediction`` [C,A,K,F,2] conditioned on each candidate, or [A,K,F,2]
                     shared by all; same dt and F as the candidates. NaN -> ``ShapeError``.
         config:     ``ScoringConfig``.
+        validated:  the prediction already passed ``Prediction.validate`` (finite values):
+                    skip the NaN scan (shapes and dt are still checked).
     Returns:
         ``ScoreTable``.
 
@@ -272,7 +274,7 @@ def score_candidates(candidates: CandidateSet, scene: Scene, route: Route, predi
     c_n, f_n = states.shape[:2]
     dt = candidates.trajectory.dt
     ego_size = np.asarray(scene.fused.sizes[scene.ego_index, :2], dtype=np.float64)
-    check_prediction(prediction, c_n, f_n, dt)  # shapes, dt, NaN: fail before any work
+    check_prediction(prediction, c_n, f_n, dt, scan_finite=not validated)  # shapes, dt, NaN: fail before any work
     sizes, xy0, h0, others = _agent_context(scene, prediction, config)
     if not others.all():
         keep = np.flatnonzero(others)

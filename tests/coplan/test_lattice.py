@@ -274,7 +274,47 @@ def test_explicit_speed_grid_and_small_lattice(scene, route):
     assert keep.sum() == 2 and set(cands.labels.terminal_speed[keep]) == {4.0, 8.0}
 
 
+# ----------------------------------------------------------------- presets by count
+@pytest.mark.parametrize("preset, bound", [(LatticeConfig.compact, 31), (LatticeConfig.standard, 127)])
+def test_presets_bound_the_candidate_count_and_keep_the_emergency_stop(samples, preset, bound):
+    cfg = preset()
+    assert cfg.max_candidates == bound
+    counts = []
+    for sid in ("10001", "10002", "10003", "10004"):
+        for scene in (samples[sid][0].scene, red(samples[sid][10].scene)):
+            cands = generate_candidates(scene, ego_route(scene), cfg)
+            counts.append(cands.num_candidates)
+            assert (cands.labels.kind == CandidateKind.EMERGENCY).sum() == 1 and cands.feasible[cands.emergency_index]
+            stops = np.unique(cands.labels.stop_s[cands.labels.kind == CandidateKind.STOP])
+            assert stops.size <= cfg.max_stop_points
+    assert max(counts) <= bound and min(counts) >= bound - 12  # "about 32 / 128": only missing stop points lower it
+
+
+def test_stop_point_cap_keeps_the_red_line_then_the_nearest_conflicts(scene):
+    scene_r = red(scene)
+    route = ego_route(scene_r)
+    full = generate_candidates(scene_r, route, LatticeConfig())
+    capped = generate_candidates(scene_r, route, LatticeConfig(max_stop_points=1))
+    line = round(route.stop_s - LatticeConfig().stop_margin - 0.5 * route.ego_length, 6)
+    stops = lambda c: set(np.round(c.labels.stop_s[c.labels.kind == CandidateKind.STOP], 6))  # noqa: E731
+    assert len(stops(full)) >= 2 and stops(capped) == {line}
+    two = generate_candidates(scene_r, route, LatticeConfig(max_stop_points=2))
+    assert stops(two) == {line, min(stops(full) - {line})}
+    none = generate_candidates(scene_r, route, LatticeConfig(max_stop_points=0))
+    assert not (none.labels.kind == CandidateKind.STOP).any()
+
+
+def test_preset_overrides_and_unbounded_default():
+    assert LatticeConfig.compact(max_decel=5.0).max_decel == 5.0 and LatticeConfig.compact().num_speeds == 7
+    assert LatticeConfig().max_candidates is None
+    assert LatticeConfig(terminal_speeds=(4.0, 8.0), lateral_offsets=(0.0,), horizons=(4.0,), stop_time_factors=(1.0,),
+                         max_stop_points=1).max_candidates == 2 * 1 * 1 + 1 * 1 * 1 + 1
+
+
 @pytest.mark.parametrize("kwargs, match", [
+    ({"max_stop_points": -1}, "max_stop_points must be None or an integer >= 0"),
+    ({"max_stop_points": 1.5}, "max_stop_points must be None or an integer >= 0"),
+    ({"stop_lateral_offsets": ()}, "stop_lateral_offsets must be None or non-empty"),
     ({"horizons": (3.0, 0.0)}, "horizons and stop_time_factors must be > 0"),
     ({"max_decel": -1.0}, "max_decel must be > 0"),
     ({"terminal_speeds": (-1.0,)}, "terminal_speeds must be non-empty and >= 0"),

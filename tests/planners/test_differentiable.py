@@ -5,6 +5,8 @@ on the full-size problem, and a closed form on an unconstrained problem.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -288,3 +290,59 @@ def test_cvxpylayer_reference_statement_agrees_in_the_forward_pass():
                                                     "tol_gap_rel": 1e-10, "tol_feas": 1e-10})
     ours = refine_differentiable(w, o, p, TIGHT, output="sd")
     np.testing.assert_allclose(layer(w, o).detach().numpy(), ours.detach().numpy(), atol=1e-5)
+
+
+# --------------------------------------------------------- obstacle weights (slack prices)
+def priced_problem(f=8):
+    """An obstacle on the reference's path with a cheap clearance (slack weight 2 /m): the plan gives way only
+    partly, so the slack, and with it the plan, depends on the obstacle's weight."""
+    p = problem_with_obstacles(f, straight_frame(), [(1.0 + 8.0 * DT * 4, 0.3)])
+    return dataclasses.replace(p, obstacle_weights=np.array([0.7]))
+
+
+def cheap_slack_weights():
+    w = TIGHT.weight_vector()
+    w[CostWeight.SLACK] = 2.0
+    return torch.tensor(w, dtype=torch.float64)
+
+
+def test_gradcheck_obstacle_weights_where_the_slack_is_active():
+    p = priced_problem()
+    refiner = QPRefiner(TIGHT)
+    w = cheap_slack_weights()
+    data = refiner.assemble(p, weights=w.numpy())
+    z, _, info, _ = refiner.solve_data(data)
+    assert info.fallback_reason is None and z[data.layout.ix_sl].max() > 1e-2  # the clearance is not kept
+    o = torch.tensor(p.obstacles, dtype=torch.float64)
+    fn = lambda ow_: refine_differentiable(w, o, p, TIGHT, refiner=refiner, output="sd",  # noqa: E731
+                                           obstacle_weights=ow_)
+    ow = torch.tensor([0.7], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(fn, (ow,), eps=1e-6, atol=1e-6, rtol=1e-4)
+    assert torch.autograd.functional.jacobian(fn, ow).abs().max() > 1e-2  # the price of clearance moves the plan
+
+
+def test_obstacle_weights_equal_to_the_problem_give_the_same_plan():
+    p = priced_problem()
+    w, o = cheap_slack_weights(), torch.tensor(p.obstacles, dtype=torch.float64)
+    plain = refine_differentiable(w, o, p, TIGHT, output="sd")
+    priced = refine_differentiable(w, o, p, TIGHT, output="sd",
+                                   obstacle_weights=torch.tensor([0.7], dtype=torch.float64))
+    torch.testing.assert_close(plain, priced, rtol=0, atol=1e-9)
+
+
+def unavoidable_problem(f=8):
+    return problem_with_obstacles(f, straight_frame(), [(1.0 + 8.0 * DT * 2, 0.0)], left=0.5, right=0.5)
+
+
+@pytest.mark.parametrize("value, match", [
+    (torch.tensor([0.5, 0.5], dtype=torch.float64), "obstacle_weights must have shape \\[A=1\\]"),
+    (torch.tensor([1.5], dtype=torch.float64), "must be finite and in \\[0, 1\\]"),
+    (torch.tensor([0.0], dtype=torch.float64), "zero exactly where problem.obstacle_weights is zero"),
+    (torch.tensor([0.5], dtype=torch.float32), "dtype of obstacles"),
+    (np.array([0.5]), "must be a torch.Tensor"),
+])
+def test_obstacle_weights_are_checked(value, match):
+    p = unavoidable_problem()
+    w, o = inputs(p)
+    with pytest.raises(ShapeError, match=match):
+        refine_differentiable(w, o, p, TIGHT, obstacle_weights=value)

@@ -160,3 +160,20 @@ def test_nlp_keeps_the_closest_obstacles_when_there_are_more_than_slots():
     chosen = refiner._select_obstacles(p)
     assert 5 in chosen.tolist() and len(chosen) == 2
     assert refiner.refine(p)[1].fallback_reason is None
+
+
+def test_replanning_the_same_instant_starts_from_the_previous_solution():
+    # a reference the NLP must change (too fast, turning too hard), so the solve takes some iterations
+    current = np.array([0.0, 0.0, 0.0, 10.0, 0.0, 0.0])
+    ref = bicycle_rollout(current, np.full(F, 2.5), np.full(F, 0.9))
+    p = RefineProblem.create(ref, current, frame=route_along(ref, current), left=30.0, right=30.0,
+                             speed_limit=11.0)
+    refiner = NLPRefiner()
+    first, info1 = refiner.refine(p)
+    again, info2 = refiner.refine(dataclasses.replace(p, frame=FrenetFrame(p.frame.points.copy())))  # same by value
+    assert info1.fallback_reason is None and info2.fallback_reason is None
+    assert info2.iterations < info1.iterations
+    np.testing.assert_allclose(again.xy, first.xy, atol=0.05)
+    moved = dataclasses.replace(p, current=p.current + np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    _, info3 = refiner.refine(moved)  # another instant: from the reference again
+    assert info3.iterations > info2.iterations

@@ -86,6 +86,8 @@ def test_refine_problem_rejects_inconsistent_bounds():
 def test_refine_config_rejects_a_non_convex_setting():
     with pytest.raises(ConfigError, match="track_s must be > 0"):
         RefineConfig(track_s=0.0)
+    with pytest.raises(ConfigError, match="rho must be finite and > 0"):
+        RefineConfig(rho=0.0)
     with pytest.raises(ConfigError, match="obstacles_per_step must be an integer >= 0"):
         RefineConfig(obstacles_per_step=-1)
 
@@ -410,3 +412,29 @@ def test_qp_solution_exposes_blocks_in_order():
     layout = refiner.layout(F, DT)
     np.testing.assert_array_equal(sol.jerk, sol.z[layout.ix[Block.JERK]])
     assert sol.z.shape == (layout.n,) and sol.y.shape == (layout.num_rows,)
+
+
+def test_kkt_solve_handles_dependent_active_rows_without_dense_least_squares(monkeypatch):
+    import scipy.linalg
+    import scipy.sparse as sp
+
+    from planners.refine_qp import kkt_solve
+
+    rng = np.random.default_rng(0)
+    n = 6
+    p = np.diag(rng.uniform(0.5, 2.0, n))
+    a = rng.normal(size=(2, n))
+    a = np.vstack([a, a[0]])  # the third active row repeats the first: K is singular
+    kkt = sp.csc_matrix(np.block([[p, a.T], [a, np.zeros((3, 3))]]))
+    rhs = np.concatenate([rng.normal(size=n), np.zeros(3)])  # a backward right-hand side (consistent)
+    want = np.linalg.lstsq(kkt.toarray(), rhs, rcond=None)[0]
+
+    def no_dense(*args, **kwargs):
+        raise AssertionError("dense least squares should not be needed")
+
+    monkeypatch.setattr(scipy.linalg, "lstsq", no_dense)
+    got = kkt_solve(kkt, rhs, num_primal=n)
+    np.testing.assert_allclose(got[:n], want[:n], atol=1e-9)  # the primal part is unique
+    np.testing.assert_allclose(kkt @ got, rhs, atol=1e-8)
+    inconsistent = rhs + np.concatenate([np.zeros(n), [1.0, 0.0, -1.0]])  # rows 0 and 2 ask for different values
+    assert kkt_solve(kkt, inconsistent, num_primal=n, dense_fallback=False) is None

@@ -4,6 +4,8 @@
     coplan data preprocess ROOT --split train [--workers N] [--cache DIR] [--limit N]
     coplan simulate --scenes N --out DIR [--seed S] [--net NAME|PATH] [--workers N] [--render K]
     coplan render ROOT SCENE [--split S] [--out FILE.gif]
+    coplan demo [--out demo.png] [--predictor comtp|cv]
+    coplan benchmark closed-loop --scenarios N [--seed S] [--workers W] [--out DIR] [--rows a,b,...] [--delays 0,0.5]
 
 Exit status: 0 on success, 2 on bad input (the message names the file, line and field).
 """
@@ -107,6 +109,164 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _model_config(preset: str, variant: str):
+    from predictors.comtp import CoMTPConfig
+
+    if preset not in ("small", "paper"):
+        raise CoplanError(f"--config must be 'small' or 'paper', got {preset!r}")
+    return CoMTPConfig.variant(variant, base=preset)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from predictors.comtp.training import TrainConfig, format_report, train
+    from predictors.data import SampleSet
+
+    config = _model_config(args.config, args.variant)
+    tc = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
+                     warmup_steps=args.warmup_steps, grad_clip=args.grad_clip, seed=args.seed,
+                     drop_plan=args.drop_plan, drop_others=args.drop_others, num_workers=args.loader_workers,
+                     max_minutes=args.max_minutes, max_steps=args.max_steps, val_samples=args.val_samples,
+                     threads=args.threads)
+    train_set = SampleSet(args.data, "train", workers=args.workers, progress=not args.no_progress)
+    val_set = SampleSet(args.data, "val", workers=args.workers, progress=not args.no_progress)
+    print(f"Co-MTP {args.config}/{config.variant}: {len(train_set)} training samples ({train_set.num_fragments} "
+          f"fragments), {len(val_set)} validation samples, from {len(args.data)} root(s)")
+    meta = {"data": [str(d) for d in args.data], "train_samples": len(train_set), "val_samples": len(val_set),
+            "command": " ".join(sys.argv)}
+    result = train(config, train_set, val_set, tc, out_dir=args.out, resume=args.resume,
+                   progress=not args.no_progress, meta=meta)
+    state = "stopped by --max-minutes/--max-steps (continue with --resume OUT/last.pt)" if result.stopped_early \
+        else "finished"
+    print(f"{state}: last {result.last_path}, best {result.best_path}")
+    if result.history and "val_minFDE" in result.history[-1]:
+        last = result.history[-1]
+        print(format_report({"devkit": {"count": last["val_samples"], "minADE": last["val_minADE"],
+                                        "minFDE": last["val_minFDE"], "MR": last["val_MR"]}}, "validation:"))
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from predictors.baselines import ConstantVelocity
+    from predictors.comtp.checkpoint import load_pretrained
+    from predictors.comtp.training import evaluate_model, format_report
+    from predictors.data import SampleSet
+    from predictors.metrics import evaluate_predictor
+
+    from coplan.sim.v2x import V2XLinkConfig
+
+    link = None
+    if args.noise or args.delay:
+        link = V2XLinkConfig(delay=args.delay, position_noise=args.noise)
+    data = SampleSet(args.data, args.split, workers=args.workers, link=link, seed=args.seed,
+                     limit=args.limit, progress=not args.no_progress)
+    if not len(data):
+        raise CoplanError(f"no usable {args.split} samples under {args.data}")
+    protocols = ("devkit", "comtp-paper") if args.protocol == "both" else (args.protocol,)
+    perturbed = f" (V2X delay {args.delay:g} s, noise {args.noise:g} m" + \
+        (f"; {data.dropped} samples without delayed intentions left out)" if data.dropped else ")") if link else ""
+    print(f"{len(data)} {args.split} samples from {len(args.data)} root(s){perturbed}")
+    if args.ckpt == "cv":
+        report = {p: evaluate_predictor(ConstantVelocity(6), data, p) for p in protocols}
+        title = "constant velocity"
+    else:
+        predictor = load_pretrained(path=None if args.ckpt == "pretrained" else args.ckpt)
+        report = evaluate_model(predictor, data, protocols=protocols, batch_size=args.batch_size,
+                                others=args.others_future, plans=args.condition, progress=not args.no_progress)
+        title = f"Co-MTP {predictor.config.variant} ({args.ckpt})"
+    print(format_report(report, title))
+    if args.json:
+        from pathlib import Path
+
+        Path(args.json).write_text(json.dumps(report, indent=1, default=float))
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    import time
+    from pathlib import Path
+
+    import numpy as np
+
+    from coplan.api import format_score_table, predictor_label, run_demo, scene_truth_metrics
+    from coplan.resources import demo_manifest
+    from coplan.types import Tag
+    from coplan.viz import hidden_from_vehicle, plot_plan_panels, save_figure
+
+    t0 = time.perf_counter()
+    scene, result, predictor, seconds = run_demo(args.predictor, fresh_weights=args.fresh_weights)
+    m = demo_manifest()
+    sim = m.get("simulation", {})
+    hidden = hidden_from_vehicle(scene)
+    e, f = scene.ego_index, scene.fused
+    n_veh = int((scene.vehicle.valid[:, -1] & (scene.vehicle.tags != Tag.AV)).sum())
+    n_inf = int(scene.infrastructure.valid[:, -1].sum())
+    target = scene.target_indices[0] if len(scene.target_indices) else None
+    print(f"coplan demo: scene {scene.scene_id} (bundled, simulated {sim.get('net', '?')} seed {sim.get('seed', '?')}), "
+          f"predictor {predictor_label(predictor)}")
+    print(f"  ego at ({f.xy[e, -1, 0]:.1f}, {f.xy[e, -1, 1]:.1f}) m, {f.speed[e, -1]:.1f} m/s; {f.num_agents - 1} others "
+          f"fused: the vehicle sees {n_veh}, the infrastructure {n_inf}, hidden from the vehicle {len(hidden)} "
+          f"({', '.join(f.ids[hidden])})")
+    if target is not None:
+        print(f"  target {f.ids[target]}: {'hidden from the vehicle, seen by the infrastructure' if target in hidden else 'seen by the vehicle'}; "
+              f"intentions shared for {0 if scene.infra_prediction is None else len(scene.infra_prediction.agent_ids)} agents")
+    c = result.chosen_index
+    print(f"\n{len(result.total)} candidates; the {min(args.top, len(result.total))} best by total score and the chosen one (*):")
+    print(format_score_table(result, args.top))
+    sol = result.solver
+    traj = result.trajectory.states
+    print(f"\nchosen candidate {c}: total {result.total[c]:.3f}; "
+          + ", ".join(f"{n} {v:.3f}" for n, v in zip(result.metric_names, result.scores[c])))
+    print(f"  refinement: {sol.solver} {sol.status} ({sol.iterations} iterations)"
+          + (f"; fallback: {sol.fallback_reason}" if sol.fallback_reason else ""))
+    truth = scene_truth_metrics(scene, result.trajectory) if scene.future is not None else None
+    print(f"  plan: {np.linalg.norm(np.diff(np.vstack([f.xy[e, -1][None], traj[:, :2]]), axis=0), axis=1).sum():.1f} m "
+          f"in {traj.shape[0] * result.trajectory.dt:.1f} s, end speed {traj[-1, 3]:.1f} m/s, accel "
+          f"{traj[:, 4].min():.2f}..{traj[:, 4].max():.2f} m/s^2")
+    if truth is not None:
+        print(f"  against the others' ground truth: min distance {truth['min_distance_m']:.1f} m "
+              f"({truth['min_distance_agent']}), collision {'YES ' + str(truth['collision_agents']) if truth['collision'] else 'no'}, "
+              f"min TTC {truth['min_ttc_s']:.2f} s")
+    print("  timings [ms]: " + ", ".join(f"{k} {1000 * v:.0f}" for k, v in result.timings.items()))
+    fig = plot_plan_panels(scene, result, radius=args.radius,
+                           title=f"coplan demo: {scene.scene_id}, {predictor_label(predictor)}")
+    out = save_figure(fig, Path(args.out))
+    print(f"\nwrote {out} (load + plan {seconds:.1f} s, total {time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def _cmd_benchmark_closed_loop(args: argparse.Namespace) -> int:
+    import time
+    from pathlib import Path
+
+    from coplan.api import PlanConfig, run_closed_loop_benchmark
+    from coplan.sim.closed_loop import ClosedLoopConfig
+
+    rows = tuple(r.strip() for r in args.rows.split(",") if r.strip())
+    try:
+        delays = tuple(float(d) for d in args.delays.split(",") if d.strip())
+    except ValueError:
+        raise CoplanError(f"--delays: expected comma-separated seconds (e.g. 0,0.5), got {args.delays!r}") from None
+    ckpts = {r: getattr(args, f"ckpt_{r}") for r in ("b", "c", "d") if getattr(args, f"ckpt_{r}")}
+    t0 = time.perf_counter()
+    bench = run_closed_loop_benchmark(args.scenarios, args.seed, rows=rows, delays=delays, workers=args.workers,
+                                      ckpts=ckpts, fresh_weights=args.fresh_weights,
+                                      plan_config=PlanConfig(refine=args.refine),
+                                      closed_loop=ClosedLoopConfig(duration=args.duration,
+                                                                   replan_period=args.replan_period),
+                                      presets=tuple(args.net) if args.net else None, nets_dir=args.nets,
+                                      progress=not args.no_progress)
+    seconds = time.perf_counter() - t0
+    print(bench.markdown())
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "closed_loop.json"
+    blob = bench.as_json()
+    blob["config"]["wall_s"] = seconds
+    path.write_text(json.dumps(blob, indent=1, default=str))
+    print(f"\n{len(bench.records)} episodes in {seconds:.1f} s with {args.workers} worker(s); records in {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="coplan", description=__doc__.split("\n\n")[0])
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)")
@@ -155,6 +315,81 @@ def build_parser() -> argparse.ArgumentParser:
     ren.add_argument("--out", default=None, help="output GIF (default SCENE.gif)")
     ren.add_argument("--stride", type=int, default=2, help="raw frames per GIF frame")
     ren.set_defaults(func=_cmd_render)
+    tr = sub.add_parser("train", help="train Co-MTP on TFD data (simulated or V2X-Seq); torchrun for several processes")
+    tr.add_argument("--config", default="small", choices=("small", "paper"), help="model size preset")
+    tr.add_argument("--variant", default="full", help="ablation variant (predictors.comtp.config.VARIANTS)")
+    tr.add_argument("--data", action="append", required=True, help="TFD root (repeatable); its train/val splits")
+    tr.add_argument("--out", required=True, help="run folder: last.pt, best.pt, metrics.jsonl")
+    tr.add_argument("--epochs", type=int, default=8)
+    tr.add_argument("--batch-size", type=int, default=16)
+    tr.add_argument("--lr", type=float, default=2.5e-3)
+    tr.add_argument("--weight-decay", type=float, default=1e-6)
+    tr.add_argument("--warmup-steps", type=int, default=300)
+    tr.add_argument("--grad-clip", type=float, default=10.0)
+    tr.add_argument("--drop-plan", type=float, default=0.2, help="probability of hiding a sample's ego plan")
+    tr.add_argument("--drop-others", type=float, default=0.2, help="probability of hiding the others' future")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--max-minutes", type=float, default=None, help="stop and save (resumable) after this long")
+    tr.add_argument("--max-steps", type=int, default=None, help="stop and save (resumable) after this many steps")
+    tr.add_argument("--val-samples", type=int, default=1000, help="validation samples per epoch")
+    tr.add_argument("--resume", default=None, help="a last.pt to continue from")
+    tr.add_argument("--workers", type=int, default=1, help="preprocessing processes")
+    tr.add_argument("--loader-workers", type=int, default=0, help="processes building graphs during training")
+    tr.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
+    tr.add_argument("--no-progress", action="store_true")
+    tr.set_defaults(func=_cmd_train)
+
+    ev = sub.add_parser("evaluate", help="minADE / minFDE / MR of a checkpoint (or cv) on TFD data")
+    ev.add_argument("--ckpt", default="pretrained", help="checkpoint path, 'pretrained' (shipped) or 'cv'")
+    ev.add_argument("--data", action="append", required=True, help="TFD root (repeatable)")
+    ev.add_argument("--split", default="val", choices=("train", "val"))
+    ev.add_argument("--protocol", default="both", choices=("devkit", "comtp-paper", "both"))
+    ev.add_argument("--noise", type=float, default=0.0, help="[m] noise on what the infrastructure shares")
+    ev.add_argument("--delay", type=float, default=0.0, help="[s] delay of what the infrastructure shares")
+    ev.add_argument("--others-future", default="scene", choices=("scene", "intentions_only", "ground_truth", "none"),
+                    help="others' future input: stored intentions (else ground truth + 0.2 m), or ...")
+    ev.add_argument("--condition", action="store_true", help="condition on each sample's true ego plan")
+    ev.add_argument("--limit", type=int, default=None, help="only the first N scenes per root")
+    ev.add_argument("--batch-size", type=int, default=32)
+    ev.add_argument("--seed", type=int, default=0, help="seeds the V2X perturbation")
+    ev.add_argument("--workers", type=int, default=1)
+    ev.add_argument("--json", default=None, help="also write the report to this JSON file")
+    ev.add_argument("--no-progress", action="store_true")
+    ev.set_defaults(func=_cmd_evaluate)
+    demo = sub.add_parser("demo", help="plan the bundled intersection scene and draw it (both views, hidden agents, "
+                                       "candidates by score, conditioned predictions)")
+    demo.add_argument("--out", default="demo.png", help="output PNG (default demo.png)")
+    demo.add_argument("--predictor", default="comtp", choices=("comtp", "cv"),
+                      help="comtp: the shipped Co-MTP checkpoint (default); cv: constant velocity")
+    demo.add_argument("--fresh-weights", action="store_true",
+                      help="with --predictor comtp: an UNTRAINED small Co-MTP (plumbing checks only)")
+    demo.add_argument("--top", type=int, default=5, help="candidate rows printed (plus the chosen one)")
+    demo.add_argument("--radius", type=float, default=45.0, help="[m] half-size of the view around the ego")
+    demo.set_defaults(func=_cmd_demo)
+    bench = sub.add_parser("benchmark", help="benchmarks that print figures")
+    bench_sub = bench.add_subparsers(dest="benchmark_command", required=True)
+    cl = bench_sub.add_parser("closed-loop", help="planner rows driving the ego in the reactive SUMO co-simulation "
+                                                  "(held-out seeds), with and without a V2X delay")
+    cl.add_argument("--scenarios", type=int, required=True, help="scenarios (each runs every row x delay)")
+    cl.add_argument("--seed", type=int, default=0, help="benchmark seed; scenario seeds derive from it")
+    cl.add_argument("--workers", type=int, default=1, help="processes, one SUMO instance each")
+    cl.add_argument("--out", default="closed-loop-benchmark", help="folder for closed_loop.json")
+    cl.add_argument("--rows", default="a,b,c,d,e", help="rows a-e (comma-separated; see the printed legend)")
+    cl.add_argument("--delays", default="0,0.5", help="[s] V2X delays, comma-separated")
+    cl.add_argument("--net", action="append", choices=("signalised_4way", "priority_4way", "t_junction"),
+                    help="presets round-robin (repeatable; default all three)")
+    for r in ("b", "c", "d"):
+        cl.add_argument(f"--ckpt-{r}", default=None, metavar="PATH",
+                        help=f"Co-MTP checkpoint of row {r} (default: the shipped one)")
+    cl.add_argument("--fresh-weights", action="store_true",
+                    help="rows b/c/d without a checkpoint: an UNTRAINED small Co-MTP (plumbing checks only)")
+    cl.add_argument("--duration", type=float, default=15.0, help="[s] longest episode after the hand-over")
+    cl.add_argument("--replan-period", type=float, default=0.5, help="[s] between planner calls (plan held between)")
+    cl.add_argument("--refine", default="osqp", choices=("osqp", "casadi", "none"),
+                    help="the planner's refinement stage (PlanConfig.refine) for rows a-d")
+    cl.add_argument("--nets", default=None, help="folder the presets are built in (default $TMPDIR/coplan-nets)")
+    cl.add_argument("--no-progress", action="store_true")
+    cl.set_defaults(func=_cmd_benchmark_closed_loop)
     return parser
 
 

@@ -40,12 +40,18 @@ Differences from nuPlan, on purpose:
   ego's fault) is the caller's ``ego_in_lane`` mask; the scorer derives it from the
   route corridor.
 
-Speed: the pair tests run block by block over the candidates (temporaries stay in cache);
-ego-to-agent offsets and agent velocities are float64 differences stored as float32
-(sub-millimetre within a kilometre); only pairs whose bounding circles meet (collisions)
-or whose centres come within reach under their relative velocity (TTC) reach the
-oriented-box test. Use :func:`prepare_agents` once and pass the ``AgentForecast`` to
-several metrics, or :func:`interaction_metrics` for collisions and TTC in one pass.
+Speed (``_interactions``): candidates are grouped by path length and, per group, a
+conservative bounding-box prefilter keeps only the (agent, mode, step) elements some
+candidate of the group can reach within the TTC horizon (typically 5-15% of the dense
+[C,A,K,F] pairs at a 30-agent intersection); a prediction repeated for every candidate
+(constant velocity) is stored once. Ego-to-agent offsets and agent velocities are float64
+differences stored as float32 (sub-millimetre within a kilometre); only pairs whose bounding
+circles meet (collisions) or whose centres come within reach under their relative velocity
+(TTC) reach the oriented-box test. Every number is computed element by element as a dense
+pass would, so the results do not depend on the grouping (``tests/planners/
+test_interaction_reference.py`` compares against the dense implementation's stored
+outputs). Use :func:`prepare_agents` once and pass the ``AgentForecast`` to several
+metrics, or :func:`interaction_metrics` for collisions and TTC in one pass.
 """
 from __future__ import annotations
 
@@ -103,11 +109,12 @@ def _size(name: str, size, shape: tuple) -> np.ndarray:
 
 
 def check_prediction(prediction: Prediction, num_candidates: int, num_steps: int, dt: float | None = None,
-                     where: str = "prediction") -> tuple[np.ndarray, np.ndarray]:
+                     where: str = "prediction", *, scan_finite: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Trajectories [C',A,K,F,2] and probabilities [C',A,K] (C' = C or 1) of a checked prediction.
 
     Raises ``ShapeError`` on a wrong batch or horizon, a different dt, or any NaN / inf
-    (naming the first offending candidate, agent, mode and step).
+    (naming the first offending candidate, agent, mode and step). ``scan_finite=False`` skips
+    the NaN / inf scan for a prediction that already passed ``Prediction.validate``.
     """
     tr = np.asarray(prediction.trajectories, dtype=np.float64)
     pr = np.asarray(prediction.probabilities, dtype=np.float64)
@@ -125,7 +132,7 @@ def check_prediction(prediction: Prediction, num_candidates: int, num_steps: int
     if dt is not None and abs(float(prediction.dt) - dt) > 1e-9:
         raise ShapeError(f"{where}.dt is {prediction.dt} s, expected {dt} s like the ego's plan")
     for name, arr, axes in (("trajectories", tr, "candidate, agent, mode, step, xy"),
-                            ("probabilities", pr, "candidate, agent, mode")):
+                            ("probabilities", pr, "candidate, agent, mode")) if scan_finite else ():
         bad = ~np.isfinite(arr)
         if bad.any():
             idx = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -158,6 +165,7 @@ class AgentForecast:
         self.explicit_heading = agent_headings
         self.min_step = float(min_step)
         self._velocity: tuple[np.ndarray, np.ndarray] | None = None
+        self._speed_max: np.ndarray | None = None
 
     @property
     def num_agents(self) -> int:
@@ -180,20 +188,30 @@ class AgentForecast:
     def velocity(self) -> tuple[np.ndarray, np.ndarray]:
         """vx, vy [C',A,K,F] [m/s] float32: backward differences (cached)."""
         if self._velocity is None:
-            tr = self.xy
-            known = np.isfinite(self.initial_xy).all(axis=-1)[None, :, None]  # [1,A,1]
-            out = []
-            for axis in (0, 1):
-                p = tr[..., axis]
-                v = np.empty(p.shape, dtype=np.float32)
-                np.subtract(p[..., 1:], p[..., :-1], out=v[..., 1:], casting="same_kind")
-                first = p[..., 0] - np.nan_to_num(self.initial_xy[None, :, None, axis])
-                fwd = p[..., 1] - p[..., 0] if p.shape[-1] > 1 else np.zeros_like(first)
-                v[..., 0] = np.where(known, first, fwd)
-                v *= np.float32(1.0 / self.dt)
-                out.append(v)
-            self._velocity = (out[0], out[1])
+            tr = self.xy  # [C',A,K,F,2]
+            known = np.isfinite(self.initial_xy).all(axis=-1)[None, :, None, None]  # [1,A,1,1]
+            v = np.empty(tr.shape, dtype=np.float32)  # both axes in one pass (contiguous, not strided per axis)
+            np.subtract(tr[..., 1:, :], tr[..., :-1, :], out=v[..., 1:, :], casting="same_kind")
+            first = tr[..., 0, :] - np.nan_to_num(self.initial_xy)[None, :, None, :]
+            fwd = tr[..., 1, :] - tr[..., 0, :] if tr.shape[-2] > 1 else np.zeros_like(first)
+            v[..., 0, :] = np.where(known, first, fwd)
+            v *= np.float32(1.0 / self.dt)
+            self._velocity = (v[..., 0], v[..., 1])
         return self._velocity
+
+    def speed_bound(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """[A,K,F] float64 largest speed [m/s] of each mode step over the candidates ``rows`` (all: None)."""
+        if rows is None and self._speed_max is not None:
+            return self._speed_max
+        vx, vy = self.velocity()
+        if rows is not None:
+            vx, vy = vx[rows], vy[rows]
+        v2 = vx * vx
+        v2 += vy * vy  # float32: the prefilter's margin covers the rounding
+        out = np.sqrt(v2.max(axis=0).astype(np.float64))
+        if rows is None:
+            self._speed_max = out
+        return out
 
     def velocity_at(self, c, a, k, f) -> np.ndarray:
         """[M,2] velocity [m/s] at step f of each (candidate, agent, mode, step)."""
@@ -272,7 +290,18 @@ def prepare_agents(prediction: Prediction, agent_sizes, *, num_candidates: int |
         if not np.all(np.isfinite(explicit)):
             raise ShapeError("agent_headings has non-finite values")
         explicit = np.broadcast_to(explicit, tr.shape[:4])
+    elif tr.shape[0] > 1 and _same_for_every_candidate(tr, pr):
+        tr, pr = tr[:1], pr[:1]  # e.g. constant velocity repeated C times: the metrics broadcast one copy
     return AgentForecast(tr, pr, sizes, prediction.dt, p0, h0, explicit, min_step)
+
+
+def _same_for_every_candidate(tr: np.ndarray, pr: np.ndarray) -> bool:
+    """Whether a conditioned prediction [C,A,K,F,2] / [C,A,K] is one prediction repeated (exact equality)."""
+    if tr.strides[0] == 0 and pr.strides[0] == 0:  # a broadcast view
+        return True
+    if not (np.array_equal(tr[-1], tr[0]) and np.array_equal(pr[-1], pr[0])):  # cheap rejection first
+        return False
+    return bool((tr == tr[:1]).all() and (pr == pr[:1]).all())
 
 
 def _overlap(dx, dy, u1x, u1y, l1, w1, u2x, u2y, l2, w2) -> np.ndarray:
@@ -417,89 +446,239 @@ class CollisionResult:
     probabilities: np.ndarray
 
 
-def _pair_offsets(e: np.ndarray, ag: AgentForecast) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Agent centre minus ego centre [C,A,K,F] (x, y) and its squared length, for every pair and step."""
-    shape = np.broadcast_shapes(ag.xy.shape[:-1], (e.shape[0], 1, 1, e.shape[1]))
-    dx = np.empty(shape, dtype=np.float32)  # float64 differences stored as float32: cm-exact within km
-    dy = np.empty(shape, dtype=np.float32)
-    np.subtract(ag.xy[..., 0], e[:, None, None, :, PlanState.X], out=dx, casting="same_kind")
-    np.subtract(ag.xy[..., 1], e[:, None, None, :, PlanState.Y], out=dy, casting="same_kind")
-    d2 = dx * dx
-    d2 += dy * dy
-    return dx, dy, d2
-
-
 def _ego_units(e: np.ndarray) -> np.ndarray:
     h = e[..., PlanState.HEADING]
     return np.stack([np.cos(h), np.sin(h)], axis=-1)
 
 
-def _collisions(e: np.ndarray, half_e: np.ndarray, ag: AgentForecast, dx: np.ndarray, dy: np.ndarray,
-                d2: np.ndarray, ego_in_lane: np.ndarray, ego_stopped: float, track_stopped: float):
-    c_n = e.shape[0]
+_PAIR_BUDGET = 600_000  # (candidate, surviving agent step) pairs per chunk: bounds the temporaries
+_GROUP_SIZE = 24  # candidates per group of similar progress: each group gets its own prefilter
+_PREFILTER_MARGIN = 0.5  # [m] slack of the prefilter over the float32 rounding of the pair tests
+
+
+def _survivors(e: np.ndarray, half_e: np.ndarray, ag: AgentForecast, rows: np.ndarray,
+               reach_time: float) -> np.ndarray:
+    """[A,K,F] bool: the (agent, mode, step) elements that can interact with one of the candidates ``rows``.
+
+    Conservative: an element is dropped only when its centre stays farther from every
+    candidate's centre than both boxes' circumradii (no overlap, so no collision) plus what
+    the two can close in ``reach_time`` [s] at the fastest candidate's speed of that step and
+    the mode's own speed (no closest approach within reach under the TTC projection). The test
+    runs on bounding boxes -- the candidates' centres at each step against the mode's
+    positions over those candidates -- so it costs O(C F + A K F) per group, not O(C A K F).
+    """
+    xy = e[rows, :, :2]
+    lo_e, hi_e = xy.min(axis=0), xy.max(axis=0)  # [F,2]
+    if ag.xy.shape[0] == 1:
+        lo_a = hi_a = ag.xy[0]  # [A,K,F,2]
+    else:
+        axy = ag.xy[rows]
+        lo_a, hi_a = axy.min(axis=0), axy.max(axis=0)
+    gap = np.maximum(np.maximum(lo_a - hi_e, lo_e - hi_a), 0.0)
+    dist = np.sqrt(gap[..., 0] ** 2 + gap[..., 1] ** 2)
+    reach = (float(np.hypot(*half_e)) + np.hypot(ag.half[:, 0], ag.half[:, 1]) + _PREFILTER_MARGIN)[:, None, None]
+    if reach_time > 0.0:
+        v_a = ag.speed_bound() if ag.xy.shape[0] == 1 else ag.speed_bound(rows)  # [A,K,F]
+        v_e = np.abs(e[rows, :, PlanState.SPEED]).max(axis=0)  # [F]
+        reach = reach + (v_e + v_a) * (reach_time * (1.0 + 1e-3))
+    return dist <= reach
+
+
+def _directions_at(ag: AgentForecast, c: np.ndarray, a: np.ndarray, k: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """[N,2] unit heading of the agent at (candidate, agent, mode, step): ``directions`` of each distinct row once."""
     a_n, k_n = ag.xy.shape[1:3]
-    exy, eu = e[..., :2], _ego_units(e)
-    r_e = float(np.hypot(*half_e))
-    r_a = np.hypot(ag.half[:, 0], ag.half[:, 1])  # [A]
-    near = d2 <= ((r_e + r_a) ** 2)[None, :, None, None]  # bounding circles touch
-    first_step = np.full((c_n, a_n, k_n), -1, dtype=np.int64)
-    ctype = np.full((c_n, a_n, k_n), NO_COLLISION, dtype=np.int8)
-    triples = np.argwhere(near.any(axis=-1))
-    if triples.size:
-        c, a, k = triples.T
-        u = ag.directions(c, a, k)  # [M,F,2]
-        m_i, f_i = np.nonzero(near[c, a, k])
-        ci, ai, ki = c[m_i], a[m_i], k[m_i]
-        hit = _overlap(dx[ci, ai, ki, f_i], dy[ci, ai, ki, f_i], eu[ci, f_i, 0], eu[ci, f_i, 1], half_e[0],
-                       half_e[1], u[m_i, f_i, 0], u[m_i, f_i, 1], ag.half[ai, 0], ag.half[ai, 1])
-        hit_m = np.zeros((c.size, e.shape[1]), dtype=bool)
-        hit_m[m_i[hit], f_i[hit]] = True
-        any_hit = hit_m.any(axis=1)
-        rows = np.flatnonzero(any_hit)
-        if rows.size:
-            ff = np.argmax(hit_m[rows], axis=1)
-            cc, aa, kk = c[rows], a[rows], k[rows]
-            first_step[cc, aa, kk] = ff
-            agent_xy = ag.xy[ag._cp(cc), aa, kk, ff]
-            ego_speed = e[cc, ff, PlanState.SPEED]
-            track_speed = np.hypot(*ag.velocity_at(cc, aa, kk, ff).T)
-            angle = _relative_angle(exy[cc, ff], eu[cc, ff], REAR_AXLE_FRACTION * 2.0 * half_e[0], agent_xy)
-            # the front bumper as a zero-length box on the front edge: segment-vs-box by the same SAT
-            front = exy[cc, ff] + half_e[0] * eu[cc, ff]
-            bumper = _overlap(agent_xy[:, 0] - front[:, 0], agent_xy[:, 1] - front[:, 1], eu[cc, ff, 0],
-                              eu[cc, ff, 1], 0.0, half_e[1], u[rows, ff, 0], u[rows, ff, 1], ag.half[aa, 0],
-                              ag.half[aa, 1])
-            kind = np.select([ego_speed <= ego_stopped, track_speed <= track_stopped, angle > BEHIND_ANGLE, bumper],
-                             [CollisionType.STOPPED_EGO, CollisionType.STOPPED_TRACK, CollisionType.ACTIVE_REAR,
-                              CollisionType.ACTIVE_FRONT], CollisionType.ACTIVE_LATERAL)
-            ctype[cc, aa, kk] = kind
-    collides = first_step >= 0
-    step_idx = np.maximum(first_step, 0)
-    in_lane = np.take_along_axis(ego_in_lane, step_idx.reshape(c_n, -1), axis=1).reshape(step_idx.shape)
-    at_fault = collides & ((ctype == CollisionType.STOPPED_TRACK) | (ctype == CollisionType.ACTIVE_FRONT)
-                           | ((ctype == CollisionType.ACTIVE_LATERAL) & ~in_lane))
-    return collides, first_step, ctype, at_fault
+    key = (ag._cp(c) * a_n + a) * k_n + k
+    rows, inverse = np.unique(key, return_inverse=True)
+    rc, rest = np.divmod(rows, a_n * k_n)
+    ra, rk = np.divmod(rest, k_n)
+    return ag.directions(rc, ra, rk)[inverse, f]
 
 
-_BLOCK_PAIRS = 65_536  # candidate blocks of about this many (agent, mode, step) pairs keep temporaries in cache
+def _candidate_groups(e: np.ndarray) -> list[np.ndarray]:
+    """Candidates in groups of similar path length (sorted): tight per-group bounding boxes for the prefilter."""
+    c_n = e.shape[0]
+    if c_n <= _GROUP_SIZE:
+        return [np.arange(c_n)]
+    step = np.diff(e[..., :2], axis=1)
+    length = np.sqrt((step ** 2).sum(-1)).sum(-1)  # [C] [m]
+    return np.array_split(np.argsort(length, kind="stable"), int(np.ceil(c_n / _GROUP_SIZE)))
 
 
-def _run_blocks(e, half_e, ag: AgentForecast, lane, inter, taus, with_ttc: bool, ego_stopped: float,
-                track_stopped: float, ttc_stopped: float):
-    """Collisions (and TTC) block by block over the candidates; results concatenated over C."""
-    per = max(1, ag.xy.shape[1] * ag.xy.shape[2] * ag.xy.shape[3])
-    size = max(1, _BLOCK_PAIRS // per)
-    parts, ttcs = [], []
-    for c0 in range(0, e.shape[0], size):
-        sl = slice(c0, c0 + size)
-        eb, agb = e[sl], ag.block(sl)
-        dx, dy, d2 = _pair_offsets(eb, agb)
-        p = _collisions(eb, half_e, agb, dx, dy, d2, lane[sl], ego_stopped, track_stopped)
-        parts.append(p)
-        if with_ttc:
-            ttcs.append(_ttc(eb, half_e, agb, dx, dy, d2, lane[sl], inter[sl], p[1], p[3], taus, ttc_stopped))
-    merged = tuple(np.concatenate([p[i] for p in parts]) for i in range(4))
-    return merged, (np.concatenate(ttcs) if with_ttc else None)
+def _interactions(e: np.ndarray, half_e: np.ndarray, ag: AgentForecast, lane: np.ndarray, inter: np.ndarray,
+                  taus: np.ndarray, *, with_collisions: bool = True, with_ttc: bool = True,
+                  ego_stopped: float = EGO_STOPPED_SPEED, track_stopped: float = TRACK_STOPPED_SPEED,
+                  ttc_stopped: float = TRACK_STOPPED_SPEED, collisions: tuple | None = None):
+    """Collisions and TTC of plans e [C,F,6] against a forecast, on the element pairs that can interact.
+
+    1. candidates are grouped by path length; per group, :func:`_survivors` keeps the
+       (agent, mode, step) elements some candidate of the group can reach;
+    2. the ego-to-agent offsets of every (candidate, survivor) pair of the group (float64
+       differences stored as float32: sub-millimetre within a kilometre);
+    3. collisions: pairs whose bounding circles meet get the oriented-box test; the first
+       overlapping step of each (candidate, agent, mode) is classified (nuPlan's rules);
+    4. TTC: pairs whose centres come within reach under their relative velocity within the
+       projection horizon, not yet collided and relevant (ahead, or not behind in a junction /
+       outside the lane) get the oriented-box test at each projection time.
+
+    Every number is computed element by element with the same operations as a dense pass over
+    [C,A,K,F] would use, so the results do not depend on the grouping or the prefilter (which
+    only drops elements that provably fail both tests).
+
+    Returns (collides, first_step, collision_type, at_fault) [C,A,K] (None without
+    ``with_collisions``) and ttc [C,A,K] (None without ``with_ttc``). ``collisions``: the
+    (first_step, at_fault) of a previous collision pass, used by TTC instead of computing them.
+    """
+    c_n, f_n = e.shape[:2]
+    a_n, k_n = ag.xy.shape[1:3]
+    own = collisions is None and with_collisions
+    if collisions is None:
+        first_step = np.full((c_n, a_n, k_n), -1, dtype=np.int64)
+        ctype = np.full((c_n, a_n, k_n), NO_COLLISION, dtype=np.int8)
+    else:
+        first_step, at_fault = collisions
+    do_ttc = with_ttc and taus.size > 0
+    ttc = np.full((c_n, a_n, k_n), np.inf) if with_ttc else None
+    t_max = float(taus[-1]) if do_ttc else 0.0
+    if c_n and a_n and k_n and f_n and (own or do_ttc):
+        eu = _ego_units(e)
+        r_e = float(np.hypot(*half_e))
+        reach2_all = (r_e + np.hypot(ag.half[:, 0], ag.half[:, 1])) ** 2  # [A] bounding circles touch
+        shared = ag.xy.shape[0] == 1
+        for group in _candidate_groups(e):
+            sa, sk, sf = np.nonzero(_survivors(e, half_e, ag, group, t_max))
+            if not sa.size:
+                continue
+            reach2 = reach2_all[sa]
+            per = max(1, _PAIR_BUDGET // sa.size)
+            for g0 in range(0, group.size, per):
+                rows = group[g0:g0 + per]
+                axy = ag.xy[0, sa, sk, sf] if shared else ag.xy[rows[:, None], sa, sk, sf]  # [M,2] / [Cb,M,2]
+                eb = e[rows]
+                dx = np.empty((rows.size, sa.size), dtype=np.float32)
+                dy = np.empty((rows.size, sa.size), dtype=np.float32)
+                np.subtract(axy[..., 0], eb[:, sf, PlanState.X], out=dx, casting="same_kind")
+                np.subtract(axy[..., 1], eb[:, sf, PlanState.Y], out=dy, casting="same_kind")
+                d2 = dx * dx
+                d2 += dy * dy
+                if own:
+                    _pairs_collisions(e, half_e, eu, ag, rows, d2 <= reach2, dx, dy, sa, sk, sf, first_step, ctype,
+                                      ego_stopped, track_stopped)
+                if do_ttc:
+                    _pairs_ttc(e, half_e, eu, ag, rows, shared, dx, dy, d2, reach2, sa, sk, sf, lane, inter,
+                               first_step, taus, ttc_stopped, ttc)
+    parts = None
+    if own:
+        collides = first_step >= 0
+        step_idx = np.maximum(first_step, 0)
+        in_lane = np.take_along_axis(lane, step_idx.reshape(c_n, -1), axis=1).reshape(step_idx.shape)
+        at_fault = collides & ((ctype == CollisionType.STOPPED_TRACK) | (ctype == CollisionType.ACTIVE_FRONT)
+                               | ((ctype == CollisionType.ACTIVE_LATERAL) & ~in_lane))
+        parts = (collides, first_step, ctype, at_fault)
+    if with_ttc and (own or collisions is not None):
+        ttc = np.where(at_fault, 0.0, ttc)
+    return parts, ttc
+
+
+def _pairs_collisions(e, half_e, eu, ag: AgentForecast, rows: np.ndarray, near, dx, dy, sa, sk, sf, first_step,
+                      ctype, ego_stopped: float, track_stopped: float) -> None:
+    """Oriented-box collisions of the near pairs of the candidates ``rows``; fills first_step / ctype in place."""
+    ci, mi = np.nonzero(near)
+    if not ci.size:
+        return
+    c, a, k, f = rows[ci], sa[mi], sk[mi], sf[mi]
+    u = _directions_at(ag, c, a, k, f)  # [N,2]
+    hit = _overlap(dx[ci, mi], dy[ci, mi], eu[c, f, 0], eu[c, f, 1], half_e[0], half_e[1], u[:, 0], u[:, 1],
+                   ag.half[a, 0], ag.half[a, 1])
+    h = np.flatnonzero(hit)
+    if not h.size:
+        return
+    # pairs come ordered by candidate row, then agent, mode, step: a triple's first hit is its first step
+    _, first = np.unique((c[h] * ag.xy.shape[1] + a[h]) * ag.xy.shape[2] + k[h], return_index=True)
+    sel = h[first]
+    cc, aa, kk, ff, uu = c[sel], a[sel], k[sel], f[sel], u[sel]
+    first_step[cc, aa, kk] = ff
+    exy = e[cc, ff, :2]
+    eu_h = eu[cc, ff]
+    agent_xy = ag.xy[ag._cp(cc), aa, kk, ff]
+    ego_speed = e[cc, ff, PlanState.SPEED]
+    track_speed = np.hypot(*ag.velocity_at(cc, aa, kk, ff).T)
+    angle = _relative_angle(exy, eu_h, REAR_AXLE_FRACTION * 2.0 * half_e[0], agent_xy)
+    # the front bumper as a zero-length box on the front edge: segment-vs-box by the same SAT
+    front = exy + half_e[0] * eu_h
+    bumper = _overlap(agent_xy[:, 0] - front[:, 0], agent_xy[:, 1] - front[:, 1], eu_h[:, 0], eu_h[:, 1], 0.0,
+                      half_e[1], uu[:, 0], uu[:, 1], ag.half[aa, 0], ag.half[aa, 1])
+    ctype[cc, aa, kk] = np.select(
+        [ego_speed <= ego_stopped, track_speed <= track_stopped, angle > BEHIND_ANGLE, bumper],
+        [CollisionType.STOPPED_EGO, CollisionType.STOPPED_TRACK, CollisionType.ACTIVE_REAR, CollisionType.ACTIVE_FRONT],
+        CollisionType.ACTIVE_LATERAL)
+
+
+def _pairs_ttc(e, half_e, eu, ag: AgentForecast, rows: np.ndarray, shared: bool, dx, dy, d2, reach2, sa, sk, sf,
+               lane, inter, first_step, taus, stopped: float, ttc) -> None:
+    """nuPlan TTC of the pairs of the candidates ``rows``; lowers ttc [C,A,K] in place."""
+    t_max = float(taus[-1])
+    ego_speed = e[rows, :, PlanState.SPEED]  # [Cb,F]
+    # 0. a cheap bound first: the centres cannot close faster than the sum of the two speeds
+    v_a = (ag.speed_bound() if shared else ag.speed_bound(rows))[sa, sk, sf]  # [M]
+    reach = np.sqrt(reach2) + _PREFILTER_MARGIN + (np.abs(ego_speed)[:, sf] + v_a) * (t_max * (1.0 + 1e-3))
+    ci, mi = np.nonzero(d2 <= reach * reach)
+    if not ci.size:
+        return
+    c, f = rows[ci], sf[mi]
+    vx, vy = ag.velocity()
+    cv = 0 if shared else c
+    speed = e[c, f, PlanState.SPEED]
+    # 1. closest approach of the centres under their relative velocity within the horizon
+    rvx = vx[cv, sa[mi], sk[mi], f] - (eu[c, f, 0] * speed).astype(np.float32)
+    rvy = vy[cv, sa[mi], sk[mi], f] - (eu[c, f, 1] * speed).astype(np.float32)
+    pdx, pdy = dx[ci, mi], dy[ci, mi]
+    vv = rvx * rvx
+    vv += rvy * rvy
+    np.maximum(vv, 1e-12, out=vv)
+    t_star = pdx * rvx
+    t_star += pdy * rvy
+    t_star /= vv
+    np.negative(t_star, out=t_star)
+    np.minimum(np.maximum(t_star, 0.0, out=t_star), t_max, out=t_star)  # time of closest approach
+    cx = rvx * t_star
+    cx += pdx
+    cy = rvy * t_star
+    cy += pdy
+    cx *= cx
+    cy *= cy
+    cx += cy
+    close = cx <= reach2[mi]
+    close &= speed > stopped  # the ego moves
+    keep = np.flatnonzero(close)
+    ci, mi, rvx, rvy = ci[keep], mi[keep], rvx[keep], rvy[keep]
+    c, a, k, f = rows[ci], sa[mi], sk[mi], sf[mi]
+    # 2. the mode has not collided yet (it is dropped from its collision step on)
+    fs = first_step[c, a, k]
+    keep = (fs < 0) | (f < fs)
+    ci, mi, c, a, k, f = ci[keep], mi[keep], c[keep], a[keep], k[keep], f[keep]
+    if not ci.size:
+        return
+    rel_v = np.stack([rvx[keep], rvy[keep]], axis=-1)
+    # 3. nuPlan's relevance: ahead, or not behind while in an intersection / outside the lane
+    agent_xy = ag.xy[ag._cp(c), a, k, f]
+    angle = _relative_angle(e[c, f, :2], eu[c, f], REAR_AXLE_FRACTION * 2.0 * half_e[0], agent_xy)
+    keep = (angle < AHEAD_ANGLE) | ((inter[c, f] | ~lane[c, f]) & (angle <= BEHIND_ANGLE))
+    ci, mi, c, a, k, f, rel_v = ci[keep], mi[keep], c[keep], a[keep], k[keep], f[keep], rel_v[keep]
+    if not ci.size:
+        return
+    # 4. oriented boxes at each projection time
+    u = _directions_at(ag, c, a, k, f)  # [N,2]
+    pdx, pdy = dx[ci, mi], dy[ci, mi]
+    first_hit = np.full(ci.size, np.inf)
+    step = max(1, _CHUNK // taus.size)
+    for s0 in range(0, ci.size, step):
+        sl = slice(s0, s0 + step)
+        ddx = pdx[sl, None] + rel_v[sl, 0, None] * taus
+        ddy = pdy[sl, None] + rel_v[sl, 1, None] * taus
+        hit = _overlap(ddx, ddy, eu[c[sl], f[sl], 0, None], eu[c[sl], f[sl], 1, None], half_e[0], half_e[1],
+                       u[sl, 0, None], u[sl, 1, None], ag.half[a[sl], 0, None], ag.half[a[sl], 1, None])
+        first_hit[sl] = np.where(hit.any(axis=1), taus[np.argmax(hit, axis=1)], np.inf)
+    np.minimum.at(ttc, (c, a, k), first_hit)
 
 
 def _collision_result(ag: AgentForecast, collides, first_step, ctype, at_fault) -> CollisionResult:
@@ -570,8 +749,8 @@ def collision_probability(ego_states, ego_size, prediction: Prediction | AgentFo
     e, batched, half_e, ag = _inputs(ego_states, ego_size, prediction, agent_sizes, agent_headings, initial_xy,
                                      initial_headings, min_step)
     lane = _mask(ego_in_lane, e.shape[:2], batched, True, "ego_in_lane")
-    parts, _ = _run_blocks(e, half_e, ag, lane, lane, np.zeros(0), False, ego_stopped_speed, track_stopped_speed,
-                           TRACK_STOPPED_SPEED)
+    parts, _ = _interactions(e, half_e, ag, lane, lane, np.zeros(0), with_ttc=False, ego_stopped=ego_stopped_speed,
+                             track_stopped=track_stopped_speed)
     return _unbatch(_collision_result(ag, *parts), batched)
 
 
@@ -599,73 +778,6 @@ class TTCResult:
     min_ttc: np.ndarray
     violates: np.ndarray
     min_ttc_any: np.ndarray
-
-
-def _ttc(e, half_e, ag: AgentForecast, dx, dy, d2, lane, inter, first_step, at_fault, taus, stopped) -> np.ndarray:
-    c_n, f_n = e.shape[:2]
-    a_n, k_n = ag.xy.shape[1:3]
-    ttc = np.full((c_n, a_n, k_n), np.inf)
-    if taus.size and a_n and k_n:
-        t_max = float(taus[-1])
-        exy, eu = e[..., :2], _ego_units(e)
-        ego_speed = e[..., PlanState.SPEED]
-        r_e = float(np.hypot(*half_e))
-        r_a = np.hypot(ag.half[:, 0], ag.half[:, 1])
-        # 1. closest approach of the centres under their relative velocity within the horizon
-        #    (on the full arrays: cheaper than gathering a large set of survivors)
-        vx, vy = ag.velocity()
-        rvx = vx - (eu[..., 0] * ego_speed).astype(np.float32)[:, None, None, :]
-        rvy = vy - (eu[..., 1] * ego_speed).astype(np.float32)[:, None, None, :]
-        vv = rvx * rvx
-        vv += rvy * rvy
-        np.maximum(vv, 1e-12, out=vv)
-        t_star = dx * rvx
-        t_star += dy * rvy
-        t_star /= vv
-        np.negative(t_star, out=t_star)
-        np.minimum(np.maximum(t_star, 0.0, out=t_star), t_max, out=t_star)  # time of closest approach
-        cx = rvx * t_star
-        cx += dx
-        cy = rvy * t_star
-        cy += dy
-        cx *= cx
-        cy *= cy
-        cx += cy
-        close = cx <= ((r_e + r_a) ** 2)[None, :, None, None]
-        close &= (ego_speed > stopped)[:, None, None, :]  # the ego moves
-        ci, ai, ki, fi = np.nonzero(close)
-        # 2. the mode has not collided yet (it is dropped from its collision step on)
-        fs = first_step[ci, ai, ki]
-        keep = (fs < 0) | (fi < fs)
-        ci, ai, ki, fi = ci[keep], ai[keep], ki[keep], fi[keep]
-        rel_v = np.stack([rvx[ci, ai, ki, fi], rvy[ci, ai, ki, fi]], axis=-1)
-        # 3. nuPlan's relevance: ahead, or not behind while in an intersection / outside the lane
-        if ci.size:
-            agent_xy = ag.xy[ag._cp(ci), ai, ki, fi]
-            angle = _relative_angle(exy[ci, fi], eu[ci, fi], REAR_AXLE_FRACTION * 2.0 * half_e[0], agent_xy)
-            keep = (angle < AHEAD_ANGLE) | ((inter[ci, fi] | ~lane[ci, fi]) & (angle <= BEHIND_ANGLE))
-            ci, ai, ki, fi, rel_v = ci[keep], ai[keep], ki[keep], fi[keep], rel_v[keep]
-        # 4. oriented boxes at each projection time
-        if ci.size:
-            flat = (ci * a_n + ai) * k_n + ki
-            present = np.zeros(c_n * a_n * k_n, dtype=bool)
-            present[flat] = True
-            lut = np.cumsum(present) - 1
-            tc, rem = np.divmod(np.flatnonzero(present), a_n * k_n)
-            ta, tk = np.divmod(rem, k_n)
-            u = ag.directions(tc, ta, tk)[lut[flat], fi]  # [M,2]
-            first_hit = np.full(ci.size, np.inf)
-            chunk = max(1, _CHUNK // taus.size)
-            for s0 in range(0, ci.size, chunk):
-                sl = slice(s0, s0 + chunk)
-                ddx = dx[ci[sl], ai[sl], ki[sl], fi[sl], None] + rel_v[sl, 0, None] * taus
-                ddy = dy[ci[sl], ai[sl], ki[sl], fi[sl], None] + rel_v[sl, 1, None] * taus
-                hit = _overlap(ddx, ddy, eu[ci[sl], fi[sl], 0, None], eu[ci[sl], fi[sl], 1, None], half_e[0],
-                               half_e[1], u[sl, 0, None], u[sl, 1, None], ag.half[ai[sl], 0, None],
-                               ag.half[ai[sl], 1, None])
-                first_hit[sl] = np.where(hit.any(axis=1), taus[np.argmax(hit, axis=1)], np.inf)
-            np.minimum.at(ttc, (ci, ai, ki), first_hit)
-    return np.where(at_fault, 0.0, ttc)
 
 
 def _ttc_result(ag: AgentForecast, ttc: np.ndarray, threshold: float) -> TTCResult:
@@ -712,22 +824,11 @@ def time_to_collision(ego_states, ego_size, prediction: Prediction | AgentForeca
     lane = _mask(ego_in_lane, e.shape[:2], batched, True, "ego_in_lane")
     inter = _mask(ego_in_intersection, e.shape[:2], batched, False, "ego_in_intersection")
     taus = _taus(horizon, step, threshold)
-    if collisions is None:
-        _, ttc = _run_blocks(e, half_e, ag, lane, inter, taus, True, EGO_STOPPED_SPEED, TRACK_STOPPED_SPEED,
-                             stopped_speed)
-    else:
+    given = None
+    if collisions is not None:
         first_step = np.asarray(collisions.first_step).reshape(e.shape[0], ag.num_agents, -1)
-        at_fault = np.asarray(collisions.at_fault).reshape(first_step.shape)
-        per = max(1, ag.xy.shape[1] * ag.xy.shape[2] * ag.xy.shape[3])
-        size = max(1, _BLOCK_PAIRS // per)
-        ttcs = []
-        for c0 in range(0, e.shape[0], size):
-            sl = slice(c0, c0 + size)
-            agb = ag.block(sl)
-            dx, dy, d2 = _pair_offsets(e[sl], agb)
-            ttcs.append(_ttc(e[sl], half_e, agb, dx, dy, d2, lane[sl], inter[sl], first_step[sl], at_fault[sl],
-                             taus, stopped_speed))
-        ttc = np.concatenate(ttcs)
+        given = (first_step, np.asarray(collisions.at_fault).reshape(first_step.shape))
+    _, ttc = _interactions(e, half_e, ag, lane, inter, taus, ttc_stopped=stopped_speed, collisions=given)
     return _unbatch(_ttc_result(ag, ttc, threshold), batched)
 
 
@@ -743,8 +844,7 @@ def interaction_metrics(ego_states, ego_size, prediction: Prediction | AgentFore
     lane = _mask(ego_in_lane, e.shape[:2], batched, True, "ego_in_lane")
     inter = _mask(ego_in_intersection, e.shape[:2], batched, False, "ego_in_intersection")
     taus = _taus(ttc_horizon, ttc_step, ttc_threshold)
-    parts, ttc = _run_blocks(e, half_e, ag, lane, inter, taus, True, EGO_STOPPED_SPEED, TRACK_STOPPED_SPEED,
-                             TRACK_STOPPED_SPEED)
+    parts, ttc = _interactions(e, half_e, ag, lane, inter, taus)
     return _unbatch(_collision_result(ag, *parts), batched), _unbatch(_ttc_result(ag, ttc, ttc_threshold), batched)
 
 

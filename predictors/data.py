@@ -33,7 +33,8 @@ from coplan.data import TFDDataset, build_samples, segment_map
 from coplan.data.cache import load_samples, preprocess
 from coplan.data.samples import FragmentSamples, Sample
 from coplan.errors import ConfigError
-from coplan.sim.dataset import attach_intentions, read_intentions
+from coplan.sim.dataset import read_intentions
+from coplan.sim.intentions import attach_intentions
 from coplan.sim.v2x import V2XLinkConfig, apply_link, apply_link_to_prediction
 from coplan.types import Prediction
 

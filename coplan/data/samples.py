@@ -105,6 +105,8 @@ class TrackArrays:
 def _group_lower_median(codes: np.ndarray, values: np.ndarray, groups: int) -> np.ndarray:
     """Per-group lower median of non-negative ``values`` [N,k] grouped by ``codes`` [N] -> [groups,k]."""
     out = np.zeros((groups, values.shape[1]))
+    if values.shape[0] == 0:  # an empty view (e.g. a closed-loop scene without infrastructure)
+        return out
     counts = np.bincount(codes, minlength=groups)
     present = counts > 0
     mid = (np.cumsum(counts) - counts + (counts - 1) // 2)[present]
@@ -307,7 +309,9 @@ class FragmentSamples:
         return Sample(scene=scene, ego_plan=plan, fragment=self.fragment, frame=t)
 
 
-def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = SampleConfig()) -> FragmentSamples:
+def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = SampleConfig(), *,
+                  require_target: bool = True, require_agents: bool = True,
+                  t0: float | None = None) -> FragmentSamples:
     """Turn one fragment into up to ``len(config.time.current_frames)`` samples.
 
     Args:
@@ -315,6 +319,16 @@ def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = 
         map_data: the fragment's whole map, already segmented (``segment_map``); each
             sample keeps the elements within ``config.map.crop_radius`` of the AV.
         config: time base, fusion, map crop and corrupt-scene thresholds.
+        require_target: skip fragments without a TARGET_AGENT and samples where it is not
+            observed at the current step (the dataset's rule). False: a sample needs the
+            AV only; its ``target_indices`` hold whichever tagged agents there are (none
+            in a closed-loop scene, ``coplan.sim.online``).
+        require_agents: skip samples whose AV is farther than ``config.corrupt_av_distance``
+            from every other agent (or alone). False: an empty road is a valid scene (a
+            planner must drive there too).
+        t0: [s] time of raw frame 0; default the first vehicle timestamp (the AV's first
+            row). A closed-loop window passes its first frame's time, so that an AV that
+            entered the net during the window keeps the window's frame grid.
     Returns:
         ``FragmentSamples``; a sample that cannot be used is in ``skipped`` with its reason:
         the AV not observed at the current step, the AV farther than
@@ -326,9 +340,9 @@ def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = 
     vehicle = fragment.vehicle
     if not (vehicle["tag"] == Tag.AV).any():
         return FragmentSamples(sid, None, [], [Skipped(sid, None, SkipReason.NO_AV)], config)
-    if not (vehicle["tag"] == Tag.TARGET_AGENT).any():
+    if require_target and not (vehicle["tag"] == Tag.TARGET_AGENT).any():
         return FragmentSamples(sid, None, [], [Skipped(sid, None, SkipReason.NO_TARGET)], config)
-    t0 = float(vehicle["timestamp"].min())
+    t0 = float(vehicle["timestamp"].min()) if t0 is None else float(t0)
     fusion = fuse(vehicle, fragment.infrastructure, config=config.fusion, time=tc, t0=t0)
     num_obs = tc.observed_frames
 
@@ -373,10 +387,10 @@ def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = 
         others = fused.valid[:, hist].any(axis=1) & (all_rows != av)
         now = others & fused.valid[:, t]
         gaps = np.linalg.norm(fused.states[now, t, :2] - fused.states[av, t, :2], axis=-1)
-        if gaps.size == 0 or gaps.min() > config.corrupt_av_distance:
+        if require_agents and (gaps.size == 0 or gaps.min() > config.corrupt_av_distance):
             skipped.append(Skipped(sid, t, SkipReason.AV_FAR_FROM_AGENTS))
             continue
-        if not fused.valid[target_rows, t].any():
+        if require_target and not fused.valid[target_rows, t].any():
             skipped.append(Skipped(sid, t, SkipReason.TARGET_NOT_AT_CURRENT))
             continue
         chosen = np.flatnonzero(others)

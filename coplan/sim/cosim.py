@@ -497,7 +497,6 @@ class CoSimulation:
         duration = _check_time("duration", duration, allow_zero=False)
         if duration > self.max_duration + 1e-9:
             raise ConfigError(f"duration: expected <= max_duration={self.max_duration} s, got {duration}")
-        s = self.session
         n = int(round(duration / self.sumo.step_length))
         obs = self.observe()
         failed, reason, etype = False, "", None

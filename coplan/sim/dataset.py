@@ -28,7 +28,6 @@ Everything is deterministic per ``seed``.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import math
@@ -42,11 +41,11 @@ import pandas as pd
 from coplan.config import TimeConfig
 from coplan.data.schema import TRAFFIC_LIGHT_COLUMNS
 from coplan.data.tfd import Fragment, as_traffic_light_table, as_trajectory_table, write_fragment
-from coplan.errors import ConfigError, ShapeError
+from coplan.errors import ConfigError
 from coplan.sim.sensors import InfrastructureSensorConfig, VehicleSensorConfig, infrastructure_view, vehicle_view
 from coplan.sim.traffic import DemandConfig, DriverConfig, cut_scenes, net_info, record_traffic
 from coplan.sim.v2x import V2XLinkConfig, apply_link, intentions_from_truth
-from coplan.types import LightColor, Prediction, Scene, Tag
+from coplan.types import LightColor, Tag
 
 log = logging.getLogger(__name__)
 
@@ -235,47 +234,6 @@ def read_intentions(root: str | Path, split: str, scene_id: str) -> dict[int, tu
     with np.load(path) as blob:
         frames = sorted({int(k.split("_")[0]) for k in blob.files})
         return {f: (blob[f"{f}_ids"], blob[f"{f}_xy"].astype(np.float64)) for f in frames}
-
-
-def attach_intentions(scene: Scene, infra_ids: np.ndarray, xy: np.ndarray, *, dt: float | None = None,
-                      t0: float | None = None) -> Scene:
-    """``scene`` with ``infra_prediction`` set from stored intentions (``read_intentions``).
-
-    Args:
-        scene:     a Scene whose current raw frame is the intentions' frame.
-        infra_ids: [A'] infrastructure sensor ids the intentions are named by.
-        xy:        [A',F,2] their predicted positions [m], global frame, at t0 + (i+1)*dt.
-        dt:        [s] step of the points; default ``scene.dt``.
-        t0:        [s] when the prediction was made; default the scene's current time (with a
-                   V2X delay, pass the capture time's stamp to keep the stale-content convention).
-    Returns:
-        A copy of ``scene`` whose ``infra_prediction`` is a one-mode ``Prediction`` named by
-        FUSED track ids (the graph builder matches those). An infrastructure id is renamed to
-        the fused track stitched with its infrastructure track (``scene.infra_partner``); ids
-        without a fused partner in this scene (outside the map crop, or never associated)
-        are left out, as is the AV. No intention left: ``infra_prediction`` is None.
-    """
-    infra_ids = np.asarray(infra_ids).astype(str)
-    xy = np.asarray(xy, dtype=np.float64)
-    if xy.ndim != 3 or xy.shape[0] != infra_ids.shape[0] or xy.shape[2] != 2:
-        raise ShapeError(f"scene {scene.scene_id}: intentions must be ids [A] and xy [A,F,2], got "
-                         f"{infra_ids.shape} and {xy.shape}")
-    if not np.isfinite(xy).all():
-        raise ShapeError(f"scene {scene.scene_id}: intentions contain non-finite positions")
-    infra_row = {str(i): r for r, i in enumerate(scene.infrastructure.ids.tolist())}
-    fused_of_infra = {int(p): a for a, p in enumerate(scene.infra_partner.tolist()) if p >= 0}
-    keep, names = [], []
-    for k, iid in enumerate(infra_ids.tolist()):
-        a = fused_of_infra.get(infra_row.get(iid, -1))
-        if a is not None and a != scene.ego_index:
-            keep.append(k)
-            names.append(str(scene.fused.ids[a]))
-    if not keep:
-        return dataclasses.replace(scene, infra_prediction=None)
-    pred = Prediction(trajectories=xy[keep][:, None], probabilities=np.ones((len(keep), 1)),
-                      agent_ids=np.asarray(names), dt=scene.dt if dt is None else float(dt),
-                      t0=scene.timestamp if t0 is None else float(t0))
-    return dataclasses.replace(scene, infra_prediction=pred.validate(f"intentions of scene {scene.scene_id}"))
 
 
 def simulate_dataset(out: str | Path, scenes: int, *, seed: int = 0, config: SimDatasetConfig = SimDatasetConfig(),

@@ -68,3 +68,27 @@ def test_console_script_runs_as_a_module():
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "[val] 1 scenes, 20 samples" in proc.stdout
+
+
+def test_demo_with_constant_velocity_prints_the_table_and_writes_the_png(tmp_path, capsys):
+    from PIL import Image
+    import numpy as np
+
+    out = tmp_path / "demo.png"
+    assert main(["demo", "--predictor", "cv", "--out", str(out), "--top", "3"]) == 0
+    text = capsys.readouterr().out
+    assert "scene 000100@30" in text and "ConstantVelocity (6 modes)" in text
+    assert "hidden from the vehicle 9" in text and "target 100001: hidden from the vehicle" in text
+    lines = text.splitlines()
+    head = next(i for i, line in enumerate(lines) if line.lstrip().startswith("rank"))
+    for name in ("no_coll", "drivable", "red_light", "feasible", "progress", "ttc", "comfort", "centring", "total"):
+        assert name in lines[head]
+    rows = lines[head + 1:head + 5]
+    ranks = [int(r[1:5]) for r in rows if r.strip() and r[1:5].strip().isdigit()]
+    assert ranks[:3] == [1, 2, 3]
+    assert sum(r.startswith("*") for r in lines[head + 1:head + 5]) == 1  # the chosen row is marked once
+    assert "chosen candidate" in text and "refinement:" in text and "against the others' ground truth" in text
+    with Image.open(out) as im:
+        assert im.size[0] > 1000 and im.size[1] > 500
+        pixels = np.asarray(im.convert("L"), dtype=float)
+    assert pixels.std() > 10.0  # a picture, not a blank canvas

@@ -51,7 +51,8 @@ def test_delay_uses_older_intentions_and_drops_the_first_frames(sim_dataset):
     assert min(frames) >= 35  # intentions are stored for frames 30..49; 0.5 s = 5 frames
     assert delayed.dropped > 0 and len(delayed) + delayed.dropped == len(clean)
     # The sample at frame f carries the intentions made at f - 5 (stale content, stamped now).
-    from coplan.sim.dataset import attach_intentions, read_intentions
+    from coplan.sim.dataset import read_intentions
+    from coplan.sim.intentions import attach_intentions
 
     i = next(i for i in range(len(delayed)) if delayed[i].scene.infra_prediction is not None)
     _, sid, frame = delayed.key(i)

@@ -136,7 +136,7 @@ def _first_sample_with_intentions(out):
 
 
 def test_attach_intentions_renames_infrastructure_ids_to_fused_tracks(dataset):
-    from coplan.sim.dataset import attach_intentions
+    from coplan.sim.intentions import attach_intentions
 
     out, _ = dataset
     sample, ids, xy = _first_sample_with_intentions(out)
@@ -161,11 +161,11 @@ def test_attach_intentions_renames_infrastructure_ids_to_fused_tracks(dataset):
 
 def test_attach_intentions_rejects_bad_arrays(dataset):
     from coplan.errors import ShapeError
-    from coplan.sim.dataset import attach_intentions
+    from coplan.sim.intentions import attach_intentions
 
     out, _ = dataset
     sample, ids, xy = _first_sample_with_intentions(out)
-    with pytest.raises(ShapeError, match="intentions must be"):
+    with pytest.raises(ShapeError, match="must be"):
         attach_intentions(sample.scene, ids[:-1], xy)
     bad = xy.copy()
     bad[0, 3, 0] = np.nan

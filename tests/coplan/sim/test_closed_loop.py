@@ -1,0 +1,149 @@
+"""coplan.sim.closed_loop: scenarios, the replanning loop with held plans, SUMO-driven egos, failures."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libsumo")
+pytest.importorskip("sumolib")
+
+from coplan.errors import ConfigError  # noqa: E402
+from coplan.sim.closed_loop import (RESERVED_SEEDS, ClosedLoopConfig, EgoDriver, make_scenarios,  # noqa: E402
+                                    network_files, route_lane_chain, run_episode)
+from coplan.sim.v2x import V2XLinkConfig  # noqa: E402
+from coplan.types import AgentState, PlanState, Trajectory  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def nets(tmp_path_factory):
+    return tmp_path_factory.mktemp("nets")
+
+
+def _straight(nets, preset="t_junction"):
+    """A straight-through scenario of ``preset`` (its major road: no light, no turn)."""
+    return make_scenarios(1, 5, presets=(preset,), turn_weights={"s": 1.0}, nets_dir=nets)[0]
+
+
+def test_make_scenarios_are_deterministic_held_out_and_round_robin(nets):
+    a = make_scenarios(6, 0, nets_dir=nets)
+    assert a == make_scenarios(6, 0, nets_dir=nets)
+    assert [s.net for s in a] == ["signalised_4way", "priority_4way", "t_junction"] * 2
+    assert all(s.seed >= 10_000 and s.seed not in RESERVED_SEEDS for s in a)
+    assert len({s.seed for s in a}) == 6 and a != make_scenarios(6, 1, nets_dir=nets)
+    lefts = make_scenarios(4, 3, presets=("priority_4way",), turn_weights={"l": 1.0}, nets_dir=nets)
+    assert {s.turn for s in lefts} == {"l"}
+    with pytest.raises(ConfigError, match="presets"):
+        make_scenarios(1, 0, presets=("nowhere",), nets_dir=nets)
+    with pytest.raises(ConfigError, match="scenarios"):
+        make_scenarios(0, 0, nets_dir=nets)
+
+
+def test_route_lane_chain_takes_the_turn_bay_for_a_left_turn(nets):
+    files = network_files("signalised_4way", nets)
+    xy, lanes = route_lane_chain(files.net_path, ("W_approach", "W_in", "N_out"), "W_approach_3")
+    assert lanes[0] == "W_approach_3" and "W_in_4" in lanes and lanes[-1] == "N_out_3"
+    assert np.all(np.hypot(*np.diff(xy, axis=0).T) > 0)
+    with pytest.raises(ConfigError, match="no connections"):
+        route_lane_chain(files.net_path, ("W_approach", "W_in", "N_out"), "W_approach_2")
+    with pytest.raises(ConfigError, match="not on the route"):
+        route_lane_chain(files.net_path, ("W_approach", "W_in", "N_out"), "S_in_2")
+
+
+def test_sumo_driven_ego_reaches_the_goal(nets):
+    trace = run_episode(EgoDriver("idm"), _straight(nets), V2XLinkConfig(), nets_dir=nets)
+    assert trace.reached_goal and not trace.failed and trace.reason == "goal reached"
+    assert trace.plan_times.size == 0 and trace.duration < 15.0
+    truth = trace.truth
+    i = truth.ego_index
+    assert truth.present[i].all() and truth.num_frames == trace.tls_distance.shape[0]
+    assert np.isnan(trace.tls_distance).all()  # an unsignalised junction
+    assert np.isfinite(trace.lane_width).all() and (trace.lane_width > 2.5).all()
+    speed = np.hypot(*truth.states[i, :, AgentState.VX:AgentState.VY + 1].T)
+    assert speed.max() > 5.0  # SUMO drove it
+
+
+def test_planner_is_called_every_replan_period_and_its_plan_is_held(nets):
+    """Each plan drives straight on at its own speed (5, 6, 7, 8 m/s); between replans the ego
+    runs exactly at the speed of the last plan, along the plan's rows (the first 0.1 s step of a
+    5 Hz plan lies half way between the state it was made from and its first row)."""
+    calls = []
+
+    def planner(scene, goal_xy):
+        k = len(calls)
+        calls.append((scene.timestamp, scene.ego_state.copy(), np.asarray(goal_xy)))
+        x, y, h = scene.ego_state[:3]
+        v = 5.0 + k
+        t = scene.dt * np.arange(1, 26)
+        states = np.zeros((25, len(PlanState)))
+        states[:, 0], states[:, 1] = x + v * t * np.cos(h), y + v * t * np.sin(h)
+        states[:, 2], states[:, 3] = h, v
+        return Trajectory(states=states, dt=scene.dt, t0=scene.timestamp)
+
+    config = ClosedLoopConfig(duration=2.0)
+    trace = run_episode(EgoDriver("const", planner), _straight(nets), V2XLinkConfig(delay=0.5), config,
+                        nets_dir=nets)
+    assert not trace.failed and trace.reason == "" and len(calls) == 4 and trace.plan_times.size == 4
+    t0 = trace.truth.timestamps[0]
+    np.testing.assert_allclose([c[0] - t0 for c in calls], [0.0, 0.5, 1.0, 1.5], atol=1e-6)
+    i = trace.truth.ego_index
+    speed = np.hypot(*trace.truth.states[i, :, AgentState.VX:AgentState.VY + 1].T)  # [21]
+    expect = np.repeat([5.0, 6.0, 7.0, 8.0], 5)
+    expect[::5] = 0.5 * (np.concatenate([[speed[0]], expect[4::5][:-1]]) + expect[::5])
+    np.testing.assert_allclose(speed[1:], expect, atol=1e-3)
+    for ts, state, goal in calls:  # each scene's ego is the true ego of that time
+        f = int(round((ts - t0) / 0.1))
+        np.testing.assert_allclose(state[:2], trace.truth.xy[i, f], atol=1e-6)
+        np.testing.assert_allclose(goal, trace.goal_xy)
+    assert trace.truth.num_frames == 21
+
+
+def test_intentions_come_from_a_look_ahead_that_leaves_the_run_untouched(nets):
+    seen = []
+
+    def planner(scene, goal_xy):
+        seen.append(scene)
+        x, y, h = scene.ego_state[:3]
+        t = scene.dt * np.arange(1, 26)
+        states = np.zeros((25, len(PlanState)))
+        states[:, 0], states[:, 1], states[:, 2], states[:, 3] = x + 8 * t * np.cos(h), y + 8 * t * np.sin(h), h, 8
+        return Trajectory(states=states, dt=scene.dt, t0=scene.timestamp)
+
+    scenario = _straight(nets, "priority_4way")
+    trace = run_episode(EgoDriver("full", planner, intentions=True), scenario, V2XLinkConfig(delay=0.5),
+                        ClosedLoopConfig(duration=1.0), nets_dir=nets)
+    assert not trace.failed and len(seen) == 2
+    with_pred = [s for s in seen if s.infra_prediction is not None]
+    assert with_pred
+    for scene in with_pred:
+        ids = set(scene.infra_prediction.agent_ids.tolist())
+        assert ids <= set(scene.fused.ids.tolist()) and scene.fused.ids[scene.ego_index] not in ids
+    i = trace.truth.ego_index
+    assert trace.truth.num_frames == 11 and np.allclose(np.diff(trace.truth.timestamps), 0.1)
+    speed = np.hypot(*trace.truth.states[i, 2:, AgentState.VX:AgentState.VY + 1].T)
+    np.testing.assert_allclose(speed, 8.0, atol=1e-3)  # the look-ahead's states were loaded back
+    # the same scenario without intentions: the ego's own motion is the same
+    other = run_episode(EgoDriver("plain", planner), scenario, V2XLinkConfig(delay=0.5),
+                        ClosedLoopConfig(duration=1.0), nets_dir=nets)
+    j = other.truth.ego_index
+    np.testing.assert_allclose(other.truth.xy[j], trace.truth.xy[i], atol=1e-6)
+
+
+def test_failures_end_the_episode_as_failed(nets):
+    def raising(scene, goal_xy):
+        raise RuntimeError("no route today")
+
+    trace = run_episode(EgoDriver("raise", raising), _straight(nets), V2XLinkConfig(), ClosedLoopConfig(duration=1.0),
+                        nets_dir=nets)
+    assert trace.failed and trace.error_type == "RuntimeError" and "no route today" in trace.reason
+
+    def jumping(scene, goal_xy):
+        x, y, h = scene.ego_state[:3]
+        return np.tile([x + 50.0, y, h, 10.0], (25, 1))
+
+    trace = run_episode(EgoDriver("jump", jumping), _straight(nets), V2XLinkConfig(), ClosedLoopConfig(duration=1.0),
+                        nets_dir=nets)
+    assert trace.failed and trace.error_type == "PlanJumpError" and not trace.reached_goal
+    with pytest.raises(ConfigError, match="intentions"):
+        EgoDriver("bad", None, intentions=True)
+    with pytest.raises(ConfigError, match="replan_period"):
+        ClosedLoopConfig(replan_period=0.25)

@@ -1,0 +1,49 @@
+"""``coplan train`` and ``coplan evaluate`` end to end on the hand-made fixture."""
+import json
+
+import pytest
+
+from coplan.cli import main
+
+FIXTURE = "tests/fixtures/tfd_mini"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "run"
+    code = main(["train", "--data", FIXTURE, "--out", str(out), "--epochs", "1", "--batch-size", "8",
+                 "--warmup-steps", "2", "--val-samples", "16", "--threads", "1", "--no-progress"])
+    assert code == 0
+    return out
+
+
+def test_train_writes_a_loadable_run(run, capsys):
+    assert (run / "last.pt").is_file() and (run / "best.pt").is_file()
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 1 and rows[0]["val_samples"] == 16
+
+
+def test_evaluate_prints_both_protocols_per_type(run, capsys, tmp_path):
+    code = main(["evaluate", "--ckpt", str(run / "last.pt"), "--data", FIXTURE, "--split", "val",
+                 "--json", str(tmp_path / "r.json"), "--no-progress"])
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "[devkit]" in text and "[comtp-paper]" in text and "VEHICLE" in text
+    report = json.loads((tmp_path / "r.json").read_text())
+    devkit = report["devkit"]
+    assert devkit["samples"] == 40  # the fixture's two val fragments x 20
+    assert devkit["count"] + devkit["skipped"] == 40  # one TARGET_AGENT per sample, scored or without future
+
+
+def test_evaluate_constant_velocity_and_bad_checkpoint(run, capsys, tmp_path):
+    assert main(["evaluate", "--ckpt", "cv", "--data", FIXTURE, "--protocol", "devkit", "--no-progress"]) == 0
+    assert "constant velocity" in capsys.readouterr().out
+    bad = tmp_path / "bad.pt"
+    bad.write_text("nope")
+    assert main(["evaluate", "--ckpt", str(bad), "--data", FIXTURE, "--no-progress"]) == 2
+    assert "not a readable Co-MTP checkpoint" in capsys.readouterr().err
+
+
+def test_train_refuses_an_unknown_variant(tmp_path, capsys):
+    assert main(["train", "--data", FIXTURE, "--out", str(tmp_path), "--variant", "nope", "--no-progress"]) == 2
+    assert "unknown Co-MTP variant" in capsys.readouterr().err

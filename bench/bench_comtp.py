@@ -39,11 +39,32 @@ def _short(r: dict) -> str:
     return f"minADE {r['minADE']:.3f}  minFDE {r['minFDE']:.3f}  MR {r['MR']:.3f}  (n={r['count']})"
 
 
-def _heldout(args, link=None) -> SampleSet:
-    data = SampleSet(args.heldout, HELDOUT_SPLITS, link=link, seed=args.seed, limit=args.limit, workers=args.workers)
-    print(f"held-out: {len(data)} samples, {data.num_fragments} fragments from {len(args.heldout)} root(s)"
-          + (f", V2X {link}" if link else "") + (f", {data.dropped} without delayed intentions left out"
-                                                 if data.dropped else ""))
+class _View:
+    """Items ``items`` of a SampleSet (``len``, ``[i]``, ``key(i)``, ``dropped``)."""
+
+    def __init__(self, full, items):
+        self.full, self.items = full, list(items)
+        self.dropped = getattr(full, "dropped", 0)
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.full[self.items[i]]
+
+    def key(self, i):
+        return self.full.key(self.items[i])
+
+
+def _heldout(args, link=None) -> _View:
+    """The held-out samples (every split), at most ``--max-samples`` evenly spaced ones."""
+    full = SampleSet(args.heldout, HELDOUT_SPLITS, link=link, seed=args.seed, limit=args.limit, workers=args.workers)
+    n = args.max_samples
+    items = range(len(full)) if n is None or n >= len(full) else np.linspace(0, len(full) - 1, n).round().astype(int)
+    data = _View(full, items)
+    print(f"held-out: {len(data)} of {len(full)} samples, {full.num_fragments} fragments from "
+          f"{len(args.heldout)} root(s)" + (f", V2X {link}" if link else "")
+          + (f", {full.dropped} without delayed intentions left out" if full.dropped else ""))
     return data
 
 
@@ -55,8 +76,10 @@ def _predictor(args):
 def accuracy(args) -> dict:
     data = _heldout(args)
     predictor = _predictor(args)
-    out = {"comtp": evaluate_model(predictor, data, protocols=PROTOCOLS, progress=False)}
-    print(format_report(out["comtp"], f"Co-MTP {predictor.config.variant} (simulated held-out)"))
+    # Full Co-MTP: the ego's plan (the quintic fit of its true future, as the training-time plan)
+    # and the infrastructure's intentions of the others.
+    out = {"comtp": evaluate_model(predictor, data, protocols=PROTOCOLS, plans=True, progress=False)}
+    print(format_report(out["comtp"], f"Co-MTP {predictor.config.variant}, ego plan + intentions (simulated held-out)"))
     for name, base in (("cv", ConstantVelocity(6)), ("cv_lane", ConstantVelocityLane(6))):
         out[name] = {p: evaluate_predictor(base, data, p) for p in PROTOCOLS}
         print(format_report(out[name], name))
@@ -65,17 +88,18 @@ def accuracy(args) -> dict:
         print(f"[{p}] Co-MTP minFDE {out['comtp'][p]['minFDE']:.3f} m vs CV {out['cv'][p]['minFDE']:.3f} m: "
               f"{100 * gain:.1f} % lower (target >= 40 %)")
         out[f"gain_{p}"] = gain
-    # Input ablation of the one model (trained with input dropout): which inputs carry the accuracy.
-    rows = {"history only (no plan, no others' future)": dict(plans=False, others="none"),
+    # Input ablation of the one model (trained with input dropout): the same weights with inputs
+    # withheld. devkit only: under comtp-paper every agent is scored, so no intention is an input.
+    rows = {"history only (no plan, no intentions)": dict(plans=False, others="none"),
             "+ ego plan": dict(plans=True, others="none"),
-            "+ others' future": dict(plans=False, others="intentions_only"),
-            "+ both (full)": dict(plans=True, others="intentions_only")}
+            "+ intentions": dict(plans=False, others="intentions_only")}
     out["inputs"] = {}
-    print("input ablation of the shipped model (same weights, inputs withheld):")
+    print("input ablation of the shipped model (same weights, inputs withheld), devkit protocol:")
     for name, kw in rows.items():
-        r = evaluate_model(predictor, data, protocols=PROTOCOLS, progress=False, **kw)
+        r = evaluate_model(predictor, data, protocols=("devkit",), progress=False, **kw)["devkit"]
         out["inputs"][name] = r
-        print(f"  {name:<45} devkit {_short(r['devkit'])} | comtp-paper {_short(r['comtp-paper'])}")
+        print(f"  {name:<40} {_short(r)}")
+    print(f"  {'+ both (full)':<40} {_short(out['comtp']['devkit'])}")
     return out
 
 
@@ -87,12 +111,13 @@ def robustness(args) -> dict:
                        ("delay 0.5 s", V2XLinkConfig(delay=0.5))):
         data = _heldout(args, link)
         clean_data = data if link is None else clean_data
-        r = evaluate_model(predictor, data, protocols=PROTOCOLS, progress=False)
+        r = evaluate_model(predictor, data, protocols=PROTOCOLS, plans=True, progress=False)
         out[name] = r
         print(f"  {name:<12} devkit {_short(r['devkit'])} | comtp-paper {_short(r['comtp-paper'])}")
     # The delay leaves out the first 0.5 s of current frames (no stored intentions that early):
     # its clean reference is the clean run on exactly those samples.
-    clean_delay = evaluate_model(predictor, _Matching(clean_data, data), protocols=PROTOCOLS, progress=False)
+    clean_delay = evaluate_model(predictor, _Matching(clean_data.full, data), protocols=PROTOCOLS, plans=True,
+                                 progress=False)
     out["clean (same samples as delay)"] = clean_delay
     print(f"  {'clean, the delay row samples':<12} devkit {_short(clean_delay['devkit'])} | "
           f"comtp-paper {_short(clean_delay['comtp-paper'])}")
@@ -291,6 +316,7 @@ def main() -> None:
     parser.add_argument("--variants", nargs="*", default=None)
     parser.add_argument("--out", default="runs/ablation")
     parser.add_argument("--limit", type=int, default=None, help="fragments per root and split")
+    parser.add_argument("--max-samples", type=int, default=None, help="at most this many held-out samples (spaced)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--workers", type=int, default=1)

@@ -127,8 +127,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                      drop_plan=args.drop_plan, drop_others=args.drop_others, num_workers=args.loader_workers,
                      max_minutes=args.max_minutes, max_steps=args.max_steps, val_samples=args.val_samples,
                      threads=args.threads)
-    train_set = SampleSet(args.data, "train", workers=args.workers, progress=not args.no_progress)
-    val_set = SampleSet(args.data, "val", workers=args.workers, progress=not args.no_progress)
+    train_set = SampleSet(args.data, "train", workers=args.workers, cache_dir=args.cache, progress=not args.no_progress)
+    val_set = SampleSet(args.data, "val", workers=args.workers, cache_dir=args.cache, progress=not args.no_progress)
     print(f"Co-MTP {args.config}/{config.variant}: {len(train_set)} training samples ({train_set.num_fragments} "
           f"fragments), {len(val_set)} validation samples, from {len(args.data)} root(s)")
     meta = {"data": [str(d) for d in args.data], "train_samples": len(train_set), "val_samples": len(val_set),
@@ -158,7 +158,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.noise or args.delay:
         link = V2XLinkConfig(delay=args.delay, position_noise=args.noise)
     data = SampleSet(args.data, args.split, workers=args.workers, link=link, seed=args.seed,
-                     limit=args.limit, progress=not args.no_progress)
+                     limit=args.limit, cache_dir=args.cache, progress=not args.no_progress)
     if not len(data):
         raise CoplanError(f"no usable {args.split} samples under {args.data}")
     protocols = ("devkit", "comtp-paper") if args.protocol == "both" else (args.protocol,)
@@ -234,6 +234,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _lattice(name: str):
+    from coplan.candidates import LatticeConfig
+
+    return {"full": LatticeConfig, "standard": LatticeConfig.standard, "compact": LatticeConfig.compact}[name]()
+
+
 def _cmd_benchmark_closed_loop(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
@@ -250,7 +256,7 @@ def _cmd_benchmark_closed_loop(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     bench = run_closed_loop_benchmark(args.scenarios, args.seed, rows=rows, delays=delays, workers=args.workers,
                                       ckpts=ckpts, fresh_weights=args.fresh_weights,
-                                      plan_config=PlanConfig(refine=args.refine),
+                                      plan_config=PlanConfig(refine=args.refine, lattice=_lattice(args.lattice)),
                                       closed_loop=ClosedLoopConfig(duration=args.duration,
                                                                    replan_period=args.replan_period),
                                       presets=tuple(args.net) if args.net else None, nets_dir=args.nets,
@@ -334,6 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--val-samples", type=int, default=1000, help="validation samples per epoch")
     tr.add_argument("--resume", default=None, help="a last.pt to continue from")
     tr.add_argument("--workers", type=int, default=1, help="preprocessing processes")
+    tr.add_argument("--cache", default=None, help="sample cache folder (default: ROOT/.coplan-cache in each root)")
     tr.add_argument("--loader-workers", type=int, default=0, help="processes building graphs during training")
     tr.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
     tr.add_argument("--no-progress", action="store_true")
@@ -353,6 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--batch-size", type=int, default=32)
     ev.add_argument("--seed", type=int, default=0, help="seeds the V2X perturbation")
     ev.add_argument("--workers", type=int, default=1)
+    ev.add_argument("--cache", default=None, help="sample cache folder (default: ROOT/.coplan-cache in each root)")
     ev.add_argument("--json", default=None, help="also write the report to this JSON file")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=_cmd_evaluate)
@@ -385,6 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="rows b/c/d without a checkpoint: an UNTRAINED small Co-MTP (plumbing checks only)")
     cl.add_argument("--duration", type=float, default=15.0, help="[s] longest episode after the hand-over")
     cl.add_argument("--replan-period", type=float, default=0.5, help="[s] between planner calls (plan held between)")
+    cl.add_argument("--lattice", default="compact", choices=("compact", "standard", "full"),
+                    help="candidate lattice of rows a-d: compact <= 31, standard <= 127, full (~241) candidates")
     cl.add_argument("--refine", default="osqp", choices=("osqp", "casadi", "none"),
                     help="the planner's refinement stage (PlanConfig.refine) for rows a-d")
     cl.add_argument("--nets", default=None, help="folder the presets are built in (default $TMPDIR/coplan-nets)")

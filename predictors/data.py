@@ -21,6 +21,7 @@ counts them. Real V2X-Seq roots have no intentions: ``infra_prediction`` stays N
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +42,14 @@ from coplan.types import Prediction
 log = logging.getLogger(__name__)
 
 
+def _cache_for(root: Path, cache_dir: str | Path | None) -> Path:
+    """The cache folder of ``root`` (one per root, so roots with equal scene ids never collide)."""
+    if cache_dir is None:
+        return root / ".coplan-cache"
+    digest = hashlib.sha1(str(root.resolve()).encode()).hexdigest()[:8]
+    return Path(cache_dir) / f"{root.name}-{digest}"
+
+
 @dataclass(frozen=True)
 class _Fragment:
     root: int  # index into SampleSet.roots
@@ -56,7 +65,8 @@ class SampleSet:
         roots:     TFD roots (each with ``cooperative-vehicle-infrastructure/`` and ``maps/``).
         split:     "train", "val" or "test_obs", or several (held-out data: every split); a root
                    without a split contributes nothing for it.
-        cache_dir: sample cache per root; default ``<root>/.coplan-cache``.
+        cache_dir: where the sample caches go: ``<cache_dir>/<root name>-<hash of its path>/`` per
+                   root; default ``<root>/.coplan-cache`` (inside each root).
         workers:   preprocessing processes.
         link:      perturb what the infrastructure shares (delay [s], position noise [m]); None: as recorded.
         seed:      seeds the link's noise (per fragment: ``seed`` + fragment index).
@@ -86,7 +96,7 @@ class SampleSet:
                     continue
                 ids = ds.scene_ids(sp)[:limit]
                 if link is None:
-                    cache = Path(cache_dir) if cache_dir is not None else Path(ds.root) / ".coplan-cache"
+                    cache = _cache_for(Path(root), cache_dir)
                     preprocess(root, sp, cache_dir=cache, config=config, workers=workers, progress=progress,
                                limit=limit)
                     frags = [(sid, load_samples(cache, sp, sid)) for sid in ids]

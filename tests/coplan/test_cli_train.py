@@ -11,7 +11,7 @@ FIXTURE = "tests/fixtures/tfd_mini"
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("train") / "run"
-    code = main(["train", "--data", FIXTURE, "--out", str(out), "--epochs", "1", "--batch-size", "8",
+    code = main(["train", "--data", FIXTURE, "--out", str(out), "--cache", str(out.parent / "cache"), "--epochs", "1", "--batch-size", "8",
                  "--warmup-steps", "2", "--val-samples", "16", "--threads", "1", "--no-progress"])
     assert code == 0
     return out
@@ -25,25 +25,29 @@ def test_train_writes_a_loadable_run(run, capsys):
 
 def test_evaluate_prints_both_protocols_per_type(run, capsys, tmp_path):
     code = main(["evaluate", "--ckpt", str(run / "last.pt"), "--data", FIXTURE, "--split", "val",
+                 "--cache", str(tmp_path / "cache"),
                  "--json", str(tmp_path / "r.json"), "--no-progress"])
     assert code == 0
     text = capsys.readouterr().out
     assert "[devkit]" in text and "[comtp-paper]" in text and "VEHICLE" in text
     report = json.loads((tmp_path / "r.json").read_text())
     devkit = report["devkit"]
-    assert devkit["samples"] == 40  # the fixture's two val fragments x 20
-    assert devkit["count"] + devkit["skipped"] == 40  # one TARGET_AGENT per sample, scored or without future
+    assert devkit["samples"] == 20  # the fixture's one val fragment x 20 current frames
+    assert devkit["count"] + devkit["skipped"] == 20  # one TARGET_AGENT per sample, scored or without future
 
 
 def test_evaluate_constant_velocity_and_bad_checkpoint(run, capsys, tmp_path):
-    assert main(["evaluate", "--ckpt", "cv", "--data", FIXTURE, "--protocol", "devkit", "--no-progress"]) == 0
+    assert main(["evaluate", "--ckpt", "cv", "--data", FIXTURE, "--protocol", "devkit", "--cache", str(tmp_path / "c"),
+                 "--no-progress"]) == 0
     assert "constant velocity" in capsys.readouterr().out
     bad = tmp_path / "bad.pt"
     bad.write_text("nope")
-    assert main(["evaluate", "--ckpt", str(bad), "--data", FIXTURE, "--no-progress"]) == 2
+    assert main(["evaluate", "--ckpt", str(bad), "--data", FIXTURE, "--cache", str(tmp_path / "c"),
+                 "--no-progress"]) == 2
     assert "not a readable Co-MTP checkpoint" in capsys.readouterr().err
 
 
 def test_train_refuses_an_unknown_variant(tmp_path, capsys):
-    assert main(["train", "--data", FIXTURE, "--out", str(tmp_path), "--variant", "nope", "--no-progress"]) == 2
+    assert main(["train", "--data", FIXTURE, "--out", str(tmp_path), "--variant", "nope", "--cache", str(tmp_path),
+                 "--no-progress"]) == 2
     assert "unknown Co-MTP variant" in capsys.readouterr().err

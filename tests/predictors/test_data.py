@@ -9,8 +9,8 @@ from predictors.data import SampleSet
 FIXTURE = "tests/fixtures/tfd_mini"
 
 
-def test_fixture_root_has_no_intentions_and_matches_the_sample_builder(fixture_samples):
-    data = SampleSet(FIXTURE, ("train", "val"))
+def test_fixture_root_has_no_intentions_and_matches_the_sample_builder(fixture_samples, tmp_path):
+    data = SampleSet(FIXTURE, ("train", "val"), cache_dir=tmp_path)
     assert len(data) == len(fixture_samples)
     assert not data.has_intentions
     for i in (0, len(data) - 1):
@@ -21,11 +21,12 @@ def test_fixture_root_has_no_intentions_and_matches_the_sample_builder(fixture_s
         data[len(data)]
 
 
-def test_several_roots_and_splits_concatenate(sim_dataset):
+def test_several_roots_and_splits_concatenate(sim_dataset, tmp_path):
     root, _ = sim_dataset
     train, val = SampleSet(root, "train"), SampleSet(root, "val")
-    both = SampleSet([root, FIXTURE], ("train", "val"))
-    fixture = SampleSet(FIXTURE, ("train", "val"))
+    both = SampleSet([root, FIXTURE], ("train", "val"), cache_dir=tmp_path)  # one cache folder per root
+    fixture = SampleSet(FIXTURE, ("train", "val"), cache_dir=tmp_path)
+    assert len(list(tmp_path.iterdir())) == 2
     assert len(both) == len(train) + len(val) + len(fixture)
     assert both.key(0)[0] == str(root) and both.key(len(both) - 1)[0] == FIXTURE
 

@@ -97,19 +97,21 @@ def test_relative_pose_hand_computed(synth):
     assert list(RelPose) == [RelPose.DX, RelPose.DY, RelPose.SIN, RelPose.COS]
 
 
-def test_in_edges_capped_at_32_and_nearest_first(grid_scene):
-    cfg = CoMTPConfig.variant("stitch")
+@pytest.mark.parametrize("base, cap", [("paper", 32), ("small", 16)])
+def test_in_edges_capped_and_nearest_first(grid_scene, base, cap):
+    cfg = CoMTPConfig.variant("stitch", base=base)
+    assert cfg.graph.max_in_edges == cap
     g = build_graph([grid_scene], None, cfg)
     e = g.agent2agent
-    assert e.width == 32 and (e.mask[0].sum(1) == 32).all()  # 48 candidates each, all inside the gate
+    assert e.width == cap and (e.mask[0].sum(1) == cap).all()  # 48 candidates each, all inside the gate
     xy = g.pose_agent[:, :2]
     d = torch.cdist(xy, xy)
     d.fill_diagonal_(float("inf"))
     chosen = torch.gather(d, 1, e.src)
-    assert (chosen.max(1).values <= torch.sort(d, 1).values[:, 31] + 1e-9).all()
+    assert (chosen.max(1).values <= torch.sort(d, 1).values[:, cap - 1] + 1e-9).all()
     assert (torch.diff(chosen, dim=1) >= -1e-9).all()  # sorted by distance
     assert (e.src != torch.arange(49)[:, None]).all()  # no self edges
-    assert g.lane2agent.width <= 32
+    assert g.lane2agent.width <= cap
 
 
 def test_cap_follows_config(grid_scene):

@@ -3,13 +3,14 @@
     import coplan
     result = coplan.plan(scene)                          # -> coplan.types.PlanResult
     prediction = coplan.predict_conditioned(scene, plans)
+    diff = coplan.plan_differentiable(scene)             # torch tensors with gradients (DifferentiablePlan)
 
 ``plan``, ``predict_conditioned`` and ``PlanConfig`` load the planner and predictor stack
 on first use, so ``import coplan`` stays light.
 """
 __version__ = "0.1.0"
 
-_API = ("plan", "predict_conditioned", "PlanConfig")
+_API = ("plan", "predict_conditioned", "plan_differentiable", "PlanConfig")
 
 
 def __getattr__(name):

@@ -135,12 +135,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "command": " ".join(sys.argv)}
     result = train(config, train_set, val_set, tc, out_dir=args.out, resume=args.resume,
                    progress=not args.no_progress, meta=meta)
+    if int(os.environ.get("RANK", "0")) != 0:  # torchrun: rank 0 reports
+        return 0
     state = "stopped by --max-minutes/--max-steps (continue with --resume OUT/last.pt)" if result.stopped_early \
         else "finished"
     print(f"{state}: last {result.last_path}, best {result.best_path}")
     if result.history and "val_minFDE" in result.history[-1]:
         last = result.history[-1]
-        print(format_report({"devkit": {"count": last["val_samples"], "minADE": last["val_minADE"],
+        print(format_report({"devkit": {"samples": last["val_samples"], "count": last["val_count"],
+                                        "minADE": last["val_minADE"],
                                         "minFDE": last["val_minFDE"], "MR": last["val_MR"]}}, "validation:"))
     return 0
 

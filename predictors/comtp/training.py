@@ -299,7 +299,7 @@ def train(model_config: CoMTPConfig, train_data, val_data=None, tc: TrainConfig 
             subset = _spaced(val_data, tc.val_samples)
             report = evaluate_model(model, subset, protocols=("devkit",), progress=False, device=device)["devkit"]
             row.update(val_minADE=float(report["minADE"]), val_minFDE=float(report["minFDE"]),
-                       val_MR=float(report["MR"]), val_samples=len(subset))
+                       val_MR=float(report["MR"]), val_samples=len(subset), val_count=int(report["count"]))
         history.append(row)
         if rank == 0:
             print(json.dumps(row), flush=True)

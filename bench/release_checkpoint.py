@@ -40,7 +40,8 @@ def main() -> None:
     data = SampleSet(args.heldout, ("train", "val"))
     report = {"data": "simulated (SUMO via coplan.sim), held-out seeds, every split",
               "heldout": {r: _seeds(r) for r in args.heldout}, "samples": len(data),
-              "comtp": evaluate_model(model, data, protocols=PROTOCOLS, progress=False),
+              "comtp_inputs": "the ego plan (quintic fit of its true future) and the stored intentions",
+              "comtp": evaluate_model(model, data, protocols=PROTOCOLS, plans=True, progress=False),
               "constant_velocity": {p: evaluate_predictor(ConstantVelocity(6), data, p) for p in PROTOCOLS}}
     print(format_report(report["comtp"], "Co-MTP (shipped)"))
     print(format_report(report["constant_velocity"], "constant velocity"))

@@ -244,15 +244,36 @@ def _refine_problem(scene: Scene, stages: _Stages, config: PlanConfig) -> Refine
     centres, radii, weights = obstacles_from_prediction(
         pred.trajectories[best], pred.probabilities[best], _agent_sizes(scene, pred.agent_ids),
         top_k=config.obstacle_top_k, min_probability=config.obstacle_min_probability)
+    # the modes the scorer's oriented-box check found the candidate never touches (one row per
+    # (agent, mode), in obstacles_from_prediction's order): the QP keeps at least the candidate's
+    # distance to them instead of their conservative circle's
+    agent, mode = select_obstacle_modes(pred.probabilities[best], top_k=config.obstacle_top_k,
+                                        min_probability=config.obstacle_min_probability)
+    collides = np.ones(pred.probabilities.shape[1:], dtype=bool)  # [A,K]; the scorer drops the ego's own id
+    scored = np.flatnonzero(np.asarray(pred.agent_ids).astype(str) != str(scene.fused.ids[scene.ego_index]))
+    if stages.table.collisions.collides.shape[1] == scored.size:
+        collides[scored] = stages.table.collisions.collides[best]
     # the lattice's own Frenet coordinates: row 0 the start, rows 1..F the candidate (no re-projection)
     frenet = np.empty((cands.s.shape[1] + 1, 2))
     frenet[0] = cands.start.s, cands.start.d
     frenet[1:, 0], frenet[1:, 1] = cands.s[best], cands.d[best]
     left, right = route.width_at(frenet[1:, 0])
+    # the corridor of the ego's CENTRE: its box stays inside the lane (the scorer's drivable-area
+    # tolerance is for the candidates, not room for the refinement to use up), and the corridor is
+    # never tighter than the candidate itself (which passed the drivable-area gate)
+    half = 0.5 * route.ego_width
+    left = np.maximum(left - half, np.maximum(frenet[1:, 1], 0.0))
+    right = np.maximum(right - half, np.maximum(-frenet[1:, 1], 0.0))
+    # the red-light line bounds the centre so that the front bumper stays behind it, when the
+    # candidate stays behind it (one that is committed to the junction drives on)
+    stop_s = None
+    if route.stop_s is not None and cands.s[best].max() <= route.stop_s - 0.5 * route.ego_length + 1e-6:
+        stop_s = route.stop_s - 0.5 * route.ego_length
     return RefineProblem.create(
         stages.reference, _current_plan_state(scene), frame=route.frenet, left=left, right=right,
-        obstacles=centres, obstacle_radii=radii, obstacle_weights=weights, stop_s=route.stop_s,
-        accel_min=-config.lattice.max_decel, accel_max=config.lattice.max_accel, frenet=frenet)
+        obstacles=centres, obstacle_radii=radii, obstacle_weights=weights, stop_s=stop_s,
+        accel_min=-config.lattice.max_decel, accel_max=config.lattice.max_accel, frenet=frenet,
+        obstacle_clear=~collides[agent, mode])
 
 
 def _result(stages: _Stages, trajectory: Trajectory, solver: SolverInfo) -> PlanResult:

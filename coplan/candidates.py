@@ -15,6 +15,7 @@ functions broadcast over leading batch dimensions. Units: metres, seconds, radia
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -358,20 +359,43 @@ def fit_quintic_plan(current: np.ndarray, current_accel: np.ndarray, future_xy: 
 # ================================================================== the candidate lattice
 #
 # The planner's candidates live in the Frenet frame (s, d) of the ego's route
-# (``coplan.route.ego_route``). Each candidate is a pair of polynomials in time, defined
-# on [0, T] (T its horizon) and continued after T at its terminal state:
+# (``coplan.route.ego_route``). Each candidate is a longitudinal polynomial in time s(t),
+# defined on [0, T] (T its horizon) and continued after T at its terminal state, and a
+# lateral polynomial in DISTANCE, d = D(sigma) with sigma = s - s0 the arc length driven
+# (the low-speed mode of Werling et al.'s Frenet planner, used at every speed):
 #
-#   kind       longitudinal s(t)                               lateral d(t)
-#   KEEP       quartic to (s_dot = v1, s_ddot = 0) at T         quintic to (d1, 0, 0) at T_lat
-#   STOP       quintic to (s_stop, 0, 0) at T                   quintic to (d1, 0, 0) at T_lat
+#   kind       longitudinal s(t)                               lateral D(sigma)
+#   KEEP       quartic to (s_dot = v1, s_ddot = 0) at T         quintic to (d1, 0, 0) at L
+#   STOP       quintic to (s_stop, 0, 0) at T                   quintic to (d1, 0, 0) at L
 #   EMERGENCY  s0 + s_dot0 t - a_max/2 t^2 until rest (T = s_dot0 / max_decel)
-#              lateral: d0 + rho (s - s0), rho = d_dot0 / s_dot0 (brakes straight along its heading)
+#              lateral: d0 + rho0 sigma (brakes straight along its direction of motion)
 #
-# T_lat = T, except for slow candidates (terminal speed < slow_speed, and every stop):
-# T_lat = slow_lateral_fraction x T, so the lateral move is over while the car still rolls.
+# Why distance: a lateral profile over TIME moves the car sideways whatever its speed, so at
+# low speed (and from standstill, where it moves sideways with no forward motion at all) the
+# path curvature d''/s_dot^2 is unbounded; an ego standing 0.5 m off the centreline then has no
+# feasible candidate but the stops. D(sigma) bounds the path curvature by the geometry alone
+# (|D''| <= 5.77 |d1 - d0| / L^2 for a move from rest), and a car at standstill does not move
+# sideways. D's start state is the ego's: D(0) = d0, D'(0) = rho0 = (1 - k d0) tan(heading of
+# motion relative to the route) (the velocity's direction from ``slow_speed`` on, the heading
+# below it), D''(0) = (d_ddot0 - rho0 s_ddot0) / max(s_dot0, slow_speed)^2 (clipped to
+# +-max_curvature: below slow_speed the ego's lateral acceleration says little about its path).
+# From slow_speed on the candidates therefore start exactly at (d0, d_dot0, d_ddot0) in time.
+#
+# Length of the lateral move: L = max(s(T_lat) - s0, L_min) with T_lat = T, except for slow
+# candidates (terminal speed < slow_speed, and every stop): T_lat = slow_lateral_fraction x T, so
+# the move is over while the car still rolls; L_min is the shortest length whose curvature
+# stays within ``lateral_curvature_fraction`` x max_curvature given d1 - d0 and the start slope
+# (``_lateral_length``; at least ``min_lateral_distance``). At speed, s(T_lat) - s0
+# is the longer one and the move ends at T_lat as a time profile would; at low speed L_min
+# decides and the car rejoins its offset d1 over L_min metres of driving. A candidate that stops
+# (or never moves) before sigma = L stays where D has brought it.
+#
 # After T: s continues at s_dot(T) (the terminal speed; 0 for stops: the stop is held),
-# s_ddot = 0; d holds d(T_lat). The trajectory is always sampled at t = dt, 2 dt, ..., F dt
-# (5 s, 25 steps by default), whatever the horizon.
+# s_ddot = 0; beyond L, d holds D(L). Where s(t) would roll back (s_dot < 0, e.g. started with
+# the deceleration of an ego that is just stopping) the car holds instead: s never decreases
+# (beyond ``reverse_tolerance`` the candidate is also flagged REVERSE); an ego at rest starts
+# with s_ddot >= 0. The trajectory is always sampled at t = dt, 2 dt, ..., F dt (5 s, 25 steps
+# by default), whatever the horizon. In time, d_dot = D' s_dot and d_ddot = D'' s_dot^2 + D' s_ddot.
 #
 # Frenet -> Cartesian: positions from ``route.frenet.to_cartesian(s, d)``; velocity and
 # acceleration from the frame's tangent T(s), normal N(s) and curvature k(s):
@@ -447,10 +471,16 @@ class LatticeConfig:
     include_conflict_stops: bool = True  # stops before junction / crosswalk entries (route.conflict_s)
     max_stop_points: int | None = None  # keep the nearest this many stop points (the red-light line first); None: all
     # slow candidates (terminal speed below slow_speed, all stops) finish their lateral move
-    # at slow_lateral_fraction x horizon, while still rolling: a lateral shift that ends
-    # exactly when the car stops has unbounded curvature.
+    # by slow_lateral_fraction x horizon, while still rolling (the car comes to rest aligned).
+    # Below slow_speed the ego's lateral acceleration is not read as a path curvature and its
+    # heading, not its velocity, gives the direction of motion (see the lattice notes).
     slow_speed: float = 2.0  # [m/s]
     slow_lateral_fraction: float = 0.6
+    # the lateral move is a quintic in driven distance d = D(s - s0): it is at least as long as
+    # keeps its own curvature within lateral_curvature_fraction x max_curvature (the rest of
+    # the curvature budget is left to the route's bends), and at least min_lateral_distance
+    lateral_curvature_fraction: float = 0.5  # [-]
+    min_lateral_distance: float = 2.0  # [m]
 
     def __post_init__(self):
         def positive(name):
@@ -475,6 +505,11 @@ class LatticeConfig:
         if self.stop_margin < 0 or self.stop_lookahead < 0 or self.reverse_tolerance < 0 or self.slow_speed < 0:
             raise ConfigError("LatticeConfig.stop_margin, stop_lookahead, reverse_tolerance and slow_speed "
                               "must be >= 0")
+        if not (np.isfinite(self.lateral_curvature_fraction) and 0.0 < self.lateral_curvature_fraction <= 1.0):
+            raise ConfigError(f"LatticeConfig.lateral_curvature_fraction must be in (0, 1], "
+                              f"got {self.lateral_curvature_fraction}")
+        if not (np.isfinite(self.min_lateral_distance) and self.min_lateral_distance > 0):
+            raise ConfigError(f"LatticeConfig.min_lateral_distance must be > 0, got {self.min_lateral_distance}")
         if not 0.0 < self.slow_lateral_fraction <= 1.0:
             raise ConfigError(f"LatticeConfig.slow_lateral_fraction must be in (0, 1], "
                               f"got {self.slow_lateral_fraction}")
@@ -600,7 +635,8 @@ class CandidateLabels:
 
     kind            int8 ``CandidateKind``
     terminal_speed  [m/s] s_dot at the horizon (0 for stops and the emergency stop)
-    terminal_offset [m] d at the horizon
+    terminal_offset [m] the lateral target d1 (reached after ``CandidateSet.lat_length`` metres of
+                    driving; a candidate that stops or ends earlier stays short of it)
     horizon         [s] time the terminal state is reached
     stop_s          [m] route arc length where a STOP candidate's centre comes to rest
                     (its front bumper ``stop_margin`` before the line); NaN otherwise
@@ -643,8 +679,9 @@ class CandidateSet:
         violations        [C,V] bool, columns ``Limit``
         start             FrenetState the lattice starts from
         lon_coefficients  [C,6] s(t) polynomial on [0, labels.horizon] (increasing powers; quartics padded)
-        lat_coefficients  [C,6] d(t) polynomial on [0, lat_horizon]
-        lat_horizon       [C] [s] end of the lateral move
+        lat_coefficients  [C,6] D(sigma) polynomial of the lateral offset in the distance driven,
+                          sigma = s - start.s [m], on [0, lat_length] (held at D(lat_length) beyond)
+        lat_length        [C] [m] distance over which the lateral move happens
         s, d              [C,F] Frenet coordinates [m] of the samples on ``route``
         s_dot             [C,F] [m/s] route-tangential speed
         lon_jerk          [C,F] [m/s^3] d^3 s / dt^3 at the samples
@@ -657,7 +694,7 @@ class CandidateSet:
     start: FrenetState
     lon_coefficients: np.ndarray
     lat_coefficients: np.ndarray
-    lat_horizon: np.ndarray
+    lat_length: np.ndarray
     s: np.ndarray
     d: np.ndarray
     s_dot: np.ndarray
@@ -688,7 +725,7 @@ class CandidateSet:
                                    lab.horizon[index], lab.stop_s[index]),
             feasible=self.feasible[index], violations=self.violations[index], start=self.start,
             lon_coefficients=self.lon_coefficients[index], lat_coefficients=self.lat_coefficients[index],
-            lat_horizon=self.lat_horizon[index], s=self.s[index], d=self.d[index], s_dot=self.s_dot[index],
+            lat_length=self.lat_length[index], s=self.s[index], d=self.d[index], s_dot=self.s_dot[index],
             lon_jerk=self.lon_jerk[index])
 
 
@@ -713,6 +750,59 @@ def _evaluate(coeffs: np.ndarray, horizon: np.ndarray, t: np.ndarray):
     return p + v * (t[None, :] - tc), v, np.where(after, 0.0, a), np.where(after, 0.0, j)
 
 
+# max |P''(tau)| on [0, 1] of the quintic basis functions with zero end state: the unit move
+# 10 tau^3 - 15 tau^4 + 6 tau^5 (10/sqrt(3)) and the unit start slope tau - 6 tau^3 + 8 tau^4 - 3 tau^5
+# (the unit start curvature's is 1, at tau = 0)
+_C_MOVE, _C_SLOPE = 10.0 / np.sqrt(3.0), 3.9402
+_MAX_START_SLOPE = 2.0  # [-] |dd/ds| of the start direction (63 deg off the route) is clipped to this
+
+
+def _lateral_start(st: FrenetState, route: Route, cfg: LatticeConfig) -> tuple[float, float]:
+    """(D'(0), D''(0)) of the lateral profile d = D(s - s0): the ego's direction and curvature of motion."""
+    kappa = float(route.frenet.curvature_at(st.s))
+    scale = max(1.0 - kappa * st.d, 1e-3)
+    if st.s_dot >= max(cfg.slow_speed, MIN_SPEED):
+        slope = st.d_dot / st.s_dot  # == (1 - k d) tan(direction of the velocity relative to the route)
+    else:
+        rel = float(wrap_angle(st.heading - route.frenet.heading_at(st.s)))
+        slope = scale * np.tan(np.clip(rel, -1.4, 1.4))
+    slope = float(np.clip(slope, -_MAX_START_SLOPE, _MAX_START_SLOPE))
+    v = max(st.s_dot, cfg.slow_speed, MIN_SPEED)
+    curv = (st.d_ddot - slope * st.s_ddot) / v ** 2
+    return slope, float(np.clip(curv, -cfg.max_curvature, cfg.max_curvature))
+
+
+def _lateral_length(move: np.ndarray, slope: float, cfg: LatticeConfig) -> np.ndarray:
+    """[C] shortest length [m] of a quintic D from (d0, slope, curv0) to (d0 + move, 0, 0) within the budget.
+
+    |D''| <= |curv0| + _C_MOVE |move| / L^2 + _C_SLOPE |slope| / L (the basis maxima, a bound). The
+    start curvature curv0 is the ego's own (no length changes it); the move's share, the other
+    two terms, is kept within lateral_curvature_fraction x max_curvature by the smallest such L
+    (at least min_lateral_distance). A longer move than needed is no better: an initial slope
+    away from d1 carries the car further out the longer the move is.
+    """
+    room = cfg.lateral_curvature_fraction * cfg.max_curvature
+    a, b = _C_MOVE * np.abs(move), _C_SLOPE * abs(slope)
+    length = (b + np.sqrt(b * b + 4.0 * a * room)) / (2.0 * room)  # the positive root of room L^2 - b L - a
+    return np.maximum(length, cfg.min_lateral_distance)
+
+
+def _evaluate_along(coeffs: np.ndarray, length: np.ndarray, x: np.ndarray):
+    """Value, 1st and 2nd derivative [C,F] of quintics ``coeffs`` [C,6] at per-sample arguments x [C,F].
+
+    Outside [0, length] the polynomial continues linearly (value and slope at the nearer end,
+    second derivative 0): before 0 along its start slope (a candidate rolling back a little),
+    beyond ``length`` along its end slope (0 for a lateral move to rest: d holds).
+    """
+    xc = np.clip(x, 0.0, length[:, None])
+    c = [coeffs[:, k:k + 1] for k in range(6)]
+    p = ((((c[5] * xc + c[4]) * xc + c[3]) * xc + c[2]) * xc + c[1]) * xc + c[0]
+    v = (((5.0 * c[5] * xc + 4.0 * c[4]) * xc + 3.0 * c[3]) * xc + 2.0 * c[2]) * xc + c[1]
+    a = ((20.0 * c[5] * xc + 12.0 * c[4]) * xc + 6.0 * c[3]) * xc + 2.0 * c[2]
+    outside = xc != x
+    return p + v * (x - xc), v, np.where(outside, 0.0, a)
+
+
 def generate_candidates(scene: Scene, route: Route, config: LatticeConfig = LatticeConfig(), *,
                         start: FrenetState | None = None) -> CandidateSet:
     """The candidate lattice for the ego of ``scene`` along ``route`` (vectorised, no per-candidate loop).
@@ -735,6 +825,11 @@ def generate_candidates(scene: Scene, route: Route, config: LatticeConfig = Latt
         >>> cands.select(cands.feasible).labels.names[:3]
     """
     st = ego_frenet_state(scene, route) if start is None else start
+    if st.s_dot < MIN_SPEED and st.s_ddot < 0.0:
+        # a car (nearly) at rest does not brake on into reverse: the backward difference of its last
+        # two velocities still says "decelerating" as it stops, and polynomials started with that
+        # acceleration would roll backwards first (and turn the plan's heading around)
+        st = dataclasses.replace(st, s_ddot=0.0)
     cfg = config
     t = cfg.times
     half_length = 0.5 * route.ego_length
@@ -746,7 +841,6 @@ def generate_candidates(scene: Scene, route: Route, config: LatticeConfig = Latt
     kv, kd, kt = (g.ravel() for g in np.meshgrid(speeds, offsets, horizons, indexing="ij"))
     keep_lon = _pad6(quartic_coefficients(st.s, st.s_dot, st.s_ddot, kv, 0.0, kt))
     keep_lat_t = np.where(kv < cfg.slow_speed, cfg.slow_lateral_fraction * kt, kt)
-    keep_lat = quintic_coefficients(st.d, st.d_dot, st.d_ddot, kd, 0.0, 0.0, keep_lat_t)
 
     # ---- stop: stop point x offset x stop-time factor
     targets = []
@@ -770,27 +864,44 @@ def generate_candidates(scene: Scene, route: Route, config: LatticeConfig = Latt
     st_t = sf * nominal
     stop_lat_t = cfg.slow_lateral_fraction * st_t
     stop_lon = quintic_coefficients(st.s, st.s_dot, st.s_ddot, sc, 0.0, 0.0, st_t) if sc.size else np.zeros((0, 6))
-    stop_lat = quintic_coefficients(st.d, st.d_dot, st.d_ddot, sd, 0.0, 0.0, stop_lat_t) if sc.size \
-        else np.zeros((0, 6))
 
-    # ---- emergency: constant max deceleration to rest, straight along the current heading
+    # ---- emergency: constant max deceleration to rest, straight along the current direction of motion
     v_e = max(st.s_dot, 0.0)
     t_e = max(v_e / cfg.max_decel, 1e-3)
-    rho = st.d_dot / st.s_dot if st.s_dot >= MIN_SPEED else 0.0
     em_lon = np.array([[st.s, v_e, -0.5 * cfg.max_decel, 0.0, 0.0, 0.0]])
-    em_lat = np.array([[st.d, rho * v_e, -0.5 * rho * cfg.max_decel, 0.0, 0.0, 0.0]])
 
     lon = np.concatenate([keep_lon, stop_lon, em_lon])
-    lat = np.concatenate([keep_lat, stop_lat, em_lat])
     horizon = np.concatenate([kt, st_t, [t_e]])
-    lat_horizon = np.concatenate([keep_lat_t, stop_lat_t, [t_e]])
     n_keep, n_stop = kv.size, sc.size
     kind = np.concatenate([np.full(n_keep, CandidateKind.KEEP), np.full(n_stop, CandidateKind.STOP),
                            [CandidateKind.EMERGENCY]]).astype(np.int8)
 
+    # ---- lateral: d = D(s - s0), a quintic in the distance driven (see the lattice notes)
+    slope0, curv0 = _lateral_start(st, route, cfg)
+    lat_t = np.concatenate([keep_lat_t, stop_lat_t])
+    c = [lon[:-1, k] for k in range(6)]  # s(T_lat) of each candidate (T_lat <= its horizon)
+    driven = (((((c[5] * lat_t + c[4]) * lat_t + c[3]) * lat_t + c[2]) * lat_t + c[1]) * lat_t + c[0]) - st.s
+    d1 = np.concatenate([kd, sd])
+    lat_length = np.maximum(driven, _lateral_length(d1 - st.d, slope0, cfg))
+    lat = quintic_coefficients(st.d, slope0, curv0, d1, 0.0, 0.0, lat_length) if d1.size else np.zeros((0, 6))
+    e_len = max(0.5 * v_e * t_e, 1e-3)  # braking distance
+    lat = np.concatenate([lat, [[st.d, slope0, 0.0, 0.0, 0.0, 0.0]]])
+    lat_length = np.concatenate([lat_length, [e_len]])
+
     # ---- sample
     s, s_d, s_dd, s_ddd = _evaluate(lon, horizon, t)
-    d, d_d, d_dd, _ = _evaluate(lat, lat_horizon, t)
+    reversing = (s_d < -cfg.reverse_tolerance).any(axis=1)  # the REVERSE limit, on the polynomials
+    # a forward-driving car that a polynomial would roll back (within the tolerance) stops and holds
+    # instead: s never decreases (a plan rolling back a few cm would turn its heading around)
+    back = s_d < 0.0
+    if back.any():
+        s = np.maximum.accumulate(np.maximum(s, st.s), axis=1)
+        s_d = np.maximum(s_d, 0.0)
+        s_dd = np.where(back, 0.0, s_dd)
+    dist, slope, bend = _evaluate_along(lat, lat_length, s - st.s)
+    d = dist
+    d_d = slope * s_d
+    d_dd = bend * s_d ** 2 + slope * s_dd
     xy, theta = route.frenet.to_cartesian(s, d)
     kappa = route.frenet.curvature_at(s)
     cos_t, sin_t = np.cos(theta), np.sin(theta)
@@ -812,9 +923,12 @@ def generate_candidates(scene: Scene, route: Route, config: LatticeConfig = Latt
     violations[:, Limit.ACCEL] = (acc > cfg.max_accel + 1e-9).any(axis=1)
     violations[:, Limit.DECEL] = (acc < -cfg.max_decel - 1e-9).any(axis=1)
     violations[:, Limit.JERK] = (np.abs(s_ddd) > cfg.max_jerk).any(axis=1) | (np.abs(jerk0) > cfg.max_jerk)
-    violations[:, Limit.CURVATURE] = (np.abs(curv) > cfg.max_curvature).any(axis=1)
+    # the car's turning limit, or the route's own bend where that is tighter: a car following its
+    # lane must drive the lane's curvature (at its offset: k / (1 - k d)) whatever the limit says
+    lane_curv = np.abs(kappa) / np.maximum(scale, 1e-3)
+    violations[:, Limit.CURVATURE] = (np.abs(curv) > np.maximum(cfg.max_curvature, lane_curv) + 1e-9).any(axis=1)
     violations[:, Limit.LATERAL_ACCEL] = (speed ** 2 * np.abs(curv) > cfg.max_lateral_accel).any(axis=1)
-    violations[:, Limit.REVERSE] = (s_d < -cfg.reverse_tolerance).any(axis=1)
+    violations[:, Limit.REVERSE] = reversing
     emergency = kind == CandidateKind.EMERGENCY
     violations[emergency] = False  # never filtered
     feasible = ~violations.any(axis=1)
@@ -822,11 +936,11 @@ def generate_candidates(scene: Scene, route: Route, config: LatticeConfig = Latt
     labels = CandidateLabels(
         kind=kind,
         terminal_speed=np.concatenate([kv, np.zeros(n_stop), [0.0]]),
-        terminal_offset=np.concatenate([kd, sd, [st.d + rho * v_e * t_e / 2.0]]),
+        terminal_offset=np.concatenate([kd, sd, [st.d + slope0 * e_len]]),
         horizon=horizon,
         stop_s=np.concatenate([np.full(n_keep, np.nan), sc, [np.nan]]),
     )
     traj = Trajectory(states=states, dt=cfg.dt, t0=scene.timestamp, columns=PlanState)
     return CandidateSet(trajectory=traj, labels=labels, feasible=feasible, violations=violations, start=st,
-                        lon_coefficients=lon, lat_coefficients=lat, lat_horizon=lat_horizon, s=s, d=d, s_dot=s_d,
+                        lon_coefficients=lon, lat_coefficients=lat, lat_length=lat_length, s=s, d=d, s_dot=s_d,
                         lon_jerk=s_ddd)

@@ -20,7 +20,8 @@ Construction (all choices documented here, once):
      ``goal_tie`` of the nearest one, so that a goal on a lane is not "reached" on the
      opposing lane next to it); beyond the goal the route
      continues as without one. A goal that no reachable segment comes near ->
-     ``RouteError``. Among nearly tied start segments the one with the shortest path wins.
+     ``RouteError``. Among nearly tied start segments (within ``start_tie`` of the best cost) the
+     one with the least (length still to drive from the ego's foot on it + its start cost) wins.
    * Without a goal, at a fork: the branch with ``TurnDirection.NONE`` first, then the
      smallest heading change across the branch (heading continuity). The ego's
      ground-truth future is never consulted (it does not exist at run time); a turn
@@ -28,12 +29,31 @@ Construction (all choices documented here, once):
 3. **Polyline.** The segments' 21-point centrelines are concatenated (the shared joint
    point is kept once), ``RouteConfig.behind`` metres of predecessors are prepended
    (so that the rear of the ego and the agents just behind it project inside the frame),
-   and the polyline is cut ``lookahead`` metres ahead of the ego. Where the lane graph
+   smoothed (below), and cut ``lookahead`` metres ahead of the ego. Where the lane graph
    ends earlier it is extended straight along its last direction, in 1 m steps;
    ``map_end_s`` says where.
+   **Smoothing** (``smooth_reference``). Lane centrelines are polylines: SUMO's junction
+   lanes (and turn-bay tapers) are a few straight pieces meeting at corners of 10-40 deg,
+   and segment joints add kinks of their own. The curvature of such a polyline is zero on
+   the pieces and a spike at every corner (0.3-0.9 1/m at a 6 m spaced 15 deg corner, in
+   the Frenet frame's vertex curvature), which every candidate on the lane inherits: the
+   lattice's curvature and lateral-acceleration checks then reject nearly all of them at a
+   junction turn. So the concatenated centreline is resampled every
+   ``RouteConfig.resample_step`` metres and each point is moved along the centreline's
+   normal by an offset delta that minimises ``sum |delta|^2 + (ell/h)^4 sum |second
+   difference of the points|^2`` (a discrete cubic smoothing spline, "Whittaker" form; ell
+   = ``smoothing_length``, h the step), subject to ``|delta| <= max_smoothing_offset`` and
+   to the ego's box staying inside the lane (``delta <= left - width/2``, ``-delta <=
+   right - width/2``; an active-set solve of the box-constrained QP). Straight lines and
+   constant-curvature arcs are kept exactly; a corner is rounded over about ell metres, so
+   the curvature becomes continuous and is bounded by the geometry a car can drive (a
+   SUMO left turn ~0.05-0.1 1/m, a 3.5 m turn-bay shift over 8 m ~0.17 1/m, instead of
+   0.7). ``smoothing_length=0`` keeps the raw centreline.
 4. **Corridor.** ``left_width`` / ``right_width`` [N] are the distances from each vertex to
    the lane's left / right boundary (the boundaries are resampled at the centreline's
-   arc fractions by ``segment_map``); extension vertices copy the last width.
+   arc fractions by ``segment_map``), measured from the smoothed reference (the raw
+   half-widths minus / plus the smoothing offset ``centre_offset``); extension vertices
+   copy the last width.
 5. **Events.** Arc lengths are those of :attr:`Route.frenet` (0 at the first vertex).
    * ``stop_s``: the first stop line crossing the route ahead of the ego's front bumper
      (``ego_s + length/2``) whose signal is RED or YELLOW at the current step. The signal
@@ -55,6 +75,8 @@ import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from coplan.errors import ConfigError, RouteError, ShapeError
 from coplan.geometry import FrenetFrame, points_in_polygon, polyline_lengths, relative_heading
@@ -62,7 +84,7 @@ from coplan.types import AgentState, LaneRelation, LaneType, LightColor, MapData
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RouteError", "RouteConfig", "Route", "ego_route"]
+__all__ = ["RouteError", "RouteConfig", "Route", "ego_route", "smooth_reference"]
 
 _JOINT_TOL = 0.05  # [m] consecutive segments whose end/start points are closer than this share the joint
 _EPS = 1e-9
@@ -82,12 +104,17 @@ class RouteConfig:
     goal_tie: float = 1.0  # [m] ... if it is also within this of the segment nearest the goal
     behind: float = 10.0  # [m] of predecessor lane prepended behind the start segment
     extension_step: float = 1.0  # [m] vertex spacing of the straight extension past the map's end
+    # smoothing of the reference (module docstring, step 3)
+    resample_step: float = 0.5  # [m] vertex spacing of the smoothed reference
+    smoothing_length: float = 3.0  # [m] ell: corners are rounded over about this length; 0 keeps the raw centreline
+    max_smoothing_offset: float = 0.5  # [m] the smoothed reference stays this close to the lane centreline
 
     def __post_init__(self):
-        for name in ("max_lane_distance", "heading_weight", "goal_radius", "extension_step"):
+        for name in ("max_lane_distance", "heading_weight", "goal_radius", "extension_step", "resample_step"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"RouteConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("turn_penalty", "bike_penalty", "start_tie", "behind", "goal_tie"):
+        for name in ("turn_penalty", "bike_penalty", "start_tie", "behind", "goal_tie", "smoothing_length",
+                     "max_smoothing_offset"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"RouteConfig.{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -112,6 +139,8 @@ class Route:
         ego_length, ego_width [m] the ego's box
         map_end_s             [m] arc length where the lane graph ends (the rest is a straight extension)
         lane_ids              M str, HD-map lane id of each of ``lane_segment_indices``
+        centre_offset         [N] float64 [m] signed offset (left > 0) of each vertex from the lane
+                              centreline it smooths (0 on the straight extension; None: not recorded)
     """
 
     polyline: np.ndarray
@@ -131,6 +160,7 @@ class Route:
     ego_width: float
     map_end_s: float
     lane_ids: tuple[str, ...] = field(default=())
+    centre_offset: np.ndarray | None = None
 
     @property
     def length(self) -> float:
@@ -172,6 +202,17 @@ def _nearest_on_segments(point: np.ndarray, lanes: np.ndarray) -> tuple[np.ndarr
     rows = np.arange(lanes.shape[0])
     heading = np.arctan2(ab[rows, best, 1], ab[rows, best, 0])
     return dist[rows, best], heading
+
+
+def _arc_position(point: np.ndarray, seg: np.ndarray) -> float:
+    """Arc length [m] along one lane polyline [W,2] of the point's foot on it (clamped to the polyline)."""
+    a = seg[:-1] - point
+    ab = np.diff(seg, axis=0)
+    ab2 = np.einsum("sk,sk->s", ab, ab)
+    t = np.clip(-np.einsum("sk,sk->s", a, ab) / np.where(ab2 > _EPS, ab2, 1.0), 0.0, 1.0)
+    foot = a + t[:, None] * ab
+    best = int(np.argmin(np.where(ab2 > _EPS, np.hypot(foot[:, 0], foot[:, 1]), np.inf)))
+    return float(polyline_lengths(seg)[best] + t[best] * np.sqrt(ab2[best]))
 
 
 def _segment_heading(seg: np.ndarray, end: bool) -> float:
@@ -236,6 +277,92 @@ def _intervals_inside(route: np.ndarray, route_s: np.ndarray, polygon: np.ndarra
         else:
             out.append([bounds[k], bounds[k + 1]])
     return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+
+
+def smooth_reference(points: np.ndarray, left: np.ndarray, right: np.ndarray, *, half_width: float = 0.0,
+                     step: float = 0.5, length: float = 3.0, max_offset: float = 0.5,
+                     max_iterations: int = 40) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A smoothed, evenly resampled copy of a centreline polyline and its corridor (module docstring, step 3).
+
+    Args:
+        points:     [N,2] centreline [m] (consecutive duplicates allowed).
+        left, right: [N] half-widths [m] from each vertex to the lane's left / right boundary.
+        half_width: [m] half the ego's width: the ego centred on the smoothed reference keeps
+                    its box inside the lane (where the lane is wide enough).
+        step:       [m] spacing of the output vertices (the last piece may be shorter).
+        length:     [m] smoothing length ell (> 0; corners are rounded over about ell).
+        max_offset: [m] largest move of a point along the centreline's normal.
+        max_iterations: active-set iterations of the bound-constrained solve.
+    Returns:
+        (points [M,2], left [M], right [M], raw_s [M], offset [M]): the smoothed vertices, the
+        half-widths measured from them, each vertex's arc length on the INPUT polyline [m]
+        (increasing; maps input arc lengths onto the output) and its signed normal offset
+        (left > 0) from the input polyline [m], |offset| <= max_offset.
+
+    The offsets delta [M] minimise ``|delta|^2 + (length/h)^4 |D2 (r + delta n)|^2`` (r the
+    resampled centreline, n its normals, D2 second differences, h the step) subject to
+    ``lo <= delta <= hi`` with ``hi = clip(left - half_width, max_offset / 4, max_offset)`` and
+    ``-lo = clip(right - half_width, max_offset / 4, max_offset)``: one sparse SPD solve when no bound is
+    active, a few more (primal active set: violators fixed at their bound, bound points whose
+    gradient points inwards released) when one is; the result is clipped to the bounds.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    raw = polyline_lengths(pts)
+    total = float(raw[-1])
+    n = int(np.ceil(total / step - 1e-9)) + 1
+    if n < 5 or not length > 0:
+        keep = np.concatenate([[True], np.diff(raw) > 1e-9])
+        return pts[keep].copy(), np.asarray(left, np.float64)[keep], np.asarray(right, np.float64)[keep], \
+            raw[keep], np.zeros(int(keep.sum()))
+    u = np.linspace(0.0, total, n)
+    h = total / (n - 1)
+    frame = FrenetFrame(pts)
+    origin = pts[0]
+    ref, theta = frame.to_cartesian(u, np.zeros(n))
+    ref = ref - origin  # keeps UTM magnitudes out of the normal equations
+    normal = np.stack([-np.sin(theta), np.cos(theta)], axis=-1)
+    left_u = np.interp(u, raw, np.asarray(left, np.float64))
+    right_u = np.interp(u, raw, np.asarray(right, np.float64))
+    # a lane narrower than the ego (or without boundaries) still gets a quarter of the freedom
+    hi = np.clip(left_u - half_width, 0.25 * max_offset, max_offset)
+    lo = -np.clip(right_u - half_width, 0.25 * max_offset, max_offset)
+    # second differences of p = ref + delta * normal: D2 p = c + (Dx delta, Dy delta)
+    m = n - 2
+    rows = np.repeat(np.arange(m), 3)
+    cols = (np.arange(m)[:, None] + np.arange(3)[None, :]).ravel()
+    coef = np.tile([1.0, -2.0, 1.0], m)
+    dx = sp.csr_matrix((coef * normal[cols, 0], (rows, cols)), shape=(m, n))
+    dy = sp.csr_matrix((coef * normal[cols, 1], (rows, cols)), shape=(m, n))
+    c = ref[:-2] - 2.0 * ref[1:-1] + ref[2:]
+    lam = (length / h) ** 4
+    hess = (lam * (dx.T @ dx + dy.T @ dy) + sp.identity(n)).tocsc()
+    rhs = -lam * (dx.T @ c[:, 0] + dy.T @ c[:, 1])
+    fixed = np.zeros(n, dtype=bool)
+    value = np.zeros(n)
+    delta = np.zeros(n)
+    tol = 1e-9
+    for _ in range(max(int(max_iterations), 1)):
+        free = ~fixed
+        delta = value.copy()
+        if free.any():
+            sub = hess[free][:, free]
+            b = rhs[free] - (hess[free][:, fixed] @ value[fixed] if fixed.any() else 0.0)
+            delta[free] = spla.spsolve(sub.tocsc(), b)
+        out = free & ((delta > hi + tol) | (delta < lo - tol))
+        if out.any():
+            fixed |= out
+            value[out] = np.clip(delta[out], lo[out], hi[out])
+            continue
+        grad = hess @ delta - rhs
+        release = fixed & (((value >= hi - tol) & (grad > tol)) | ((value <= lo + tol) & (grad < -tol)))
+        if not release.any():
+            break
+        fixed &= ~release
+    delta = np.clip(delta, lo, hi)
+    out_pts = ref + delta[:, None] * normal + origin
+    keep = np.concatenate([[True], np.hypot(*np.diff(out_pts, axis=0).T) > 1e-9])
+    return (out_pts[keep], np.maximum(left_u - delta, 0.0)[keep], np.maximum(right_u + delta, 0.0)[keep], u[keep],
+            delta[keep])
 
 
 class _LaneGraph:
@@ -389,11 +516,19 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
         if not targets:
             raise RouteError(f"scene {scene.scene_id}: no route: goal ({goal[0]:.2f}, {goal[1]:.2f}) is "
                              f"{float(goal_dist.min()):.1f} m from the nearest lane (limit {config.goal_radius} m)")
-        best_path = None
+        best_path, best_key = None, np.inf
         for start in order[: int(np.sum(cost <= cost[order[0]] + config.start_tie))]:
             path = _shortest_path(graph, seg_len, int(start), targets)
-            if path is not None and (best_path is None or seg_len[path].sum() < seg_len[best_path].sum()):
-                best_path = path
+            if path is None:
+                continue
+            # the length still to drive: from the ego's foot on the start segment (not the whole start
+            # segment: overlapping junction lanes of other movements end where the ego's does, and a
+            # short turn lane the ego is merely near the end of must not win for being short), plus
+            # the start cost, so that a tie goes to the lane that fits the ego's pose best
+            ahead = float(seg_len[start]) - _arc_position(xy, m.lane_segments[start]) + float(seg_len[path[1:]].sum())
+            key = ahead + float(cost[start])
+            if key < best_key:
+                best_path, best_key = path, key
         if best_path is None:
             raise RouteError(f"scene {scene.scene_id}: no route: goal ({goal[0]:.2f}, {goal[1]:.2f}) cannot be "
                              f"reached along the lane graph from lane segment {int(order[0])} "
@@ -455,6 +590,13 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
     poly, left_w, right_w = poly[keep], left_w[keep], right_w[keep]
     cum = polyline_lengths(poly)
     seg_s = np.array([[cum[index_map[a]], cum[index_map[b]]] for a, b in seg_ranges])
+    offset = np.zeros(poly.shape[0])
+    if config.smoothing_length > 0 and poly.shape[0] > 2:
+        poly, left_w, right_w, raw_s, offset = smooth_reference(
+            poly, left_w, right_w, half_width=0.5 * width, step=config.resample_step,
+            length=config.smoothing_length, max_offset=config.max_smoothing_offset)
+        cum = polyline_lengths(poly)
+        seg_s = np.interp(seg_s, raw_s, cum)  # segment ranges on the smoothed reference
     frame = FrenetFrame(poly)
     ego_s, ego_d = (float(v) for v in frame.project(xy))
     map_end = float(cum[-1])
@@ -468,6 +610,7 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
         poly = np.concatenate([poly, poly[-1] + steps[:, None] * direction])
         left_w = np.concatenate([left_w, np.full(steps.size, left_w[-1])])
         right_w = np.concatenate([right_w, np.full(steps.size, right_w[-1])])
+        offset = np.concatenate([offset, np.zeros(steps.size)])
         log.debug("scene %s: lane graph ends %.1f m ahead of the ego; route extended %.1f m straight",
                   scene.scene_id, map_end - ego_s, deficit)
     cum = polyline_lengths(poly)
@@ -478,12 +621,14 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
         end_pt = poly[cut - 1] + frac * (poly[cut] - poly[cut - 1])
         lw_end = left_w[cut - 1] + frac * (left_w[cut] - left_w[cut - 1])
         rw_end = right_w[cut - 1] + frac * (right_w[cut] - right_w[cut - 1])
+        off_end = offset[cut - 1] + frac * (offset[cut] - offset[cut - 1])
         if frac > 1e-9:
             poly = np.concatenate([poly[:cut], end_pt[None]])
             left_w = np.concatenate([left_w[:cut], [lw_end]])
             right_w = np.concatenate([right_w[:cut], [rw_end]])
+            offset = np.concatenate([offset[:cut], [off_end]])
         else:
-            poly, left_w, right_w = poly[:cut], left_w[:cut], right_w[:cut]
+            poly, left_w, right_w, offset = poly[:cut], left_w[:cut], right_w[:cut], offset[:cut]
         cum = polyline_lengths(poly)
         map_end = min(map_end, float(cum[-1]))
     if poly.shape[0] < 2:
@@ -543,5 +688,5 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
         junction_intervals=junction_iv[np.argsort(junction_iv[:, 0])],
         crosswalk_intervals=crosswalk_iv[np.argsort(crosswalk_iv[:, 0])],
         ego_s=ego_s, ego_d=ego_d, ego_length=length, ego_width=width, map_end_s=map_end,
-        lane_ids=tuple(str(m.lane_ids[i]) for i in segments_arr),
+        lane_ids=tuple(str(m.lane_ids[i]) for i in segments_arr), centre_offset=offset,
     )

@@ -13,12 +13,19 @@ The NLP (N = F steps of dt, multiple shooting, RK4 with controls held over each 
     subject to  dynamics, 0 <= v <= speed_limit, accel_min <= a <= accel_max, |steer| <= steer_max,
                 |a_k - a_{k-1}| <= jerk_max dt, |steer_k - steer_{k-1}| <= steer_rate_max dt,
                 -right_k <= n_k.(p_k - c_k) <= left_k   (corridor, linearised at the reference's arc length),
-                t_stop.(p_k - p_stop) <= 0              (stop line, when the problem has one)
+                t_stop.(p_k - p_stop) <= 0              (stop line, when the problem has one, or the
+                                                         reference's rest point when it comes to rest)
 
 ``hinge(x) = 0.5 (x + sqrt(x^2 + eps^2))`` is a smooth ReLU, so the collision term is a smooth,
 one-sided penalty that only acts inside the clearance ``r_j = radius_j + ego_radius + margin``.
 Obstacles are the problem's circles (see :mod:`planners.refine_qp`); the ``max_obstacles`` of them
-closest to the reference enter the NLP, the rest are ignored (logged at debug level).
+closest to the reference enter the NLP, the rest are ignored (logged at debug level). As in the QP,
+an agent closing in from behind as a follower (``planners.refine_qp.followers``) gets no cost at
+those steps: keeping the distance is its duty, and the penalty would only push the plan forward.
+An obstacle the reference clears by the caller's exact check (``RefineProblem.obstacle_clear``)
+gets its clearance capped at the reference's closest approach to it (``cap_cleared_obstacles``).
+A reference that comes to rest (its last step slower than ``rest_speed``) bounds the plan by its rest point
+along the route (``hold_reference_stop``): refinement smooths a stop, it never undoes one.
 
 The NLP is built once as a parametric ``nlpsol`` (current state, previous controls, reference,
 obstacles, corridor, stop line and the cost weights are the parameter vector ``p``; the bounds
@@ -43,7 +50,7 @@ from coplan.errors import ConfigError
 from coplan.geometry import to_global, to_local, wrap_angle
 from coplan.types import PlanState, SolverInfo, Trajectory
 
-from planners.refine_qp import RefineProblem
+from planners.refine_qp import RefineProblem, followers, frenet_jacobian
 
 __all__ = ["NLPConfig", "NLPRefiner"]
 
@@ -75,6 +82,10 @@ class NLPConfig:
     ego_radius: float = 1.2  # [m]
     safety_margin: float = 0.3  # [m]
     max_obstacles: int = 8  # obstacle slots in the parametric NLP
+    ignore_followers: bool = True  # agents closing in from behind get no collision cost (as in the QP)
+    cap_cleared_obstacles: bool = True  # RefineProblem.obstacle_clear caps those obstacles' clearance
+    hold_reference_stop: bool = True  # a reference that comes to rest bounds the plan by its rest point
+    rest_speed: float = 0.1  # [m/s] a reference ending slower than this has come to rest
     # ipopt
     max_iter: int = 200
     tol: float = 1e-4  # ipopt's scaled NLP error
@@ -91,7 +102,7 @@ class NLPConfig:
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"NLPConfig.{name} must be finite and > 0, got {value}")
         for name in ("track_position", "track_heading", "track_speed", "accel", "steer", "accel_rate",
-                     "steer_rate", "collision", "ego_radius", "safety_margin", "time_limit"):
+                     "steer_rate", "collision", "ego_radius", "safety_margin", "time_limit", "rest_speed"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"NLPConfig.{name} must be finite and >= 0, got {value}")
@@ -256,6 +267,12 @@ class NLPRefiner:
         steer0 = math.atan(cfg.wheelbase * cur[PlanState.CURVATURE])
         p[pl.slices["u_prev"]] = [cur[PlanState.ACCEL], steer0]
         p[pl.slices["ref"]] = np.column_stack([ref_xy, ref_h, ref_v]).ravel()
+        frame = problem.frame
+        # the route coordinates of each reference point: given by the caller (the lattice's) or projected
+        if problem.frenet is not None:
+            s_ref, d_ref = problem.frenet[1:, 0], problem.frenet[1:, 1]
+        else:
+            s_ref, d_ref = frame.project(ref[:, :2])
         obs = np.full((m, n, 2), _FAR)
         clear = np.zeros(m)
         obs_w = np.zeros(m)
@@ -264,18 +281,30 @@ class NLPRefiner:
             obs[:chosen.size] = loc(problem.obstacles[chosen])
             clear[:chosen.size] = problem.obstacle_radii[chosen] + cfg.ego_radius + cfg.safety_margin
             obs_w[:chosen.size] = problem.obstacle_weights[chosen]
+            if cfg.cap_cleared_obstacles and problem.obstacle_clear is not None:
+                # the reference clears these (exact box check): no closer than its closest approach
+                gap = np.linalg.norm(problem.obstacles[chosen] - ref[None, :, :2], axis=-1).min(axis=1)
+                clear[:chosen.size] = np.where(problem.obstacle_clear[chosen],
+                                               np.minimum(clear[:chosen.size], gap), clear[:chosen.size])
+            if cfg.ignore_followers:  # their steps as followers are parked far away (no cost there)
+                j_s, j_d = frenet_jacobian(frame, s_ref, d_ref)
+                behind = followers(problem.obstacles[chosen], clear[:chosen.size], ref[:, :2], j_s, j_d, problem.dt)
+                obs[:chosen.size][behind] = _FAR
         p[pl.slices["obs"]] = obs.reshape(m * n, 2).ravel()  # column j*n + k, (x, y) each
         p[pl.slices["clear"]] = clear
         p[pl.slices["obs_w"]] = obs_w
-        frame = problem.frame
-        # the route arc length of each reference point: given by the caller (the lattice's s) or projected
-        s_ref = problem.frenet[1:, 0] if problem.frenet is not None else frame.project(ref[:, :2])[0]
+        stop_s = problem.stop_s
+        resting = ref[-1, PlanState.SPEED] < cfg.rest_speed and (
+            problem.num_steps < 2 or abs(float(s_ref[-1] - s_ref[-2])) < cfg.rest_speed * problem.dt)
+        if cfg.hold_reference_stop and resting:  # hold the reference's stop
+            s_rest = float(np.max(s_ref))
+            stop_s = s_rest if stop_s is None else min(stop_s, s_rest)
         centre_xy, heading = frame.to_cartesian(s_ref, np.zeros_like(s_ref))
         rel = heading - theta0
         p[pl.slices["centre"]] = loc(centre_xy).ravel()
         p[pl.slices["normal"]] = np.column_stack([-np.sin(rel), np.cos(rel)]).ravel()
-        if problem.stop_s is not None:
-            stop_xy, stop_h = frame.to_cartesian(np.array([problem.stop_s]), np.zeros(1))
+        if stop_s is not None:
+            stop_xy, stop_h = frame.to_cartesian(np.array([stop_s]), np.zeros(1))
             stop_p = loc(stop_xy)[0]
             p[pl.slices["stop"]] = [stop_p[0], stop_p[1], math.cos(stop_h[0] - theta0), math.sin(stop_h[0] - theta0)]
         else:
@@ -291,7 +320,7 @@ class NLPRefiner:
         lbg[nlp.rows["steer_rate"]], ubg[nlp.rows["steer_rate"]] = -cfg.steer_rate_max, cfg.steer_rate_max
         lbg[nlp.rows["lateral"]], ubg[nlp.rows["lateral"]] = -problem.right, problem.left
         lbg[nlp.rows["stop"]] = -inf
-        ubg[nlp.rows["stop"]] = 0.0 if problem.stop_s is not None else inf
+        ubg[nlp.rows["stop"]] = 0.0 if stop_s is not None else inf
 
         x_guess = np.column_stack([ref_xy, ref_h, np.clip(ref_v, 0.0, problem.speed_limit)])
         a_guess = np.clip(ref[:, PlanState.ACCEL], problem.accel_min, problem.accel_max)

@@ -33,8 +33,34 @@ Cost (every sum runs over k = 1..F; weights in :class:`RefineConfig`)::
 Constraints::
 
     0 <= s'_k <= speed_limit          accel_min <= s''_k <= accel_max     |s'''_k| <= jerk_max
-    -right_k <= d_k <= left_k         s_k <= stop_s (when given)           sigma >= 0
+    -right_k <= d_k <= left_k         s_k <= min(stop_s, s_rest)           sigma >= 0
+    lo_k s'_k <= d'_k <= hi_k s'_k    (heading band)
     n_j . (p(s_k, d_k) - o_j) >= r_j - sigma_j       (linearised collision half-planes)
+
+Heading and stops
+-----------------
+s and d are separate variables, and without a coupling the QP is free to move d while s' is zero:
+at low speed the refined plan then slides sideways, and its heading (the direction of the
+positions' differences) jumps, up to 90 deg at standstill (the closed-loop ego left its lanes
+that way). The heading rows bound the plan's slope dd/ds to a band around the frame direction and
+the reference's own slope rho_k (its chord; its heading column where it barely moves):
+``min(rho_k, rho_0) - beta_k <= d'_k / s'_k <= max(rho_k, rho_0) + beta_k`` with rho_0 the ego's
+current direction and beta_k = tan(min(``max_heading_deviation``, ``max_curvature`` x the distance
+the reference has driven by step k)): the plan turns away from its reference no faster than a car
+steers, so at a crawl it cannot swerve. Written as the two linear rows above; at s' = 0 they force
+d' = 0: no lateral motion without forward motion. They always admit going on in the current
+direction, so they never make the QP infeasible; a current state outside the corridor gets the
+corridor bound relaxed to its fastest heading-limited return (``_reachable_corridor``).
+
+A reference that comes to rest (``hold_reference_stop``; its last step slower than ``rest_speed``)
+bounds s by its rest point ``s_rest``: the refinement smooths a stop the scorer chose (for a red
+light, a conflict point, a predicted collision), it never undoes it. Agents closing in from behind
+(``followers``; ``ignore_followers``) get no rows at those steps: keeping the distance is theirs,
+and their half-planes only push the plan forward, faster than its reference and through its stop.
+Obstacles the caller's exact check found the reference to clear (``RefineProblem.obstacle_clear``,
+``cap_cleared_obstacles``) keep the plan no closer than the reference where that is inside their
+circle, instead of the circle's full clearance (one circle of half a car's diagonal reaches into the
+next lane, and every oncoming car there would push the plan to the kerb).
 
 The kinematic bounds act on the path rate s' (for a small heading error and |kappa d| << 1 it is
 the ego speed; documented approximation). When the current state already violates a bound (speed
@@ -108,7 +134,7 @@ from coplan.types import PlanState, SolverInfo, Trajectory
 __all__ = [
     "CostWeight", "Block", "RefineConfig", "RefineProblem", "QPSolution", "QPRefiner", "QPVariables",
     "build_cvxpy_problem", "refine_cvxpy", "covering_radius", "obstacles_from_prediction", "select_obstacle_modes",
-    "path_frame", "frenet_jacobian", "frenet_to_trajectory", "active_set_solve",
+    "path_frame", "frenet_jacobian", "frenet_to_trajectory", "active_set_solve", "followers",
 ]
 
 logger = logging.getLogger(__name__)
@@ -152,6 +178,13 @@ class RefineConfig:
     safety_margin: float = 0.3  # [m] added to every clearance
     activation_distance: float = 6.0  # [m] gap below which an obstacle step gets a constraint
     obstacles_per_step: int = 2  # constraint slots per step (fixes the QP structure)
+    ignore_followers: bool = True  # agents closing in from behind along the path get no constraint
+    cap_cleared_obstacles: bool = True  # RefineProblem.obstacle_clear caps those obstacles' clearance
+    # coupling of the lateral to the longitudinal motion (see "Heading and stops" in the module doc)
+    max_heading_deviation: float | None = 0.3  # [rad] |heading - reference heading| bound; None: no bound
+    max_curvature: float = 0.2  # [1/m] ... reached no faster than this turning (1/R_min of a car)
+    hold_reference_stop: bool = True  # a reference that comes to rest bounds s by its rest point
+    rest_speed: float = 0.1  # [m/s] a reference ending slower than this has come to rest
     # OSQP settings
     rho: float = 0.1  # OSQP's initial ADMM step (adapted during the solve); 0.01 halves cold iterations on
     #                   intersection scenes but leaves polishing (the gradients' exact active set) more often undone
@@ -173,6 +206,13 @@ class RefineConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"RefineConfig.{name} must be finite and >= 0, got {value}")
+        if self.max_heading_deviation is not None and not (0.0 < self.max_heading_deviation < 0.5 * math.pi):
+            raise ConfigError(f"RefineConfig.max_heading_deviation must be None or in (0, pi/2) rad, "
+                              f"got {self.max_heading_deviation}")
+        if not (math.isfinite(self.max_curvature) and self.max_curvature > 0.0):
+            raise ConfigError(f"RefineConfig.max_curvature must be finite and > 0, got {self.max_curvature}")
+        if not (math.isfinite(self.rest_speed) and self.rest_speed >= 0.0):
+            raise ConfigError(f"RefineConfig.rest_speed must be finite and >= 0, got {self.rest_speed}")
         if int(self.obstacles_per_step) != self.obstacles_per_step or self.obstacles_per_step < 0:
             raise ConfigError(f"RefineConfig.obstacles_per_step must be an integer >= 0, "
                               f"got {self.obstacles_per_step}")
@@ -231,13 +271,20 @@ class RefineProblem:
                           per covering circle, see ``obstacles_from_prediction``)
         obstacle_radii    [A] circle radii [m] (the ego radius and margin are added by the config)
         obstacle_weights  [A] importance in [0, 1], e.g. the mode probability; 0 disables a row
-        stop_s            [m] arc length of a stop line along ``frame`` (s_k <= stop_s), or None
+        stop_s            [m] arc length of a stop line along ``frame`` (s_k <= stop_s: the bound of the
+                          ego's reference point, e.g. the line minus half the ego's length), or None
         speed_limit       [m/s] upper bound of the path speed
         accel_min, accel_max  [m/s^2] longitudinal acceleration bounds (accel_min <= 0 <= accel_max)
         jerk_max          [m/s^3] bound of |jerk|
         frenet            optional [F+1,2] (s, d) of the current position (row 0) and of the reference
                           (rows 1..F) in ``frame``, when the caller has them (a lattice built in the
                           route frame does); saves the projection, else ``frame.project`` computes them
+        obstacle_clear    optional [A] bool: the caller's exact (oriented-box) check found that the
+                          reference never touches obstacle a. Its circle is a conservative stand-in
+                          (one circle of half the box diagonal reaches 4 m sideways for a car, into
+                          the next lane), so for such an obstacle the clearance is capped at the
+                          reference's own distance to it: the plan may not get closer than the
+                          reference where that is inside the circle, but is not pushed away either
 
     Build with :meth:`create` for defaults (path frame, scalar corridor, no obstacles).
     """
@@ -256,6 +303,7 @@ class RefineProblem:
     accel_max: float = 3.0  # [m/s^2]
     jerk_max: float = 10.0  # [m/s^3]
     frenet: np.ndarray | None = None  # [F+1,2] (s, d) of current + reference, optional
+    obstacle_clear: np.ndarray | None = None  # [A] bool, the reference clears obstacle a (exact check)
 
     @property
     def num_steps(self) -> int:
@@ -342,6 +390,11 @@ class RefineProblem:
             raise ShapeError(f"{where}: obstacle_weights must lie in [0, 1], got range [{w.min()}, {w.max()}]")
         if self.frenet is not None:
             arr("frenet", (f + 1, 2))
+        if self.obstacle_clear is not None:
+            oc = self.obstacle_clear
+            if not isinstance(oc, np.ndarray) or oc.shape != (a,) or oc.dtype != bool:
+                raise ShapeError(f"{where}: obstacle_clear must be a bool array of shape ({a},), got "
+                                 f"{getattr(oc, 'dtype', type(oc).__name__)} {getattr(oc, 'shape', '')}")
         if self.stop_s is not None and not math.isfinite(self.stop_s):
             raise ConfigError(f"{where}: stop_s must be finite or None, got {self.stop_s}")
         if not (math.isfinite(self.speed_limit) and self.speed_limit > 0.0):
@@ -563,7 +616,8 @@ class _Layout:
     """Fixed QP structure for (F, dt, m): index maps, sparsity patterns and the weight basis of P.
 
     z = [S, SPEED, ACCEL, JERK, D, LATERAL_RATE, LATERAL_ACCEL (F each), slacks (F*m)].
-    Rows: 5F chain equalities, 5F + F*m bound rows (boxed blocks and slacks), F*m clearance rows.
+    Rows: 5F chain equalities, 5F + F*m bound rows (boxed blocks and slacks), F*m clearance rows,
+    2F heading rows (upper, then lower).
     P is diagonal (every cost term is a square of one variable), so its pattern is the diagonal.
     """
 
@@ -613,7 +667,14 @@ class _Layout:
         rows += [self.r_obs, self.r_obs, self.r_obs]
         cols += [self.ix_s[self.slot_step], self.ix_d[self.slot_step], self.ix_sl]
         vals += [np.zeros(fm), np.zeros(fm), np.ones(fm)]  # g_s, g_d are filled per problem
-        self.num_rows = r0 + fm
+        r0 += fm
+        # heading rows: d'_k - hi_k s'_k <= 0 and d'_k - lo_k s'_k >= 0 (the band of _slope_band)
+        self.r_head_hi = r0 + k
+        self.r_head_lo = r0 + f + k
+        rows += [self.r_head_hi, self.r_head_hi, self.r_head_lo, self.r_head_lo]
+        cols += [self.ix[Block.LATERAL_RATE], self.ix[Block.SPEED], self.ix[Block.LATERAL_RATE], self.ix[Block.SPEED]]
+        vals += [np.ones(f), np.zeros(f), np.ones(f), np.zeros(f)]  # the s' coefficients are filled per problem
+        self.num_rows = r0 + 2 * f
         rows, cols, vals = (np.concatenate(x) for x in (rows, cols, vals))
         order = np.lexsort((rows, cols))  # CSC data order: by column, then row
         self.a_rows, self.a_cols, self.a_const = rows[order], cols[order], vals[order].astype(np.float64)
@@ -624,6 +685,9 @@ class _Layout:
         base = n_chain + n_box
         self.a_pos_gs = position[base:base + fm]  # [F*m] data index of each slot's g_s
         self.a_pos_gd = position[base + fm:base + 2 * fm]
+        head = base + 3 * fm
+        self.a_pos_head_hi = position[head + f:head + 2 * f]  # [F] data index of the s' coefficient of each row
+        self.a_pos_head_lo = position[head + 3 * f:head + 4 * f]
         self.equality = np.zeros(self.num_rows, dtype=bool)
         self.equality[:len(_CHAINS) * f] = True
 
@@ -649,6 +713,9 @@ class _Linearisation:
     slot_clearance: np.ndarray  # [F*m] [m]
     slot_fixed: np.ndarray  # [F*m] bool: the separating direction is decided, not (p_ref - o)/|.|
     slot_fixed_dir: np.ndarray  # [F*m,2] that direction
+    slope_lo: np.ndarray  # [F] lowest dd/ds of the plan at each step (-inf: no heading rows)
+    slope_hi: np.ndarray  # [F] highest dd/ds (+inf: no heading rows)
+    s_rest: float | None  # [m] where the reference comes to rest (None: it does not, or no hold)
 
 
 def _linearise(problem: RefineProblem, layout: _Layout, config: RefineConfig,
@@ -670,6 +737,8 @@ def _linearise(problem: RefineProblem, layout: _Layout, config: RefineConfig,
                (Block.LATERAL_RATE, Block.LATERAL_ACCEL): v0 * math.sin(dtheta)}
     p_ref, _ = frame.to_cartesian(s_ref, d_ref)
     j_s, j_d = frenet_jacobian(frame, s_ref, d_ref)
+    slope_lo, slope_hi = _slope_band(problem, config, s_all, d_all)
+    s_rest = _rest_point(problem, config, s_all)
     slot_agent = np.full(f * m, -1, dtype=np.int64)
     slot_weight = np.ones(f * m)
     slot_clearance = np.zeros(f * m)
@@ -684,16 +753,25 @@ def _linearise(problem: RefineProblem, layout: _Layout, config: RefineConfig,
                                   & (problem.obstacle_weights > 0.0))
         clearance = clearance_all[relevant]
         dist = dist_all[relevant]
-        if np.any(dist < np.maximum(clearance[:, None], _DEGENERATE_DISTANCE)):  # entered: decide directions
+        clear = np.zeros(relevant.size, dtype=bool) if problem.obstacle_clear is None \
+            or not config.cap_cleared_obstacles else problem.obstacle_clear[relevant]
+        # [R,F] clearance per step: an obstacle the reference clears (exact check) is kept at the
+        # reference's own distance where that is inside its circle, and never decided on
+        step_clearance = np.where(clear[:, None], np.minimum(clearance[:, None], dist), clearance[:, None])
+        decided = np.where(clear, 0.0, clearance)
+        # steps where an agent closes in from behind get no row, and do not count as the reference entering it
+        behind = followers(centres[relevant], clearance, p_ref, j_s, j_d, problem.dt) if config.ignore_followers \
+            else np.zeros(dist.shape, dtype=bool)
+        if np.any((dist < np.maximum(decided[:, None], _DEGENERATE_DISTANCE)) & ~behind):  # entered: decide
             sub = centres[relevant]
-            fixed, fixed_dir = _decided_directions(sub, clearance, p_ref, j_s, j_d, d_ref, problem.left,
-                                                   problem.right)
+            fixed, fixed_dir = _decided_directions(sub, decided, p_ref, j_s, j_d, d_ref, problem.left,
+                                                   problem.right, ignore=behind)
             along = np.where(fixed, np.einsum("afk,afk->af", fixed_dir, p_ref[None] - sub), dist)
         else:
             fixed, fixed_dir = np.zeros(dist.shape, dtype=bool), np.zeros(dist.shape + (2,))
             along = dist
-        gap = along - clearance[:, None]  # how far the reference keeps (> 0) or violates (< 0) the half-plane
-        eligible = gap < config.activation_distance
+        gap = along - step_clearance  # how far the reference keeps (> 0) or violates (< 0) the half-plane
+        eligible = (gap < config.activation_distance) & ~behind
         gap = np.where(eligible, gap, np.inf)
         order = np.argsort(gap, axis=0, kind="stable")[:m]  # [min(m, R), F] the m most violated
         steps = np.arange(f)
@@ -708,17 +786,104 @@ def _linearise(problem: RefineProblem, layout: _Layout, config: RefineConfig,
             chosen = rows[ok]
             slot_agent[slots] = relevant[chosen]
             slot_weight[slots] = problem.obstacle_weights[relevant[chosen]]
-            slot_clearance[slots] = clearance[chosen]
+            slot_clearance[slots] = step_clearance[chosen, steps[ok]]
             slot_fixed[slots] = fixed[chosen, steps[ok]]
             slot_fixed_dir[slots] = fixed_dir[chosen, steps[ok]]
     return _Linearisation(s_ref=s_ref, d_ref=d_ref, initial=initial, p_ref=p_ref, j_s=j_s, j_d=j_d,
                           slot_agent=slot_agent, slot_weight=slot_weight, slot_clearance=slot_clearance,
-                          slot_fixed=slot_fixed, slot_fixed_dir=slot_fixed_dir)
+                          slot_fixed=slot_fixed, slot_fixed_dir=slot_fixed_dir, slope_lo=slope_lo,
+                          slope_hi=slope_hi, s_rest=s_rest)
+
+
+_MAX_SLOPE = 2.0  # [-] |dd/ds| of the reference direction is clipped to this (63 deg off the frame)
+_MIN_STEP = 0.02  # [m] a reference step shorter than this gives its direction by its heading column
+
+
+def _slope_band(problem: RefineProblem, config: RefineConfig, s_all: np.ndarray,
+                d_all: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """[F] lowest and highest slope dd/ds of the plan per step (the heading rows' band).
+
+    The band spans the ego's current direction rho_0 and the reference's rho_k, widened by
+    beta_k on both sides: ``min(rho_k, rho_0) - beta_k <= dd/ds <= max(rho_k, rho_0) + beta_k``.
+    beta_k = tan(min(max_heading_deviation, max_curvature * distance the reference has driven
+    by step k)): a plan cannot turn away from its reference's heading faster than a car can steer,
+    so at a crawl it keeps the reference's (or its current) direction and may not swerve. The band
+    always holds rho_0 (going on in the current direction), so the rows never make the QP
+    infeasible. A slope is (1 - kappa d) tan(heading relative to the frame); the reference's at
+    step k is its chord (d_k - d_{k-1}) / (s_k - s_{k-1}) (row 0 the current point), or its
+    heading column where it barely moves (a stop, standstill).
+    """
+    f = problem.num_steps
+    if config.max_heading_deviation is None:
+        return np.full(f, -np.inf), np.full(f, np.inf)
+    s_ref, d_ref = s_all[1:], d_all[1:]
+    ds, dd = np.diff(s_all), np.diff(d_all)
+    frame = problem.frame
+
+    def by_heading(heading, s, d):
+        rel = wrap_angle(heading - frame.heading_at(s))
+        return np.maximum(1.0 - frame.curvature_at(s) * d, 0.1) * np.tan(np.clip(rel, -1.4, 1.4))
+
+    rho = np.where(ds > _MIN_STEP, dd / np.where(ds > _MIN_STEP, ds, 1.0),
+                   by_heading(problem.reference.states[:, PlanState.HEADING], s_ref, d_ref))
+    rho = np.clip(rho, -_MAX_SLOPE, _MAX_SLOPE)
+    rho0 = float(np.clip(by_heading(problem.current[PlanState.HEADING], s_all[0], d_all[0]), -_MAX_SLOPE, _MAX_SLOPE))
+    driven = np.maximum(s_ref - s_all[0], 0.0)
+    beta = np.tan(np.minimum(config.max_heading_deviation, config.max_curvature * driven))
+    return np.minimum(rho, rho0) - beta, np.maximum(rho, rho0) + beta
+
+
+def _rest_point(problem: RefineProblem, config: RefineConfig, s_all: np.ndarray) -> float | None:
+    """Arc length [m] where the reference comes to rest, or None.
+
+    At rest: its last step moves less than ``rest_speed * dt`` along the frame (``s_all`` [F+1],
+    row 0 the current point) and its speed column agrees.
+    """
+    if not config.hold_reference_stop or problem.num_steps < 1:
+        return None
+    last_rate = abs(float(s_all[-1] - s_all[-2])) / problem.dt
+    if last_rate >= config.rest_speed or problem.reference.states[-1, PlanState.SPEED] >= config.rest_speed:
+        return None
+    return float(np.max(s_all[1:]))
+
+
+def followers(centres: np.ndarray, clearance: np.ndarray, p_ref: np.ndarray, j_s: np.ndarray, j_d: np.ndarray,
+              dt: float, *, min_speed: float = 0.5, max_angle: float = math.pi / 4,
+              min_behind: float = 1.0) -> np.ndarray:
+    """[A,F] bool: obstacle a at step k closes in on the reference from behind, as a follower.
+
+    That is: its centre is behind the reference point along the path (``(o - p_ref).t < -min_behind``;
+    an agent alongside is not a follower),
+    laterally within its clearance of it, and it moves along the path (speed >= ``min_speed``,
+    direction within ``max_angle`` of the path tangent). Keeping the distance is then the
+    follower's duty (nuPlan counts such a rear-end collision as not the ego's fault, and so does
+    the scoring); a half-plane from it would only push the plan forward, faster than its
+    reference and through a stop it made. Crossing and oncoming agents are never followers. A
+    follower that drives into or past the reference point (a constant-velocity prediction does)
+    stays one until it is a clearance ahead of it.
+    """
+    f = centres.shape[1]
+    if centres.shape[0] == 0 or f < 2:
+        return np.zeros(centres.shape[:2], dtype=bool)
+    tangent = j_s / np.maximum(np.linalg.norm(j_s, axis=-1, keepdims=True), 1e-12)
+    rel = centres - p_ref[None]
+    along = np.einsum("afk,fk->af", rel, tangent)
+    lateral = np.einsum("afk,fk->af", rel, j_d)
+    vel = np.gradient(centres, dt, axis=1)  # [A,F,2]
+    speed = np.linalg.norm(vel, axis=-1)
+    forward = np.einsum("afk,fk->af", vel, tangent)
+    closing = (along < -min_behind) & (np.abs(lateral) < clearance[:, None]) & (speed >= min_speed) \
+        & (forward >= math.cos(max_angle) * speed)
+    # one that drives into (or past) the ego stays a follower until it is clearly ahead of it
+    out = closing.copy()
+    for k in range(1, f):
+        out[:, k] |= out[:, k - 1] & (along[:, k] <= clearance) & (forward[:, k] > 0.0)
+    return out
 
 
 def _decided_directions(centres: np.ndarray, clearance: np.ndarray, p_ref: np.ndarray, j_s: np.ndarray,
-                        j_d: np.ndarray, d_ref: np.ndarray, left: np.ndarray,
-                        right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                        j_d: np.ndarray, d_ref: np.ndarray, left: np.ndarray, right: np.ndarray,
+                        ignore: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Separating directions decided per obstacle where the reference itself runs into it.
 
     Per step, the natural direction points from the obstacle centre to the reference point. When
@@ -733,10 +898,13 @@ def _decided_directions(centres: np.ndarray, clearance: np.ndarray, p_ref: np.nd
       the obstacle's side; elsewhere it stays natural;
     * otherwise yield (stay behind, direction -tangent) when the obstacle was ahead of the
       reference at k0, or pass (stay ahead, +tangent) when it was behind, for every step from k0
-      on while the obstacle is laterally within r of the reference point, and "keep to my side"
-      (the normal away from it) once it is laterally clear.
+      on while the obstacle is laterally within r of the reference point and still on that side
+      of the reference's entry point (ahead of it for a yield, behind it for a pass), and "keep to
+      my side" (the normal away from it) once it is laterally clear or has gone by to the other
+      side (an oncoming agent that drove past).
 
-    Reference points that coincide with an obstacle centre (< 1 mm) take -tangent.
+    Reference points that coincide with an obstacle centre (< 1 mm) take -tangent. Steps in
+    ``ignore`` [A,F] (an agent closing in from behind, see :func:`followers`) never count as inside.
     Returns (fixed [A,F] bool, fixed_dir [A,F,2]).
     """
     tangent = j_s / np.maximum(np.linalg.norm(j_s, axis=-1, keepdims=True), 1e-12)  # [F,2]
@@ -747,6 +915,8 @@ def _decided_directions(centres: np.ndarray, clearance: np.ndarray, p_ref: np.nd
     dist = np.hypot(rel[..., 0], rel[..., 1])
     r = clearance[:, None]
     inside = dist < r
+    if ignore is not None:
+        inside &= ~ignore
     f = inside.shape[1]
     steps = np.arange(f)
     entered = inside.any(axis=1)
@@ -763,7 +933,14 @@ def _decided_directions(centres: np.ndarray, clearance: np.ndarray, p_ref: np.nd
     # yield / pass
     ahead_at_entry = np.take_along_axis(along, np.minimum(k0, f - 1)[:, None], axis=1)[:, 0] >= 0.0
     sign = np.where(ahead_at_entry, -1.0, 1.0)[:, None, None]
-    blocking = np.abs(lateral) < r
+    # yield / pass hold while the obstacle is on the side of the reference's entry point it was on
+    # at entry (ahead of it for a yield, behind it for a pass): one that has gone by to the other
+    # side (an oncoming agent passing alongside, an overtaking one) cannot be stayed behind /
+    # ahead of, and a half-plane that tries would push the plan backwards or forwards without bound
+    k_entry = np.minimum(k0, f - 1)
+    from_entry = np.einsum("afk,ak->af", centres - p_ref[k_entry][:, None], tangent[k_entry])
+    on_side = np.where(ahead_at_entry[:, None], from_entry >= 0.0, from_entry <= 0.0)
+    blocking = (np.abs(lateral) < r) & on_side
     keep_side = -np.where(lateral >= 0.0, 1.0, -1.0)[..., None] * normal[None]
     yield_dir = np.where(blocking[..., None], sign * tangent[None], keep_side)
     side = side_step[:, None]
@@ -791,15 +968,40 @@ def _bounds(problem: RefineProblem, lin: _Linearisation, layout: _Layout) -> tup
         l[rows] = u[rows] = 0.0
         l[rows[0]] = u[rows[0]] = lin.initial[chain]
     box = layout.r_box
-    if problem.stop_s is not None:
-        u[box[Block.S]] = problem.stop_s
+    stops = [x for x in (problem.stop_s, lin.s_rest) if x is not None]
+    if stops:
+        u[box[Block.S]] = min(stops)
+    finite = np.isfinite(lin.slope_hi)
+    u[layout.r_head_hi[finite]] = 0.0
+    l[layout.r_head_lo[finite]] = 0.0
     speed_max, accel_lo, accel_hi = _reachable_bounds(problem, lin, layout)
     l[box[Block.SPEED]], u[box[Block.SPEED]] = 0.0, speed_max
     l[box[Block.ACCEL]], u[box[Block.ACCEL]] = accel_lo, accel_hi
     l[box[Block.JERK]], u[box[Block.JERK]] = -problem.jerk_max, problem.jerk_max
-    l[box[Block.D]], u[box[Block.D]] = -problem.right, problem.left
+    left, right = _reachable_corridor(problem, lin, layout)
+    l[box[Block.D]], u[box[Block.D]] = -right, left
     l[layout.r_slack] = 0.0
     return l, u
+
+
+def _reachable_corridor(problem: RefineProblem, lin: _Linearisation, layout: _Layout):
+    """Corridor half-widths [F] (left, right), relaxed where the current state is outside the corridor.
+
+    With the heading rows the plan cannot jump sideways: from an offset d0 beyond a bound it
+    returns at most at the heading band's rate, ``slope_lo_k s'_k`` / ``slope_hi_k s'_k``, taken at
+    the reference's path rate s'_k; the bound follows that fastest return, so a current state
+    outside the corridor does not make the QP infeasible (as ``_reachable_bounds`` for speed and
+    accel; a QP slower than its reference may still find it so and fall back).
+    """
+    left, right = problem.left, problem.right
+    if not np.all(np.isfinite(lin.slope_hi)):
+        return left, right
+    d0 = lin.initial[(Block.D, Block.LATERAL_RATE)]
+    s0 = lin.initial[(Block.S, Block.SPEED)]
+    rate = np.maximum(np.diff(lin.s_ref, prepend=s0), 0.0)  # [m] of path per step
+    down = np.cumsum(-lin.slope_lo * rate)  # the largest decrease of d by step k (slope_lo < 0 < slope_hi)
+    up = np.cumsum(lin.slope_hi * rate)
+    return np.maximum(left, d0 - down + 1e-9), np.maximum(right, -(d0 + up) + 1e-9)
 
 
 def _reachable_bounds(problem: RefineProblem, lin: _Linearisation, layout: _Layout):
@@ -865,6 +1067,8 @@ def _assemble(problem: RefineProblem, layout: _Layout, config: RefineConfig,
         a_values[layout.a_pos_gs[used]] = g_s
         a_values[layout.a_pos_gd[used]] = g_d
         l[layout.r_obs[used]] = b
+    a_values[layout.a_pos_head_hi] = -np.where(np.isfinite(lin.slope_hi), lin.slope_hi, 0.0)
+    a_values[layout.a_pos_head_lo] = -np.where(np.isfinite(lin.slope_lo), lin.slope_lo, 0.0)
     return _QPData(layout=layout, lin=lin, p_values=p_values, q=q, a_values=a_values, l=l, u=u, q_basis=qb)
 
 
@@ -1236,6 +1440,7 @@ def build_cvxpy_problem(problem: RefineProblem, config: RefineConfig | None = No
     x0 = {chain[0]: value for chain, value in lin.initial.items()}  # current s, s', s'', d, d'
     # speed_limit / accel bounds, relaxed where the current state already violates them
     speed_max, accel_lo, accel_hi = _reachable_bounds(problem, lin, layout)
+    corridor_left, corridor_right = _reachable_corridor(problem, lin, layout)
 
     def integrates(x, rate, block):
         """x_k = x_{k-1} + dt * rate_k for k = 1..F, x_0 the current value."""
@@ -1253,11 +1458,16 @@ def build_cvxpy_problem(problem: RefineProblem, config: RefineConfig | None = No
         speed >= 0.0, speed <= speed_max,
         accel >= accel_lo, accel <= accel_hi,
         cp.abs(jerk) <= problem.jerk_max,
-        d >= -problem.right, d <= problem.left,
+        d >= -corridor_right, d <= corridor_left,
         slack >= 0.0,
     ]
-    if problem.stop_s is not None:
-        constraints.append(s <= problem.stop_s)
+    stops = [x for x in (problem.stop_s, lin.s_rest) if x is not None]
+    if stops:
+        constraints.append(s <= min(stops))
+    finite = np.flatnonzero(np.isfinite(lin.slope_hi))
+    if finite.size:
+        constraints += [lat_rate[finite] <= cp.multiply(lin.slope_hi[finite], speed[finite]),
+                        lat_rate[finite] >= cp.multiply(lin.slope_lo[finite], speed[finite])]
     used = np.flatnonzero(lin.slot_agent >= 0)
     if used.size:
         k = layout.slot_step[used]

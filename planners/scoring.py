@@ -7,6 +7,7 @@ Rows of ``ScoreTable.table`` are candidates, columns are ``Metric`` (an IntEnum)
     gates (multiply)      NO_AT_FAULT_COLLISION  1 - P(at-fault collision), 0 at or above
                                                  ``max_collision_probability``
                           DRIVABLE_AREA          1 if every corner stays within 0.3 m of the route corridor
+                                                 (measured from the ego's own violation when it is out already)
                           RED_LIGHT              1 unless the front bumper crosses ``route.stop_s``
                           FEASIBLE               1 if within the lattice's kinematic limits
     weighted (average)    PROGRESS               arc-length gain / the best among the gate-passing ones
@@ -17,9 +18,11 @@ Rows of ``ScoreTable.table`` are candidates, columns are ``Metric`` (an IntEnum)
     total = prod(gates) * sum_i w_i m_i / sum_i w_i
 
 ``best_index`` is the highest total among the candidates that pass every gate (gate
-product > 0), the emergency stop excluded; only when no other candidate passes does the
-emergency stop win (``ScoreTable.fallback_reason`` says so). Infeasible candidates score 0
-through the FEASIBLE gate.
+product > 0), the emergency stop excluded. When none does but some pass every gate except the
+drivable area (an ego already off its lane, in a pose from which no candidate gets back within
+the gate), the one that keeps closest to the corridor wins: holding still off the lane is no
+safer than getting back. Only when no other candidate passes does the emergency stop win
+(``ScoreTable.fallback_reason`` says so). Infeasible candidates score 0 through the FEASIBLE gate.
 
 Documented choices:
 * On YELLOW the stop line only gates when the ego can still stop before it with at most
@@ -236,6 +239,28 @@ def _current_plan_state(scene: Scene, start) -> np.ndarray:
     return row
 
 
+def _drivable_gate(drivable: DrivableAreaResult, candidates: CandidateSet, scene: Scene, route: Route,
+                   ego_size: np.ndarray, config: ScoringConfig) -> np.ndarray:
+    """[C] bool: the drivable-area gate, relative to where the ego already is.
+
+    An ego inside nuPlan's tolerance gets nuPlan's rule: every corner within ``drivable_tolerance``
+    of the route corridor at every step. An ego already farther out (pushed there, or after a
+    swerve) is measured from where it is: a candidate passes when no corner gets more than the
+    tolerance farther out than the ego's worst corner is now, and it ends no farther out than
+    that (it rejoins, or at least holds). nuPlan's absolute rule would fail every candidate
+    there, and the emergency stop would then hold the ego off its lane for good.
+    """
+    tol = config.drivable_tolerance
+    start = candidates.start
+    now = drivable_area_compliance(_current_plan_state(scene, start)[None, None], ego_size, route, tolerance=tol,
+                                   frenet=(np.array([[start.s]]), np.array([[start.d]])))
+    v0 = float(now.max_violation[0])
+    if v0 <= tol:
+        return drivable.compliant
+    end = drivable.corner_violation[:, -1].max(axis=-1)
+    return (drivable.max_violation <= v0 + tol) & (end <= v0 + 1e-6)
+
+
 def _stop_line_applies(route: Route, start_s: float, speed: float, config: ScoringConfig) -> bool:
     """Whether the stop line at ``route.stop_s`` gates: the ego can still stop before it."""
     if route.stop_s is None:
@@ -290,6 +315,7 @@ def score_candidates(candidates: CandidateSet, scene: Scene, route: Route, predi
     t0 = time.perf_counter()
     drivable = drivable_area_compliance(states, ego_size, route, tolerance=config.drivable_tolerance,
                                         frenet=(candidates.s, candidates.d))
+    drivable_ok = _drivable_gate(drivable, candidates, scene, route, ego_size, config)
     in_lane = drivable.corner_violation.max(axis=-1) <= 0.0  # [C,F]
     in_junction = route.in_junction(candidates.s)
     timings["drivable_area"] = time.perf_counter() - t0
@@ -312,7 +338,7 @@ def score_candidates(candidates: CandidateSet, scene: Scene, route: Route, predi
     p_fault = collisions.at_fault_probability
     table[:, Metric.NO_AT_FAULT_COLLISION] = np.where(p_fault >= config.max_collision_probability, 0.0,
                                                       1.0 - p_fault)
-    table[:, Metric.DRIVABLE_AREA] = drivable.compliant
+    table[:, Metric.DRIVABLE_AREA] = drivable_ok
     table[:, Metric.RED_LIGHT] = ~red
     table[:, Metric.FEASIBLE] = candidates.feasible
     gates = table[:, list(GATE_METRICS)].prod(axis=1)
@@ -327,9 +353,20 @@ def score_candidates(candidates: CandidateSet, scene: Scene, route: Route, predi
 
     emergency = candidates.labels.kind == CandidateKind.EMERGENCY
     pool = (gates > 0) & ~emergency
+    safe = (table[:, [Metric.NO_AT_FAULT_COLLISION, Metric.RED_LIGHT, Metric.FEASIBLE]] > 0).all(axis=1) & ~emergency
     if pool.any():
         best = int(np.flatnonzero(pool)[np.argmax(total[pool])])
         reason = None
+    elif safe.any():
+        # only the drivable area fails them all (the ego is off its lane in a pose it cannot leave
+        # within the gate): standing there is no safer than getting back, so the candidate that
+        # keeps closest to the corridor wins (ties within 5 cm: the best weighted score)
+        viol = drivable.max_violation
+        near = safe & (viol <= viol[safe].min() + 0.05)
+        best = int(np.flatnonzero(near)[np.argmax(weighted[near])])
+        reason = None
+        log.info("scene %s: no candidate in the drivable area; the one closest to it (%.2f m out) instead of the "
+                 "emergency stop", scene.scene_id, float(viol[best]))
     else:
         best = candidates.emergency_index
         reason = (f"no candidate passes the gates ({int(candidates.feasible.sum())} of {c_n} feasible, "

@@ -105,7 +105,12 @@ def test_refinement_uses_the_lattice_frenet_coordinates(scene):
 
 # ------------------------------------------------------------------ differentiable plan
 torch = pytest.importorskip("torch")
-TIGHT = dataclasses.replace(coplan.PlanConfig().refine_config, eps_abs=1e-10, eps_rel=1e-10, max_iter=100000)
+# cap_cleared_obstacles=False: the shadowing agent below is box-clear of every candidate (by design),
+# which the default refinement leaves alone; these tests need its circle rows active
+TIGHT = dataclasses.replace(coplan.PlanConfig().refine_config, eps_abs=1e-10, eps_rel=1e-10, max_iter=100000,
+                            cap_cleared_obstacles=False)
+UNCAPPED = coplan.PlanConfig(refine_config=dataclasses.replace(coplan.PlanConfig().refine_config,
+                                                               cap_cleared_obstacles=False))
 
 
 class ShadowPredictor:
@@ -161,8 +166,8 @@ def shadow_plan(scene):
 
 
 def test_differentiable_plan_matches_plan(scene):
-    result = coplan.plan(scene, predictor=ShadowPredictor())
-    diff = coplan.plan(scene, predictor=ShadowPredictor(), differentiable=True)
+    result = coplan.plan(scene, ShadowPredictor(), UNCAPPED)
+    diff = coplan.plan(scene, ShadowPredictor(), UNCAPPED, differentiable=True)
     assert isinstance(diff, coplan.api.DifferentiablePlan) and diff.result.chosen_index == result.chosen_index
     assert diff.xy.shape == (25, 2) and diff.sd.shape == (25, 2) and diff.xy.dtype == torch.float64
     np.testing.assert_allclose(diff.xy.detach().numpy(), result.trajectory.xy, atol=1e-4)
@@ -238,3 +243,57 @@ def test_differentiable_plan_rejects_bad_inputs(scene):
     diff = coplan.api.plan_differentiable(scene)
     with pytest.raises(ShapeError, match="trajectories must be \\[A,K,F=25,2\\]"):
         diff.refine(trajectories=torch.zeros(3, 25, 2, dtype=torch.float64))
+
+
+# ------------------------------------------------------ refinement keeps what the candidate decided
+def _wrapped_heading_gap(a, b):
+    return np.abs(np.angle(np.exp(1j * (np.asarray(a) - np.asarray(b)))))
+
+
+@pytest.mark.parametrize("refine", ["osqp", "casadi"])
+def test_refined_plan_keeps_the_stop_of_a_stopping_candidate_in_the_demo_scene(refine):
+    # the bundled demo scene with only stopping candidates: a constant-velocity follower runs into each
+    # of them; the refinement used to drive on through the stop (13 m, ending at 5 m/s) to escape it
+    from coplan.candidates import LatticeConfig
+    from coplan.resources import demo_scene
+
+    scene = demo_scene()
+    cfg = coplan.PlanConfig(refine=refine, lattice=LatticeConfig(terminal_speeds=(0.0,)))
+    result = coplan.plan(scene, config=cfg)
+    i = result.chosen_index
+    cand = result.candidates.states[i]
+    assert result.solver.fallback_reason is None and cand[-1, PlanStateCols.SPEED] < 0.1
+    out = result.trajectory.states
+    assert out[-1, PlanStateCols.SPEED] < 0.2
+    route = coplan.route.ego_route(scene)
+    s_cand, _ = route.frenet.project(cand[:, :2])
+    s_out, d_out = route.frenet.project(out[:, :2])
+    assert s_out.max() <= s_cand.max() + 0.05  # no farther than the candidate came to rest
+    assert _wrapped_heading_gap(out[:, PlanStateCols.HEADING], cand[:, PlanStateCols.HEADING]).max() < 0.35
+    left, right = route.width_at(s_out)
+    assert np.all(d_out <= left) and np.all(-d_out <= right)
+
+
+def test_refined_plans_stay_near_their_candidates_heading_in_a_closed_loop_turn():
+    # the closed-loop report: priority_4way, left turn, 0.5 s V2X delay; the refined plan of a gently
+    # turning candidate swung to -0.73 rad, SUMO could not place the ego on its lanes and the episode failed
+    pytest.importorskip("libsumo")
+    from coplan.sim.closed_loop import EgoDriver, make_scenarios, run_episode
+    from coplan.sim.v2x import V2XLinkConfig
+
+    cfg = coplan.PlanConfig()
+    jumps = []
+
+    def planner(sc, goal):
+        res = coplan.plan(sc, config=cfg, goal_xy=goal)
+        out = res.trajectory.states
+        heading = np.concatenate([[sc.ego_state[AgentState.HEADING]], out[:, PlanStateCols.HEADING]])
+        jumps.append(float(_wrapped_heading_gap(heading[1:], heading[:-1]).max()))  # [rad] per 0.2 s step
+        return res.trajectory
+
+    scenario = make_scenarios(2, 0)[1]
+    assert scenario.net == "priority_4way" and scenario.turn == "l"
+    trace = run_episode(EgoDriver("a", planner=planner), scenario, V2XLinkConfig(delay=0.5))
+    assert not trace.failed, trace.reason
+    assert len(jumps) >= 10 and max(jumps) < 0.3  # no heading jumps between consecutive 0.2 s steps
+    assert np.nanmax(np.abs(trace.lane_lateral) - 0.5 * trace.lane_width) < 0.5  # never far off its lane

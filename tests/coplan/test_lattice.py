@@ -79,23 +79,30 @@ def test_every_candidate_starts_at_the_ego_state(cands):
     zero = np.zeros(c)
     np.testing.assert_allclose(at(cands.lon_coefficients, zero, 0), st.s, atol=TOL)
     np.testing.assert_allclose(at(cands.lon_coefficients, zero, 1), st.s_dot, atol=TOL)
+    # the lateral profile is D(sigma) in the distance driven: d_dot = D' s_dot, d_ddot = D'' s_dot^2 + D' s_ddot
+    assert st.s_dot >= LatticeConfig().slow_speed  # (below it the heading, not the velocity, gives D'(0))
     np.testing.assert_allclose(at(cands.lat_coefficients, zero, 0), st.d, atol=TOL)
-    np.testing.assert_allclose(at(cands.lat_coefficients, zero, 1), st.d_dot, atol=TOL)
+    np.testing.assert_allclose(at(cands.lat_coefficients, zero, 1) * st.s_dot, st.d_dot, atol=TOL)
     poly = lab.kind != CandidateKind.EMERGENCY  # the emergency stop jumps to max deceleration
     np.testing.assert_allclose(at(cands.lon_coefficients, zero, 2)[poly], st.s_ddot, atol=TOL)
-    np.testing.assert_allclose(at(cands.lat_coefficients, zero, 2)[poly], st.d_ddot, atol=TOL)
+    d_ddot = at(cands.lat_coefficients, zero, 2) * st.s_dot ** 2 + at(cands.lat_coefficients, zero, 1) * st.s_ddot
+    np.testing.assert_allclose(d_ddot[poly], st.d_ddot, atol=TOL)
 
 
 def test_keep_candidates_reach_their_terminal_speed_and_offset(cands):
     lab = cands.labels
     keep = lab.kind == CandidateKind.KEEP
-    lon, lat, horizon, lat_h = cands.lon_coefficients[keep], cands.lat_coefficients[keep], lab.horizon[keep], \
-        cands.lat_horizon[keep]
+    lon, lat, horizon, lat_l = cands.lon_coefficients[keep], cands.lat_coefficients[keep], lab.horizon[keep], \
+        cands.lat_length[keep]
     np.testing.assert_allclose(at(lon, horizon, 1), lab.terminal_speed[keep], atol=TOL)
     np.testing.assert_allclose(at(lon, horizon, 2), 0.0, atol=TOL)
-    np.testing.assert_allclose(at(lat, lat_h, 0), lab.terminal_offset[keep], atol=TOL)
-    np.testing.assert_allclose(at(lat, lat_h, 1), 0.0, atol=TOL)
-    np.testing.assert_allclose(at(lat, lat_h, 2), 0.0, atol=TOL)
+    np.testing.assert_allclose(at(lat, lat_l, 0), lab.terminal_offset[keep], atol=TOL)
+    np.testing.assert_allclose(at(lat, lat_l, 1), 0.0, atol=TOL)
+    np.testing.assert_allclose(at(lat, lat_l, 2), 0.0, atol=TOL)
+    # a candidate that drives at least lat_length within the 5 s ends on its offset
+    far = cands.s[keep, -1] - cands.start.s >= lat_l
+    assert far.any()
+    np.testing.assert_allclose(cands.d[keep][far, -1], lab.terminal_offset[keep][far], atol=TOL)
 
 
 def test_stop_candidates_come_to_rest_at_their_stop_point(scene):
@@ -125,8 +132,11 @@ def test_samples_follow_the_polynomials_and_hold_after_the_horizon(cands):
         np.testing.assert_allclose(cands.s[i, inside], s_in, atol=TOL)
         s_end, v_end = polyval(cands.lon_coefficients[i], horizon), polyval(cands.lon_coefficients[i], horizon, 1)
         np.testing.assert_allclose(cands.s[i, ~inside], s_end + v_end * (t[~inside] - horizon), atol=TOL)
-        d_end = polyval(cands.lat_coefficients[i], cands.lat_horizon[i])
-        np.testing.assert_allclose(cands.d[i, t > cands.lat_horizon[i]], d_end, atol=TOL)
+        sigma = cands.s[i] - cands.start.s  # the lateral profile runs in the distance driven
+        inside = (sigma >= 0) & (sigma <= cands.lat_length[i])
+        np.testing.assert_allclose(cands.d[i, inside], polyval(cands.lat_coefficients[i], sigma[inside]), atol=TOL)
+        d_end = polyval(cands.lat_coefficients[i], cands.lat_length[i])
+        np.testing.assert_allclose(cands.d[i, sigma > cands.lat_length[i]], d_end, atol=TOL)
 
 
 def test_cartesian_states_sit_on_the_route_frenet_frame(cands, route):
@@ -237,13 +247,21 @@ def test_stops_before_red_line_and_conflicts_only_ahead(scene):
         {round(route.stop_s - cfg.stop_margin - 0.5 * route.ego_length, 6)}
 
 
-def test_slow_candidates_finish_the_lateral_move_while_rolling(cands):
+def test_lateral_move_lasts_the_distance_driven_by_its_time_or_the_curvature_bound(cands):
     cfg = LatticeConfig()
     lab = cands.labels
     slow = (lab.kind == CandidateKind.STOP) | ((lab.kind == CandidateKind.KEEP) & (lab.terminal_speed < cfg.slow_speed))
-    np.testing.assert_allclose(cands.lat_horizon[slow], cfg.slow_lateral_fraction * lab.horizon[slow])
-    quick = (lab.kind == CandidateKind.KEEP) & ~slow
-    np.testing.assert_allclose(cands.lat_horizon[quick], lab.horizon[quick])
+    poly = lab.kind != CandidateKind.EMERGENCY
+    t_lat = np.where(slow, cfg.slow_lateral_fraction * lab.horizon, lab.horizon)[poly]
+    driven = at(cands.lon_coefficients[poly], t_lat, 0) - cands.start.s
+    length = cands.lat_length[poly]
+    assert np.all(length >= driven - TOL) and np.all(length >= cfg.min_lateral_distance - TOL)
+    longer = length > driven + TOL  # the curvature bound decided: the move's own curvature is within its share
+    d_pp = np.abs(polyval(cands.lat_coefficients[poly][longer], np.linspace(0, 1, 201)[None] * length[longer, None], 2))
+    budget = cfg.lateral_curvature_fraction * cfg.max_curvature
+    start_curv = np.abs(at(cands.lat_coefficients[poly][longer], np.zeros(int(longer.sum())), 2))
+    assert np.all(d_pp.max(axis=1) <= start_curv + budget + 1e-9)
+    np.testing.assert_allclose(length[~longer], driven[~longer], atol=TOL)  # at speed: the time profile's distance
 
 
 def test_explicit_start_state_is_used(scene, route):
@@ -324,3 +342,70 @@ def test_preset_overrides_and_unbounded_default():
 def test_invalid_lattice_config_raises_config_error(kwargs, match):
     with pytest.raises(ConfigError, match=match):
         LatticeConfig(**kwargs)
+
+
+# ------------------------------------------------------------- low speed: lateral in distance
+def test_ego_at_standstill_off_the_centreline_gets_candidates_that_drive_off(scene, route):
+    # standing still 0.45 m left of the centreline, aligned with the lane: a lateral profile over time
+    # would move the car sideways with no forward motion (unbounded curvature); over distance it
+    # rejoins as the car rolls
+    ego = scene.ego_state
+    normal = np.array([-np.sin(ego[AgentState.HEADING]), np.cos(ego[AgentState.HEADING])])
+    states = scene.fused.states.copy()
+    states[scene.ego_index, -2:, :2] += 0.45 * normal
+    states[scene.ego_index, -2:, AgentState.VX:AgentState.VY + 1] = 0.0
+    still = dataclasses.replace(scene, fused=dataclasses.replace(scene.fused, states=states))
+    route = ego_route(still)
+    cands = generate_candidates(still, route)
+    assert cands.start.speed == 0.0 and cands.start.d == pytest.approx(0.45, abs=0.02)
+    assert not cands.violations[:, Limit.CURVATURE].any()
+    keep = (cands.labels.kind == CandidateKind.KEEP) & (cands.labels.terminal_speed > 2.0)
+    assert cands.feasible[keep].sum() >= 40  # (the others accelerate harder than max_accel)
+    # no sideways motion without forward motion, and a bounded path curvature on every candidate
+    ds = np.diff(np.concatenate([np.full((cands.num_candidates, 1), cands.start.s), cands.s], axis=1), axis=1)
+    dd = np.diff(np.concatenate([np.full((cands.num_candidates, 1), cands.start.d), cands.d], axis=1), axis=1)
+    assert np.all(np.abs(dd) <= 0.5 * np.abs(ds) + 1e-9)
+    cfg = LatticeConfig()
+    assert np.abs(cands.states[..., PlanState.CURVATURE]).max() <= (1 + cfg.lateral_curvature_fraction) * cfg.max_curvature
+    # a candidate that rejoins the centre does so within its lateral length, driving
+    i = int(np.flatnonzero(keep & (cands.labels.terminal_offset == 0.0) & cands.feasible)[0])
+    assert cands.d[i, -1] == pytest.approx(0.0, abs=1e-6) and cands.lat_length[i] >= cfg.min_lateral_distance
+
+
+def test_recorded_ego_at_standstill_off_the_centreline_leaves_standstill():
+    # the CommonRoad fixture (NGSIM Peachtree): the ego waits at 0 m/s, 0.36 m off its lane's centreline;
+    # with lateral profiles over time ~60 % of the candidates broke max_curvature and the plan did not move
+    pytest.importorskip("commonroad")
+    from coplan.data.commonroad import load_recording
+
+    import coplan
+
+    rec = load_recording(Path(__file__).resolve().parents[1] / "fixtures" / "commonroad" / "USA_Peach-4_1_T-1_trimmed.xml")
+    scene = rec.scene(targets="none")
+    cands = generate_candidates(scene, ego_route(scene))
+    assert cands.start.speed == 0.0 and abs(cands.start.d) > 0.3
+    assert not cands.violations[:, Limit.CURVATURE].any()
+    moving = (cands.labels.kind == CandidateKind.KEEP) & (cands.labels.terminal_speed > 1.0)
+    assert cands.feasible[moving].sum() > 50
+    result = coplan.plan(scene)
+    assert np.linalg.norm(result.trajectory.xy[-1] - scene.ego_state[:2]) > 2.0  # it drives off
+    heading = result.trajectory.states[:, PlanState.HEADING]
+    assert np.abs(np.angle(np.exp(1j * (heading - scene.ego_state[AgentState.HEADING])))).max() < 0.5
+
+
+def test_curvature_limit_lets_the_lane_itself_be_tighter_than_it(samples):
+    # a route bending more sharply than max_curvature: following it is no violation (the car must),
+    # a lateral move on top of it is
+    scene = samples["10002"][0].scene
+    route = ego_route(scene, goal_xy=np.array([426000.0, 4736000.0]) + np.array([-60.0, 1.75]))
+    kappa = np.abs(route.frenet.curvature_at(route.s)).max()
+    cfg = LatticeConfig(max_curvature=0.5 * kappa, max_lateral_accel=100.0)
+    st = ego_frenet_state(scene, route)
+    on_centre = dataclasses.replace(st, d=0.0, d_dot=0.0, d_ddot=0.0)  # exactly on the centreline
+    cands = generate_candidates(scene, route, cfg, start=on_centre)
+    lab = cands.labels
+    centre = (lab.kind == CandidateKind.KEEP) & (lab.terminal_offset == 0.0)
+    bends = np.abs(cands.states[..., PlanState.CURVATURE]).max(axis=1) > cfg.max_curvature
+    assert (centre & bends).any()  # they follow the bend past the car's limit ...
+    assert not cands.violations[centre, Limit.CURVATURE].any()  # ... which is no violation
+    assert cands.violations[(lab.terminal_offset == 1.0) & (lab.kind == CandidateKind.KEEP), Limit.CURVATURE].any()

@@ -187,3 +187,114 @@ def test_invalid_route_config_and_lookahead_raise_config_error(samples):
         RouteConfig(goal_radius=0.0)
     with pytest.raises(ConfigError, match="lookahead must be a positive number"):
         ego_route(samples["10001"][0].scene, lookahead=-1.0)
+
+
+# ------------------------------------------------------------- reference smoothing
+def _coarsen(poly, keep=(0, 7, 14, 20)):
+    """A lane polyline through only a few of its vertices, resampled at as many points: SUMO-like corners."""
+    from coplan.geometry import resample_at
+
+    return resample_at(poly[list(keep)], np.linspace(0.0, 1.0, poly.shape[0]))
+
+
+def _with_coarse_lane(scene, lane_id):
+    m = scene.map
+    i = list(m.lane_ids).index(lane_id)
+    segs, left, right = m.lane_segments.copy(), m.lane_left.copy(), m.lane_right.copy()
+    segs[i], left[i], right[i] = _coarsen(segs[i]), _coarsen(left[i]), _coarsen(right[i])
+    return dataclasses.replace(scene, map=dataclasses.replace(m, lane_segments=segs, lane_left=left, lane_right=right))
+
+
+def test_kinked_junction_lane_gives_a_smooth_route_whose_candidates_are_feasible(samples):
+    # the fixture's left-turn lane drawn as SUMO draws junction lanes: 3 straight pieces meeting at corners
+    from coplan.candidates import Limit, generate_candidates
+
+    scene = _with_coarse_lane(samples["10002"][10].scene, "39010_1_-1")  # 10 m before the junction, 7 m/s
+    goal = CENTRE + np.array([-60.0, 1.75])
+    raw = ego_route(scene, goal_xy=goal, config=RouteConfig(smoothing_length=0.0))
+    route = ego_route(scene, goal_xy=goal)
+    assert "39010_1_-1" in route.lane_ids
+    kappa_raw, kappa = raw.frenet.curvature_at(raw.s), route.frenet.curvature_at(route.s)
+    assert np.abs(kappa_raw).max() > 0.25  # the corners: spikes far beyond a 22 m radius turn
+    assert np.abs(kappa).max() < 0.1  # smoothed: the turn's own curvature (about 1/22 m)
+    step = np.diff(route.s)
+    assert step.max() <= 1.01 * RouteConfig().resample_step  # (the resampling is even along the raw polyline)
+    assert np.abs(np.diff(kappa)).max() < 0.01  # continuous: no jump between 0.5 m spaced vertices
+    assert np.abs(route.centre_offset).max() <= RouteConfig().max_smoothing_offset + 1e-9
+    # the straight approach is untouched, and the corridor is measured from the smoothed reference
+    approach = route.s < route.lane_segment_s[1, 0] - 5.0
+    np.testing.assert_allclose(route.polyline[approach, 0], CENTRE[0] + 1.75, atol=1e-6)
+    np.testing.assert_allclose(route.left_width + route.right_width, 3.5, atol=0.05)
+    # the lattice: the raw corners break the curvature limit for many candidates, the smoothed route for none
+    cands_raw, cands = generate_candidates(scene, raw), generate_candidates(scene, route)
+    assert cands_raw.violations[:, Limit.CURVATURE].sum() > 20
+    assert cands.violations[:, Limit.CURVATURE].sum() == 0
+    assert cands.feasible.sum() > 2 * cands_raw.feasible.sum() and cands.feasible.mean() > 0.5
+
+
+def test_smoothing_keeps_straight_lines_and_arcs_and_bounds_a_turn_bay_taper():
+    from coplan.route import smooth_reference
+
+    # a straight line, then an arc of radius 15 m over 90 deg, drawn with 8 m chords (corners of 30 deg)
+    phi = np.linspace(0.0, np.pi / 2, 4)
+    corners = np.stack([15.0 * np.sin(phi), 15.0 * (1.0 - np.cos(phi))], axis=-1)
+    arc = np.concatenate([np.linspace(corners[k], corners[k + 1], 8, endpoint=False) for k in range(3)]
+                         + [corners[-1:]])  # each chord drawn with 8 points, as a lane's 21-point resampling does
+    pts = np.concatenate([np.stack([np.linspace(-40.0, -1.0, 40), np.zeros(40)], axis=-1), arc,
+                          arc[-1] + np.stack([np.zeros(30), np.linspace(1.0, 30.0, 30)], axis=-1)])
+    half = np.full(pts.shape[0], 1.75)
+    out, left, right, raw_s, offset = smooth_reference(pts, half, half, half_width=0.93)
+    frame = FrenetFrame(out)
+    kappa = frame.curvature_at(frame.s)
+    assert np.abs(FrenetFrame(pts).curvature_at(FrenetFrame(pts).s)).max() > 0.5  # the 30 deg corners
+    assert np.abs(kappa).max() < 2.0 / 15.0  # the arc's 1/15 m with a ripple from the coarse corners
+    assert np.abs(kappa[np.abs(frame.s - 53.0) < 3.0]).mean() == pytest.approx(1.0 / 15.0, rel=0.2)
+    assert np.abs(offset).max() <= 0.5 + 1e-9
+    np.testing.assert_allclose(left - right, -2.0 * offset, atol=1e-9)  # widths from the moved points
+    far = frame.s < 10.0  # the straight part 30 m before the arc: unchanged
+    np.testing.assert_allclose(out[far, 1], 0.0, atol=1e-3)  # (the kernel's tail: < 1 mm)
+    assert np.all(np.diff(raw_s) > 0) and raw_s[0] == 0.0
+    # a SUMO turn-bay taper: a 3.5 m lane shift over 8 m
+    taper = np.array([[-30.0, 0.0], [0.0, 0.0], [8.0, 3.5], [38.0, 3.5]])
+    dense = np.concatenate([np.linspace(taper[k], taper[k + 1], 20, endpoint=False) for k in range(3)] + [taper[-1:]])
+    out, *_ = smooth_reference(dense, np.full(len(dense), 1.75), np.full(len(dense), 1.75), half_width=0.93)
+    frame = FrenetFrame(out)
+    assert np.abs(frame.curvature_at(frame.s)).max() < 0.2  # the lattice's curvature limit (R_min 5 m)
+
+
+def _with_merging_lane(scene, onto="39009_1_-1", length=8.0, shift=1.0):
+    """The map plus a short right-turn lane that merges into the end of lane ``onto`` (tangent there)."""
+    from coplan.types import LaneRelation, TurnDirection
+
+    m = scene.map
+    succ_of = lambda k: m.lane_edges[(m.lane_edges[:, 0] == k) & (m.lane_edge_type == LaneRelation.SUCCESSOR), 1]  # noqa: E731
+    # the last piece of lane ``onto`` (the one leading out of it)
+    i = next(k for k in np.flatnonzero(m.lane_ids == onto) if all(m.lane_ids[j] != onto for j in succ_of(k)))
+    end = m.lane_segments[i][-1]
+    t = np.linspace(0.0, 1.0, m.lane_segments.shape[1])
+    seg = np.stack([end[0] + shift * (1.0 - t) ** 3, end[1] - length * (1.0 - t)], axis=-1)
+    tangent = np.gradient(seg, axis=0)
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1) / np.linalg.norm(tangent, axis=-1, keepdims=True)
+    succ = succ_of(i)
+    new = m.num_lanes
+    add = lambda a, row: np.concatenate([a, np.asarray(row, dtype=a.dtype)[None]])  # noqa: E731
+    edges = np.concatenate([m.lane_edges, np.stack([np.full(succ.size, new), succ], axis=-1)])
+    edge_type = np.concatenate([m.lane_edge_type, np.full(succ.size, LaneRelation.SUCCESSOR, m.lane_edge_type.dtype)])
+    return dataclasses.replace(scene, map=dataclasses.replace(
+        m, lane_segments=add(m.lane_segments, seg), lane_left=add(m.lane_left, seg + 1.75 * normal),
+        lane_right=add(m.lane_right, seg - 1.75 * normal), lane_ids=add(m.lane_ids, "mergeR"),
+        lane_piece=add(m.lane_piece, 0), lane_type=add(m.lane_type, m.lane_type[i]),
+        turn_direction=add(m.turn_direction, TurnDirection.RIGHT), is_intersection=add(m.is_intersection, True),
+        has_traffic_control=add(m.has_traffic_control, m.has_traffic_control[i]), lane_edges=edges,
+        lane_edge_type=edge_type))
+
+
+def test_a_short_lane_merging_where_the_ego_is_does_not_take_the_route_over(samples):
+    # near the end of its junction lane the ego is also on the last metres of a (shorter) merging turn
+    # lane; the route used to switch to it because its whole length was shorter, and with it the
+    # reference heading (the closed-loop ego then braked "straight" off the road)
+    scene = _with_merging_lane(samples["10001"][0].scene)
+    end = scene.map.lane_segments[-1][-1]  # where the merging lane (the last one) meets the ego's lane
+    scene = with_ego(scene, *(end - scene.ego_state[:2] + np.array([0.0, -2.5])), heading=np.pi / 2)
+    route = ego_route(scene, goal_xy=CENTRE + np.array([1.75, 60.0]))
+    assert "mergeR" not in route.lane_ids and "39009_1_-1" in route.lane_ids

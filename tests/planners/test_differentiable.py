@@ -206,7 +206,9 @@ def test_unconstrained_problem_matches_the_closed_form_and_its_gradients():
     p = RefineProblem.create(Trajectory(states, DT), current, frame=frame, left=50.0, right=50.0,
                              speed_limit=100.0, accel_min=-100.0, accel_max=100.0, jerk_max=1e4)
     w, o = inputs(p)
-    got = refine_differentiable(w, o, p, TIGHT, output="sd")
+    # the closed form is the QP without inequality rows: no heading band either (its lateral rate
+    # at 9 m/s leaves the +-0.3 rad band around this wavy reference)
+    got = refine_differentiable(w, o, p, dataclasses.replace(TIGHT, max_heading_deviation=None), output="sd")
     want = _closed_form(w, p, frame)
     np.testing.assert_allclose(got.detach().numpy(), want.detach().numpy(), atol=1e-7)
     c = torch.tensor(np.random.default_rng(2).normal(size=(f, 2)))

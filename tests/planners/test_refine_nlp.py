@@ -177,3 +177,23 @@ def test_replanning_the_same_instant_starts_from_the_previous_solution():
     moved = dataclasses.replace(p, current=p.current + np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0]))
     _, info3 = refiner.refine(moved)  # another instant: from the reference again
     assert info3.iterations > info2.iterations
+
+
+def test_nlp_keeps_the_reference_stop_when_an_agent_closes_in_from_behind():
+    # the reference brakes from 5 m/s to rest after 10 m (the bicycle model, straight); a follower drives
+    # up from behind at 8 m/s: its collision penalty used to push the plan through the stop
+    current = np.array([0.0, 0.0, 0.0, 5.0, 0.0, 0.0])
+    accel = np.where(DT * np.arange(F) < 4.0, -1.25, 0.0)  # 5 m/s -> 0 in 4 s: 10 m
+    ref = bicycle_rollout(current, accel, np.zeros(F))
+    frame = FrenetFrame(np.array([[-40.0, 0.0], [200.0, 0.0]]))
+    t = DT * np.arange(1, F + 1)
+    behind = np.stack([-12.0 + 8.0 * t, np.zeros(F)], axis=-1)[None]
+    p = RefineProblem.create(ref, current, frame=frame, left=2.0, right=2.0, obstacles=behind, obstacle_radii=1.2)
+    s_rest = float(ref.states[:, 0].max())
+    traj, info = NLPRefiner(CFG).refine(p)
+    assert info.fallback_reason is None
+    assert traj.states[:, 0].max() <= s_rest + 1e-3 and traj.states[-1, PlanState.SPEED] < 0.2
+    # without ignoring it, the stop bound holds the plan against its penalty (or ipopt gives up on the
+    # contest and the reference comes back): either way the stop is kept
+    traj, _ = NLPRefiner(dataclasses.replace(CFG, ignore_followers=False)).refine(p)
+    assert traj.states[:, 0].max() <= s_rest + 1e-3

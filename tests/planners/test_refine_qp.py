@@ -158,7 +158,8 @@ def test_qp_reproduces_a_smooth_feasible_reference(origin, shape):
 
 
 def test_qp_keeps_the_corridor():
-    p = make_problem(d_of_t=lambda t: 2.5 * np.ones_like(t), left=1.0, right=1.0)
+    p = make_problem(d_of_t=lambda t: 0.9 * np.ones_like(t), left=1.0, right=1.0)
+    p = dataclasses.replace(p, reference=reference_on(p.frame, d_of_t=lambda t: 2.5 * np.ones_like(t))[0])
     sol = QPRefiner(TIGHT).solve(p)
     assert sol.ok
     assert sol.d.max() <= 1.0 + 1e-7
@@ -166,6 +167,20 @@ def test_qp_keeps_the_corridor():
     traj, _ = QPRefiner(TIGHT).refine(p)
     _, d_out = p.frame.project(traj.xy)
     assert d_out.max() <= 1.0 + 1e-6
+
+
+def test_a_start_outside_the_corridor_returns_at_the_heading_limit_instead_of_jumping():
+    # the ego already 2.5 m left with a 1 m corridor: the old QP jumped 1.5 m sideways in one 0.2 s step
+    # (a 37 deg heading jump); the corridor now follows the fastest return the heading band allows
+    p = make_problem(d_of_t=lambda t: 2.5 * np.ones_like(t), left=1.0, right=1.0)
+    sol = QPRefiner(TIGHT).solve(p)
+    assert sol.ok
+    band = np.tan(TIGHT.max_heading_deviation)
+    path = 2.0 * np.arange(1, F + 1)  # the reference's 10 m/s
+    np.testing.assert_array_less(sol.d, np.maximum(1.0, 2.5 - band * path) + 1e-6)
+    assert sol.d[0] > 1.5 and sol.d[-1] == pytest.approx(1.0, abs=1e-6)
+    traj, _ = QPRefiner(TIGHT).refine(p)
+    assert np.abs(traj.states[:, PlanState.HEADING]).max() <= TIGHT.max_heading_deviation + 0.02
 
 
 def _rates(p: RefineProblem, s: np.ndarray):
@@ -381,7 +396,7 @@ def test_direct_osqp_and_cvxpy_statement_agree(case):
     assert direct.ok
     import cvxpy as cp
     prob, v = build_cvxpy_problem(p, TIGHT)
-    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=500)
+    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, max_iter=500)
     assert prob.status == cp.OPTIMAL
     np.testing.assert_allclose(direct.s, v.s.value, atol=1e-6)
     np.testing.assert_allclose(direct.d, v.d.value, atol=1e-6)
@@ -438,3 +453,118 @@ def test_kkt_solve_handles_dependent_active_rows_without_dense_least_squares(mon
     np.testing.assert_allclose(kkt @ got, rhs, atol=1e-8)
     inconsistent = rhs + np.concatenate([np.zeros(n), [1.0, 0.0, -1.0]])  # rows 0 and 2 ask for different values
     assert kkt_solve(kkt, inconsistent, num_primal=n, dense_fallback=False) is None
+
+
+# ------------------------------------------------------- heading, stops, followers, box-clear agents
+def stopping_reference(frame, v0=5.0, stop_at=10.0, d=0.0):
+    """A reference braking from v0 to rest at s = stop_at (quintic stop, then held), at offset d."""
+    from coplan.candidates import polyval, quintic_coefficients
+
+    horizon = 2.0 * stop_at / v0
+    t = DT * np.arange(0, F + 1)
+    c = quintic_coefficients(0.0, v0, 0.0, stop_at, 0.0, 0.0, horizon)
+    tc = np.minimum(t, horizon)
+    s, v = polyval(c, tc), polyval(c, tc, 1)
+    xy, heading = frame.to_cartesian(s, np.full_like(s, d))
+    states = np.zeros((F + 1, len(PlanState)))
+    states[:, :2], states[:, PlanState.HEADING], states[:, PlanState.SPEED] = xy, heading, v
+    states[:, PlanState.ACCEL] = polyval(c, tc, 2)
+    return Trajectory(states[1:], DT), states[0]
+
+
+def follower(frame, s0=-12.0, speed=8.0, d=0.0):
+    """[1,F,2] an agent driving up from behind in the ego's lane at constant speed."""
+    t = DT * np.arange(1, F + 1)
+    return frame.to_cartesian(s0 + speed * t, np.full(F, d))[0][None]
+
+
+def test_plan_at_standstill_does_not_slide_sideways_or_jump_heading():
+    # an ego creeping to a stop 1 m ahead with an obstacle beside it: the old QP moved d while s' was ~0
+    # (d and s are independent there), i.e. slid sideways, and the heading of the output jumped by ~90 deg
+    frame = straight_frame()
+    reference, current = stopping_reference(frame, v0=0.5, stop_at=1.0)
+    p = RefineProblem.create(reference, current, frame=frame, left=1.5, right=1.5,
+                             obstacles=static_obstacle(frame, 1.0, 1.6), obstacle_radii=1.0)
+    sol = QPRefiner(TIGHT).solve(p)
+    assert sol.ok
+    band = np.tan(TIGHT.max_heading_deviation)
+    ds = np.diff(sol.s, prepend=0.0)
+    dd = np.diff(sol.d, prepend=0.0)
+    assert np.all(np.abs(dd) <= band * np.maximum(ds, 0.0) + 1e-7)  # no lateral motion without forward motion
+    traj, _ = QPRefiner(TIGHT).refine(p)
+    assert np.abs(traj.states[:, PlanState.HEADING]).max() <= TIGHT.max_heading_deviation + 0.02
+
+
+def test_refinement_keeps_the_reference_stop_when_an_agent_closes_in_from_behind():
+    # the demo-scene failure: the candidate stops before a conflict point, a constant-velocity follower
+    # would run into it, and the refinement drove on through the stop to get away from it
+    frame = straight_frame()
+    reference, current = stopping_reference(frame, v0=5.0, stop_at=10.0)
+    p = RefineProblem.create(reference, current, frame=frame, left=1.5, right=1.5, obstacles=follower(frame),
+                             obstacle_radii=1.2)
+    for config in (TIGHT, dataclasses.replace(TIGHT, ignore_followers=False)):  # ignored, or outweighed by the hold
+        sol = QPRefiner(config).solve(p)
+        assert sol.ok
+        assert sol.s.max() <= 10.0 + 1e-6 and sol.speed[-3:].max() < 0.05
+    pushed = QPRefiner(dataclasses.replace(TIGHT, ignore_followers=False, hold_reference_stop=False)).solve(p)
+    assert pushed.s.max() > 11.0  # what the two guard against: a follower's half-plane pushes through the stop
+
+
+def test_agent_closing_in_from_behind_does_not_speed_the_plan_up():
+    frame = straight_frame()
+    p = make_problem(frame, speed=8.0, left=1.5, right=1.5, obstacles=follower(frame, s0=-10.0, speed=12.0),
+                     obstacle_radii=1.2)
+    free = QPRefiner(TIGHT).solve(make_problem(frame, speed=8.0, left=1.5, right=1.5))
+    sol = QPRefiner(TIGHT).solve(p)
+    assert sol.ok
+    np.testing.assert_allclose(sol.s, free.s, atol=1e-4)
+    np.testing.assert_allclose(sol.d, free.d, atol=1e-4)
+
+
+def test_an_agent_the_reference_clears_by_the_exact_check_does_not_push_the_plan():
+    # a car in the next lane, 3.3 m to the left: inside its one-circle clearance (2.5 + 1.5 m), clear of
+    # its box; flagged obstacle_clear by the caller, it keeps the plan no closer than the reference only
+    frame = straight_frame()
+    t = DT * np.arange(1, F + 1)
+    oncoming = frame.to_cartesian(60.0 - 10.0 * t, np.full(F, 3.3))[0][None]
+    kwargs = dict(left=1.5, right=1.5, obstacles=oncoming, obstacle_radii=2.5)
+    base = QPRefiner(TIGHT).solve(make_problem(frame, left=1.5, right=1.5))
+    pushed = QPRefiner(TIGHT).solve(make_problem(frame, **kwargs))
+    kept = QPRefiner(TIGHT).solve(make_problem(frame, obstacle_clear=np.array([True]), **kwargs))
+    assert pushed.ok and kept.ok
+    assert pushed.d.min() < base.d.min() - 0.3  # the circle pushes the plan towards the kerb
+    np.testing.assert_allclose(kept.d, base.d, atol=1e-4)
+    np.testing.assert_allclose(kept.s, base.s, atol=1e-4)
+    xy, _ = frame.to_cartesian(kept.s, kept.d)
+    ref_xy, _ = frame.to_cartesian(base.s, base.d)
+    assert np.all(np.linalg.norm(xy - oncoming[0], axis=-1) >= np.linalg.norm(ref_xy - oncoming[0], axis=-1) - 1e-6)
+
+
+def test_oncoming_agent_that_has_driven_past_is_no_longer_yielded_to():
+    # no room to side-step an oncoming agent whose clearance the reference enters: the plan yields;
+    # once the agent has driven past the point where the reference entered, "stay behind it" would push
+    # the plan backwards without end (the old QP stopped dead with metres of slack)
+    frame = straight_frame()
+    t = DT * np.arange(1, F + 1)
+    oncoming = frame.to_cartesian(40.0 - 10.0 * t, np.full(F, 2.0))[0][None]
+    p = make_problem(frame, speed=10.0, left=0.3, right=0.3, obstacles=oncoming, obstacle_radii=1.0)
+    sol = QPRefiner(TIGHT).solve(p)
+    assert sol.ok
+    passed = t > 3.0  # it is well behind the ego's start by then
+    # only "keep to my side" is left of it: 2.5 m of clearance where the 0.3 m corridor allows 2.3 m
+    assert sol.slack.reshape(F, -1)[passed].max() <= 0.2 + 1e-6
+    assert sol.s[-1] > 25.0 and sol.speed[-1] > 5.0  # on its way again
+
+
+def test_qp_config_rejects_bad_heading_and_rest_settings():
+    with pytest.raises(ConfigError, match="max_heading_deviation"):
+        RefineConfig(max_heading_deviation=2.0)
+    with pytest.raises(ConfigError, match="rest_speed"):
+        RefineConfig(rest_speed=-1.0)
+    assert RefineConfig(max_heading_deviation=None).max_heading_deviation is None
+
+
+def test_obstacle_clear_is_validated():
+    frame = straight_frame()
+    with pytest.raises(ShapeError, match="obstacle_clear"):
+        make_problem(frame, obstacles=static_obstacle(frame, 30.0, 1.0), obstacle_clear=np.array([1.0]))

@@ -236,3 +236,25 @@ def test_red_light_too_close_to_stop_for_does_not_gate(scene):
     committed = score_candidates(cands, scene, route, no_agents(), ScoringConfig(red_max_decel=0.5 * needed))
     assert committed.column(Metric.RED_LIGHT).min() == 1.0
     assert committed.best_index != cands.emergency_index
+
+
+def test_ego_already_outside_the_corridor_keeps_the_candidates_that_do_not_make_it_worse(scene):
+    # the ego stands with a corner 0.6 m over the lane edge (pushed there): nuPlan's absolute rule gated
+    # every candidate, the emergency stop won and held it there for good
+    e = scene.ego_index
+    states = scene.fused.states.copy()
+    heading = states[e, -1, AgentState.HEADING]
+    normal = np.array([-np.sin(heading), np.cos(heading)])
+    states[e, -2:, :2] += (1.75 - 0.5 * scene.fused.sizes[e, 1] + 0.6) * normal  # left edge + 0.6 m
+    out = dataclasses.replace(scene, fused=dataclasses.replace(scene.fused, states=states))
+    route = ego_route(out)
+    cands = generate_candidates(out, route, LatticeConfig(lateral_offsets=(-1.0, 0.0, 1.0, 2.0)))
+    table = score_candidates(cands, out, route, no_agents(cands.num_candidates))
+    drivable = table.column(Metric.DRIVABLE_AREA)
+    assert table.drivable.max_violation.min() > 0.3  # out of nuPlan's tolerance, every one of them
+    assert table.fallback_reason is None and drivable.sum() > 10
+    lab = cands.labels
+    assert drivable[(lab.kind == CandidateKind.KEEP) & (lab.terminal_offset <= 0.0)].any()  # rejoining ones pass
+    worse = (lab.kind == CandidateKind.KEEP) & (lab.terminal_offset == 2.0) & (lab.terminal_speed > 5.0)
+    assert worse.any() and not drivable[worse].any()  # farther out than now: still gated
+    assert table.best_index != cands.emergency_index

@@ -147,3 +147,34 @@ def test_failures_end_the_episode_as_failed(nets):
         EgoDriver("bad", None, intentions=True)
     with pytest.raises(ConfigError, match="replan_period"):
         ClosedLoopConfig(replan_period=0.25)
+
+
+def test_planner_through_a_turn_bay_taper_and_a_left_turn_keeps_feasible_candidates(nets):
+    # signalised_4way, left turn: the route runs through the turn bay's taper (a 3.5 m lane shift over
+    # 8 m) and SUMO's junction lanes (straight pieces meeting at corners). Their polyline corners used to
+    # give curvature spikes (0.3-0.9 1/m) that 226 of 241 candidates broke; the ego then took the
+    # emergency stop, braked straight off the bay and SUMO could not place it on its lanes.
+    import coplan
+    from coplan.route import ego_route
+    from planners.scoring import Metric
+
+    cfg = coplan.PlanConfig()
+    kappa, feasible, fallback = [], [], []
+
+    def planner(scene, goal):
+        route = ego_route(scene, goal_xy=goal, lookahead=cfg.route_lookahead)
+        kappa.append(float(np.abs(route.frenet.curvature_at(route.s)).max()))
+        result = coplan.plan(scene, config=cfg, goal_xy=goal)
+        feasible.append(float(result.scores[:, Metric.FEASIBLE].mean()))
+        fallback.append(result.solver.fallback_reason is not None and "no candidate" in result.solver.fallback_reason)
+        return result.trajectory
+
+    scenario = make_scenarios(2, 0, nets_dir=nets)[0]
+    assert scenario.net == "signalised_4way" and scenario.turn == "l"
+    trace = run_episode(EgoDriver("a", planner=planner), scenario, V2XLinkConfig(), nets_dir=nets)
+    assert not trace.failed, trace.reason
+    assert max(kappa) <= cfg.lattice.max_curvature  # the smoothed reference is drivable everywhere
+    # the first replans meet the taper at 12 m/s: nothing but braking is drivable there (v^2 k > 4 m/s^2)
+    later = slice(4, None)
+    assert np.median(feasible[later]) > 0.5 and np.mean(fallback[later]) < 0.25
+    assert np.nanmax(np.abs(trace.lane_lateral) - 0.5 * trace.lane_width) < 0.5  # it stays on its lanes

@@ -104,28 +104,26 @@ def accuracy(args) -> dict:
 
 
 def robustness(args) -> dict:
+    """0.2 m noise and 0.5 s delay on what the infrastructure shares, each against the clean
+    run on exactly the same samples (a perturbation changes fusion, and the delay leaves out
+    the first 0.5 s of current frames, so the sample sets differ from the clean one)."""
     predictor = _predictor(args)
+    clean_full = SampleSet(args.heldout, HELDOUT_SPLITS, limit=args.limit, workers=args.workers)
     out = {}
-    clean_data = None
-    for name, link in (("clean", None), ("noise 0.2 m", V2XLinkConfig(position_noise=0.2)),
-                       ("delay 0.5 s", V2XLinkConfig(delay=0.5))):
+    for name, link in (("noise 0.2 m", V2XLinkConfig(position_noise=0.2)), ("delay 0.5 s", V2XLinkConfig(delay=0.5))):
         data = _heldout(args, link)
-        clean_data = data if link is None else clean_data
+        reference = _Matching(clean_full, data)  # the clean samples of the perturbed set's keys
+        data = _Matching(data, reference)  # and the perturbed samples that also exist clean
         r = evaluate_model(predictor, data, protocols=PROTOCOLS, plans=True, progress=False)
-        out[name] = r
-        print(f"  {name:<12} devkit {_short(r['devkit'])} | comtp-paper {_short(r['comtp-paper'])}")
-    # The delay leaves out the first 0.5 s of current frames (no stored intentions that early):
-    # its clean reference is the clean run on exactly those samples.
-    clean_delay = evaluate_model(predictor, _Matching(clean_data.full, data), protocols=PROTOCOLS, plans=True,
-                                 progress=False)
-    out["clean (same samples as delay)"] = clean_delay
-    print(f"  {'clean, the delay row samples':<12} devkit {_short(clean_delay['devkit'])} | "
-          f"comtp-paper {_short(clean_delay['comtp-paper'])}")
-    for p in PROTOCOLS:
-        base = out["clean"][p]["minADE"]
-        print(f"[{p}] minADE cost: noise 0.2 m {100 * (out['noise 0.2 m'][p]['minADE'] / base - 1):+.1f} %, "
-              f"delay 0.5 s {100 * (out['delay 0.5 s'][p]['minADE'] / clean_delay[p]['minADE'] - 1):+.1f} % "
-              f"(target <= +10 %)")
+        c = evaluate_model(predictor, reference, protocols=PROTOCOLS, plans=True, progress=False)
+        out[name] = {"perturbed": r, "clean": c, "samples": len(data), "matched": len(reference)}
+        print(f"  {name}: {len(data)} samples present both perturbed and clean")
+        print(f"    clean      devkit {_short(c['devkit'])} | comtp-paper {_short(c['comtp-paper'])}")
+        print(f"    perturbed  devkit {_short(r['devkit'])} | comtp-paper {_short(r['comtp-paper'])}")
+        for p in PROTOCOLS:
+            cost = r[p]["minADE"] / c[p]["minADE"] - 1
+            out[name][f"minADE_cost_{p}"] = cost
+            print(f"    [{p}] minADE cost {100 * cost:+.1f} % (target <= +10 %)")
     return out
 
 
@@ -142,6 +140,9 @@ class _Matching:
 
     def __getitem__(self, i):
         return self.full[self.items[i]]
+
+    def key(self, i):
+        return self.full.key(self.items[i])
 
 
 class _Pick:

@@ -112,8 +112,8 @@ def robustness(args) -> dict:
     out = {}
     for name, link in (("noise 0.2 m", V2XLinkConfig(position_noise=0.2)), ("delay 0.5 s", V2XLinkConfig(delay=0.5))):
         data = _heldout(args, link)
-        reference = _Matching(clean_full, data)  # the clean samples of the perturbed set's keys
-        data = _Matching(data, reference)  # and the perturbed samples that also exist clean
+        reference = _matching(clean_full, data)  # the clean samples of the perturbed set's keys
+        data = _matching(data, reference)  # and the perturbed samples that also exist clean
         r = evaluate_model(predictor, data, protocols=PROTOCOLS, plans=True, progress=False)
         c = evaluate_model(predictor, reference, protocols=PROTOCOLS, plans=True, progress=False)
         out[name] = {"perturbed": r, "clean": c, "samples": len(data), "matched": len(reference)}
@@ -127,33 +127,10 @@ def robustness(args) -> dict:
     return out
 
 
-class _Matching:
+def _matching(full, ref) -> _View:
     """The samples of ``full`` whose (root, scene, frame) also appear in ``ref``."""
-
-    def __init__(self, full: SampleSet, ref: SampleSet):
-        want = {ref.key(i) for i in range(len(ref))}
-        self.items = [i for i in range(len(full)) if full.key(i) in want]
-        self.full = full
-
-    def __len__(self):
-        return len(self.items)
-
-    def __getitem__(self, i):
-        return self.full[self.items[i]]
-
-    def key(self, i):
-        return self.full.key(self.items[i])
-
-
-class _Pick:
-    def __init__(self, data, items):
-        self.data, self.items = data, list(items)
-
-    def __len__(self):
-        return len(self.items)
-
-    def __getitem__(self, i):
-        return self.data[self.items[i]]
+    want = {ref.key(i) for i in range(len(ref))}
+    return _View(full, [i for i in range(len(full)) if full.key(i) in want])
 
 
 def _conflict_ids(root: Path) -> set[str]:
@@ -184,7 +161,7 @@ def conditioning(args) -> dict:
     data = _heldout(args)
     conflicts = {(str(r), sid) for r in args.heldout for sid in _conflict_ids(r)}
     idx = [i for i in range(len(data)) if data.key(i)[:2] in conflicts]
-    sub = _Pick(data, idx)
+    sub = _View(data, idx)
     print(f"conflict scenes (the TARGET_AGENT's path conflicts with the AV's, from simulation.json): "
           f"{len(idx)} samples")
     out = {}

@@ -4,6 +4,7 @@
     python bench/bench_comtp.py robustness   --ckpt CKPT --heldout D1 D2 D3
     python bench/bench_comtp.py conditioning --ckpt CKPT --heldout D1 D2 D3
     python bench/bench_comtp.py ablation     --train T1 T2 ... --heldout D1 D2 D3 --samples 6000 --out runs/ablation
+    python bench/bench_comtp.py ablation     --table runs/ablation.json     # its Markdown table again
     python bench/bench_comtp.py speed        [--ckpt CKPT] --heldout D1
 
 Data: simulated (SUMO through coplan's sensor and V2X models, ``coplan simulate``); the
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import time
 from pathlib import Path
 
@@ -233,7 +235,26 @@ def ablation(args) -> dict:
         out[name] = {"all": {p: evaluate_predictor(base, data, p) for p in PROTOCOLS}}
         print(f"  {name:<18} devkit {_short(out[name]['all']['devkit'])} | comtp-paper "
               f"{_short(out[name]['all']['comtp-paper'])}")
+    out["setup"] = {"train_samples": len(subset), "heldout_samples": len(data), "seed": args.seed,
+                    "config": {n: CoMTPConfig.variant(n).to_dict() for n in names}}
+    print(ablation_table(out))
     return out
+
+
+def ablation_table(result: dict) -> str:
+    """The ablation result (``ablation`` / its ``--json``) as the Markdown table of the docs."""
+    rows = ["| variant | devkit minADE | devkit minFDE | devkit MR | comtp-paper minADE | comtp-paper minFDE "
+            "| comtp-paper MR | train [min] |", "|---|---|---|---|---|---|---|---|"]
+    for name, r in result.items():
+        if name == "setup":
+            continue
+        minutes = f"{r['train_seconds'] / 60:.1f}" if "train_seconds" in r else "-"
+        for label, key in ((name, "all"), (f"{name} (agents its view saw)", "observed")):
+            if key in r:
+                d, c = r[key]["devkit"], r[key]["comtp-paper"]
+                rows.append(f"| {label} | {d['minADE']:.3f} | {d['minFDE']:.3f} | {d['MR']:.3f} | {c['minADE']:.3f} "
+                            f"| {c['minFDE']:.3f} | {c['MR']:.3f} | {minutes if key == 'all' else ''} |")
+    return "\n".join(rows)
 
 
 def speed(args) -> dict:
@@ -245,21 +266,37 @@ def speed(args) -> dict:
     predictor = _predictor(args)
     print(f"torch threads {threads}; scene {sample.scene.scene_id} with {counts[pick]} predicted agents")
     out = {"agents": int(counts[pick]), "threads": threads}
+    print(f"  plan_fusion={predictor.config.plan_fusion!r}")
     go = sample.ego_plan.states
+
+    def timed(fn) -> np.ndarray:
+        times = []
+        for _ in range(args.repeats + 1):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+        return 1000 * np.asarray(times[1:])  # the first call warms up
+
+    shared_ms = timed(lambda: predictor.encode_shared(sample.scene))
+    shared = predictor.encode_shared(sample.scene)
+    out["encode_shared"] = {"p50_ms": float(np.median(shared_ms)), "p95_ms": float(np.percentile(shared_ms, 95))}
+    print(f"  shared part (graph, encoders, candidate-independent fusion), once per scene: "
+          f"p50 {np.median(shared_ms):.1f} ms")
     for refine in (True, False):
         predictor.refine = refine
         for c in (1, 8, 32):
             plans = np.repeat(go[None], c, axis=0)
-            times = []
-            for _ in range(args.repeats + 1):
-                t = time.perf_counter()
-                predictor.predict(sample.scene, plans)
-                times.append(time.perf_counter() - t)
-            times = 1000 * np.asarray(times[1:])
-            out[f"C{c}_refine{refine}"] = {"p50_ms": float(np.median(times)), "p95_ms": float(np.percentile(times, 95))}
-            print(f"  conditioned prediction C={c:<3} refine={refine!s:<5}: p50 {np.median(times):.1f} ms, "
-                  f"p95 {np.percentile(times, 95):.1f} ms")
+            total = timed(lambda: predictor.predict(sample.scene, plans))
+            decode = timed(lambda: predictor.decode_conditioned(shared, plans))
+            out[f"C{c}_refine{refine}"] = {"p50_ms": float(np.median(total)), "p95_ms": float(np.percentile(total, 95)),
+                                           "decode_p50_ms": float(np.median(decode))}
+            print(f"  conditioned prediction C={c:<3} refine={refine!s:<5}: p50 {np.median(total):.1f} ms, "
+                  f"p95 {np.percentile(total, 95):.1f} ms (of which per-candidate decoding p50 "
+                  f"{np.median(decode):.1f} ms)")
     predictor.refine = True
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    out["peak_rss_mib_inference"] = peak
+    print(f"  peak resident memory of this process after inference: {peak:.0f} MiB")
     # Training throughput: small config, batch 16, forward + backward + AdamW step.
     cfg = predictor.config
     model = type(predictor.model)(cfg)
@@ -281,6 +318,9 @@ def speed(args) -> dict:
     rate = n / (time.perf_counter() - t)
     out["train_samples_per_s"] = rate
     print(f"  training (small, batch 16, graph build included): {rate:.1f} samples/s with {threads} thread(s)")
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["peak_rss_mib_training"] = peak
+    print(f"  peak resident memory after training steps: {peak:.0f} MiB")
     return out
 
 
@@ -288,7 +328,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("section", choices=("accuracy", "robustness", "conditioning", "ablation", "speed"))
     parser.add_argument("--ckpt", default=None, help="checkpoint (default: the shipped one)")
-    parser.add_argument("--heldout", nargs="+", required=True, help="held-out TFD roots (every split used)")
+    parser.add_argument("--heldout", nargs="+", help="held-out TFD roots (every split used)")
+    parser.add_argument("--table", default=None, metavar="JSON",
+                        help="ablation: only print the Markdown table of an earlier run's --json")
     parser.add_argument("--train", nargs="+", help="training roots (ablation)")
     parser.add_argument("--samples", type=int, default=6000, help="ablation: training samples per variant")
     parser.add_argument("--variants", nargs="*", default=None)
@@ -303,6 +345,11 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.table:
+        print(ablation_table(json.loads(Path(args.table).read_text())))
+        return
+    if not args.heldout:
+        parser.error("--heldout is required")
     t0 = time.perf_counter()
     result = globals()[args.section](args)
     print(f"[{args.section}: {time.perf_counter() - t0:.0f} s]")

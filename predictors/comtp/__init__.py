@@ -41,7 +41,12 @@ Choices where the paper, the reference code (xiaomiaozhang/Co-MTP) and this code
 * no noise inside the model: robustness noise is a property of the data source
   (``GroundTruthSource(noise_std)``), so validation is clean unless asked (the reference
   applied +0.2 m / +0.2 rad noise in training and validation alike);
-* ``map_point_stride`` (small: 2) lets the PointNet read every other map point on CPU.
+* ``map_point_stride`` (small: 2) lets the PointNet read every other map point on CPU;
+* ``plan_fusion="decoder"`` (the small preset; the paper preset keeps the paper's "graph"):
+  the ego plan is not a graph node; its F states, expressed in each target's frame, are keys
+  of the decoder's cross-attention for the targets whose gate the plan enters. The CTCA
+  layers then run once per scene instead of once per candidate, and each target reads the
+  ego's position at every future step directly instead of a max-pooled plan code.
 """
 from predictors.comtp.checkpoint import CheckpointError, load_model, load_pretrained, save_checkpoint
 from predictors.comtp.config import VARIANTS, AgentView, CoMTPConfig, GraphConfig

@@ -7,7 +7,8 @@ at 0.2 s); nothing else in ``predictors.comtp`` hard-codes them.
 Presets::
 
     CoMTPConfig.paper()                      # hidden 256, 6 CTCA layers, 8 heads, 5 refinement stages
-    CoMTPConfig.small()                      # hidden 64, 2 layers, 4 heads, 1 stage, 16 edges: trains on 2 CPU cores
+    CoMTPConfig.small()                      # hidden 64, 2 layers, 4 heads, 1 stage, 16 edges, plan in the
+                                             # decoder: trains on 2 CPU cores
     CoMTPConfig.variant("vehicle_only")      # one row of the paper's ablation (small size by default)
     CoMTPConfig.variant("full", base="paper")
     cfg.variant                              # on an instance: the variant's name ("full", ...)
@@ -102,6 +103,10 @@ VARIANTS: dict[str, tuple[AgentView, bool, bool, bool]] = {
     "full": (AgentView.FUSED, True, True, True),
     "co_http": (AgentView.FUSED, False, True, True),
 }
+PLAN_FUSIONS = ("graph", "decoder")
+# Fields added after checkpoint format 1 with the value every older config implicitly had: the
+# fingerprint leaves them out at that value, so checkpoints saved before them still verify.
+_IMPLICIT_BEFORE_FIELD = {"plan_fusion": "graph"}
 VARIANT_ALIASES = {"co_mtp": "full", "comtp": "full", "infrastructure_only": "infra_only"}
 
 
@@ -129,6 +134,13 @@ class CoMTPConfig:
         use_agent2lane    lanes also receive agent edges; makes lanes candidate-dependent, so
                           conditioned prediction must rerun the lane updates per candidate
         use_lights        fold GRU-encoded traffic-light sequences into lane features
+        plan_fusion       where the ego plan enters (with ``use_ego_plan``):
+                          "graph"   (paper) a future node with plan2agent edges into the CTCA
+                                    layers, so every candidate reruns the agents' fusion;
+                          "decoder" the plan's F states, expressed in each target's frame, are
+                                    tokens the decoder's mode queries cross-attend to; the CTCA
+                                    layers run once for all candidates and only targets the plan
+                                    passes near (the plan2agent gate) are decoded per candidate
     Loss:
         cls_weight, reg_weight  0.1 and 10 (paper)
         wta_metric        how the winner mode is picked on the last stage: "smooth_l1" (the
@@ -154,6 +166,7 @@ class CoMTPConfig:
     use_others_future: bool = True
     use_agent2lane: bool = False
     use_lights: bool = True
+    plan_fusion: str = "graph"
     cls_weight: float = 0.1
     reg_weight: float = 10.0
     wta_metric: str = "smooth_l1"
@@ -177,6 +190,8 @@ class CoMTPConfig:
             raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.wta_metric not in ("smooth_l1", "ade", "fde"):
             raise ConfigError(f"wta_metric must be 'smooth_l1', 'ade' or 'fde', got {self.wta_metric!r}")
+        if self.plan_fusion not in PLAN_FUSIONS:
+            raise ConfigError(f"plan_fusion must be one of {PLAN_FUSIONS}, got {self.plan_fusion!r}")
         if not isinstance(self.agent_view, AgentView):
             object.__setattr__(self, "agent_view", AgentView(self.agent_view))
         object.__setattr__(self, "refine_dilations", tuple(int(d) for d in self.refine_dilations))
@@ -198,13 +213,15 @@ class CoMTPConfig:
     @classmethod
     def small(cls, **overrides) -> "CoMTPConfig":
         """hidden 64, 2 layers, 4 heads, 1 refinement stage of 2 dilated blocks, map points at stride 2,
-        at most 16 in-edges per node and edge type (CPU).
+        at most 16 in-edges per node and edge type, the plan read by the decoder (CPU).
 
         The in-edges dominate the cost on SUMO intersections (~36 agents and ~270 lane segments
         per scene): 32 -> 16 halves a training step (2.25 -> 1.14 s for 16 four-way scenes on one
         core), and the 16 nearest sources of each type still cover a vehicle's surroundings.
+        ``plan_fusion="decoder"``: a planner conditions on tens of candidates per call, and with
+        the plan in the graph each one reruns the agents' CTCA layers.
         """
-        return dataclasses.replace(cls(graph=GraphConfig(max_in_edges=16)), **overrides)
+        return dataclasses.replace(cls(graph=GraphConfig(max_in_edges=16), plan_fusion="decoder"), **overrides)
 
     @classmethod
     def paper(cls, **overrides) -> "CoMTPConfig":
@@ -251,7 +268,8 @@ class CoMTPConfig:
 
     def fingerprint(self) -> str:
         """Stable 16-hex-digit hash of every field (for checkpoint compatibility checks)."""
-        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        d = {k: v for k, v in self.to_dict().items() if _IMPLICIT_BEFORE_FIELD.get(k, object()) != v}
+        blob = json.dumps(d, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
 

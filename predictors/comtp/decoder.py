@@ -105,8 +105,10 @@ class MultimodalDecoder(nn.Module):
     """Targets' fused features -> K trajectories per refinement stage and K logits.
 
     forward(node [*G,N_t,D], node0 [N_t,D], edges [(e [*G,N_t,M,D], mask [*G,N_t,M], relation id)],
-            history [N_t,T,2], history_valid [N_t,T], refine=True)
+            history [N_t,T,2], history_valid [N_t,T], refine=True, plan=(tokens [G,N_t,F,D], mask [G,N_t,F]) | None)
         -> (stages: list of [*G,N_t,K,F,2] (initial first), logits [*G,N_t,K])
+    ``plan``: the ego plan's states as extra keys/values of the cross-attention
+    (``plan_fusion="decoder"``); G = C candidates broadcast against the shared edges.
     ``refine=False`` stops after the initial regression (which the loss supervises too): a
     cheaper inference option when many candidates are decoded.
     """
@@ -128,9 +130,12 @@ class MultimodalDecoder(nn.Module):
 
     def forward(self, node: torch.Tensor, node0: torch.Tensor,
                 edges: list[tuple[torch.Tensor, torch.Tensor, int]], history: torch.Tensor,
-                history_valid: torch.Tensor, refine: bool = True) -> tuple[list[torch.Tensor], torch.Tensor]:
+                history_valid: torch.Tensor, refine: bool = True,
+                plan: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[list[torch.Tensor], torch.Tensor]:
         q = node[..., None, :] + self.mode_emb  # [*G,N_t,K,D]
         groups = [(e + self.relation_emb.weight[rid], m) for e, m, rid in edges if e.shape[-2] > 0]
+        if plan is not None:  # plan tokens [G,N_t,F,D] (their own encoder tells them apart), one softmax with the edges
+            groups.append(plan)
         for block in self.cross:
             q = block(q, groups)
         for _ in range(self.mode_repeats):

@@ -15,6 +15,10 @@ Wiring (each step a few lines in ``encode_shared`` / ``decode_conditioned``):
 4. ``CTCAFusion.fuse_conditioned``: the layers for the agents (candidate axis C);
 5. ``MultimodalDecoder`` on the target agents.
 
+With ``plan_fusion="decoder"`` (the small preset) steps 3-4 go: ``encode_shared`` runs every
+CTCA layer, the agents included, once; ``decode_conditioned`` turns each candidate's states
+into tokens in each target's frame and decodes, C times, only the targets the plan passes near.
+
 Outputs are in each target's agent frame; ``predictors.comtp.predictor`` converts them.
 """
 from __future__ import annotations
@@ -31,7 +35,8 @@ from predictors.comtp.encoders import (EdgeEncoder, GammaEncoder, LightEncoder, 
                                        TrackEncoder)
 from predictors.comtp.fusion import ALL_RELATIONS, CTCAFusion, EdgeState, Relation
 from predictors.comtp.graph import (AGENT_FEATURES, FUTURE_FEATURES, LANE_FEATURES, LIGHT_FEATURES, AgentFeature,
-                                    EdgeSet, FutureFeature, GraphBatch, PlanInputs)
+                                    EdgeSet, FutureFeature, GraphBatch, PlanInputs, RelPose)
+from predictors.comtp.layers import MLP
 
 
 def model_relations(config: CoMTPConfig) -> list[Relation]:
@@ -42,7 +47,7 @@ def model_relations(config: CoMTPConfig) -> list[Relation]:
     names += ["lane2agent", "polygon2agent"]
     if config.use_others_future:
         names.append("future2agent")
-    if config.use_ego_plan:
+    if config.use_ego_plan and config.plan_fusion == "graph":
         names.append("plan2agent")
     names.append("lane2lane")
     if config.use_agent2lane:
@@ -51,7 +56,9 @@ def model_relations(config: CoMTPConfig) -> list[Relation]:
 
 
 def conditioned_types(config: CoMTPConfig) -> set[str]:
-    """Node types whose features may depend on the ego candidate."""
+    """Node types whose features may depend on the ego candidate (none when the decoder reads the plan)."""
+    if config.use_ego_plan and config.plan_fusion == "decoder":
+        return set()
     return {"agent", "plan"} | ({"lane"} if config.use_agent2lane else set())
 
 
@@ -107,6 +114,22 @@ class SharedEncoding:
     edges: dict[str, EdgeState] = field(default_factory=dict)
 
 
+POS_SCALE = 0.05  # [1/m] plan-token positions (40 m -> 2)
+VEL_SCALE = 0.1  # [s/m] plan-token velocities
+PLAN_TOKEN_FEATURES = 7  # x, y, vx, vy, cos, sin of the heading, distance; all in the target's frame
+
+
+def _output(stages: list[torch.Tensor], logits: torch.Tensor, tgt: torch.Tensor, c: int) -> CoMTPOutput:
+    """Decoder outputs [G,N_t,K,F,2] / [G,N_t,K] (G = 1 or c) -> the candidate-major ``CoMTPOutput``."""
+    n_t, k, f = stages[0].shape[1:4]
+    stages = [s.expand(c, n_t, k, f, 2).reshape(c * n_t, k, f, 2) for s in stages]
+    logits = logits.expand(c, n_t, k).reshape(c * n_t, k)
+    slot = torch.arange(n_t, device=tgt.device).repeat(c)
+    return CoMTPOutput(trajectories=stages[-1], stages=stages, logits=logits, target_agent=tgt[slot],
+                       target_slot=slot, candidate=torch.arange(c, device=tgt.device).repeat_interleave(n_t),
+                       num_candidates=c)
+
+
 class CoMTPModel(nn.Module):
     """Co-MTP: encoders -> CTCA fusion -> multimodal decoder (paper III); config selects the variant."""
 
@@ -120,7 +143,9 @@ class CoMTPModel(nn.Module):
         self.agent_view = "infra" if config.agent_view is AgentView.INFRASTRUCTURE else "vehicle"
         history_views = [self.agent_view] + (["infra"] if config.use_infra_nodes and self.agent_view != "infra"
                                              else [])
-        future_views = (["plan"] if config.use_ego_plan else []) + (["infra"] if config.use_others_future else [])
+        self.plan_in_decoder = config.use_ego_plan and config.plan_fusion == "decoder"
+        future_views = ((["plan"] if config.use_ego_plan and not self.plan_in_decoder else [])
+                        + (["infra"] if config.use_others_future else []))
 
         self.position = PositionEncoder(d)
         self.history = TrackEncoder(self.position, AGENT_FEATURES, d, config.history_steps, h,
@@ -143,6 +168,9 @@ class CoMTPModel(nn.Module):
                                          config.decoder_layers, config.mode_attention_repeats,
                                          config.refine_stages, config.refine_channels, config.refine_dilations,
                                          config.dropout)
+        if self.plan_in_decoder:
+            self.plan_token = MLP(PLAN_TOKEN_FEATURES, d, d)
+            self.plan_time = nn.Parameter(torch.randn(config.future_steps, d) * 0.1)
 
     # ------------------------------------------------------------------ helpers
     def _edge_state(self, name: str, edges: EdgeSet, src: torch.Tensor) -> EdgeState:
@@ -194,6 +222,8 @@ class CoMTPModel(nn.Module):
         ``refine=False`` skips the refinement stages (output = the initial regression, which is
         trained too): ~2.5x faster for many candidates, slightly less accurate.
         """
+        if self.plan_in_decoder:
+            return self._decode_plan_tokens(shared, plan, refine)
         cfg, graph, d = self.config, shared.graph, self.config.hidden
         edges = {n: (EdgeState(e.index, e.mask, e.gamma, list(e.feats)) if ALL_RELATIONS[n].src in self.conditioned
                      else e) for n, e in shared.edges.items()}
@@ -226,13 +256,70 @@ class CoMTPModel(nn.Module):
         hist = graph.x_agent[tgt]
         stages, logits = self.decoder(node, shared.node0["agent"][tgt], into, hist[..., :2],
                                       hist[..., AgentFeature.VALID] > 0.5, refine)
-        n_t, k, f = tgt.shape[0], cfg.num_modes, cfg.future_steps
-        stages = [s.expand(c, n_t, k, f, 2).reshape(c * n_t, k, f, 2) for s in stages]
-        logits = logits.expand(c, n_t, k).reshape(c * n_t, k)
-        slot = torch.arange(n_t, device=tgt.device).repeat(c)
-        return CoMTPOutput(trajectories=stages[-1], stages=stages, logits=logits, target_agent=tgt[slot],
-                           target_slot=slot, candidate=torch.arange(c, device=tgt.device).repeat_interleave(n_t),
-                           num_candidates=c)
+        return _output(stages, logits, tgt, c)
+
+    def _decode_plan_tokens(self, shared: SharedEncoding, plan: PlanInputs | None, refine: bool) -> CoMTPOutput:
+        """``plan_fusion="decoder"``: the fused agents are candidate-independent; the decoder of each
+        target the plan passes near also cross-attends to the plan's F states in its frame.
+
+        With C > 1 candidates only those targets (the plan2agent gate under some candidate) are
+        decoded C times; the others once (their plan tokens would all be masked: same result).
+        """
+        graph, tgt = shared.graph, shared.graph.target_agent
+        node = shared.nodes["agent"][:, tgt]  # [1,N_t,D]
+        node0 = shared.node0["agent"][tgt]
+        into = [(shared.edges[r.name].feats[-1][:, tgt], shared.edges[r.name].mask[:, tgt], self.relation_ids[r.name])
+                for r in self.relations if r.dst == "agent"]
+        hist = graph.x_agent[tgt]
+        hist_xy, hist_valid = hist[..., :2], hist[..., AgentFeature.VALID] > 0.5
+        if plan is None:
+            stages, logits = self.decoder(node, node0, into, hist_xy, hist_valid, refine)
+            return _output(stages, logits, tgt, 1)
+        c = plan.num_candidates
+        tokens, mask = self._plan_tokens(plan, graph, tgt)  # [C,N_t,F,D], [C,N_t,F]
+        if c == 1:
+            stages, logits = self.decoder(node, node0, into, hist_xy, hist_valid, refine, plan=(tokens, mask))
+            return _output(stages, logits, tgt, 1)
+        linked = mask.any(dim=-1).any(dim=0)  # [N_t]
+        rows = {True: linked.nonzero()[:, 0], False: (~linked).nonzero()[:, 0]}
+        stages = logits = None
+        for is_linked, idx in rows.items():
+            if idx.numel() == 0:
+                continue
+            sub = [(e[:, idx], m[:, idx], rid) for e, m, rid in into]
+            s_stages, s_logits = self.decoder(node[:, idx], node0[idx], sub, hist_xy[idx], hist_valid[idx], refine,
+                                              plan=(tokens[:, idx], mask[:, idx]) if is_linked else None)
+            if stages is None:  # [C,N_t,...] outputs, filled part by part
+                stages = [s.new_zeros((c, tgt.shape[0]) + s.shape[2:]) for s in s_stages]
+                logits = s_logits.new_zeros((c, tgt.shape[0]) + s_logits.shape[2:])
+            for full, part in zip(stages, s_stages):
+                full[:, idx] = part
+            logits[:, idx] = s_logits
+        return _output(stages, logits, tgt, c)
+
+    def _plan_tokens(self, plan: PlanInputs, graph: GraphBatch, tgt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The C plans' states in each target's frame as decoder tokens.
+
+        Returns tokens [C,N_t,F,D] and mask [C,N_t,F] (valid step of a present plan whose path
+        passes within the target's gate, i.e. the plan2agent edge exists).
+        """
+        xp = plan.x_plan[:, graph.batch_agent[tgt]]  # [C,N_t,F,7] in the ego frame
+        r = plan.plan2agent.r[:, tgt, 0]  # [C,N_t,4] ego frame in the target frame
+        gate = plan.plan2agent.mask[:, tgt, 0]  # [C,N_t]
+        sin, cos = r[..., RelPose.SIN, None], r[..., RelPose.COS, None]
+
+        def rotate(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            return cos * x - sin * y, sin * x + cos * y
+
+        px, py = rotate(xp[..., FutureFeature.X], xp[..., FutureFeature.Y])
+        px, py = px + r[..., RelPose.DX, None], py + r[..., RelPose.DY, None]
+        vx, vy = rotate(xp[..., FutureFeature.VX], xp[..., FutureFeature.VY])
+        hc, hs = rotate(xp[..., FutureFeature.COS], xp[..., FutureFeature.SIN])
+        dist = torch.sqrt(px * px + py * py + 1e-6)  # not hypot: its gradient at 0 (masked rows) is NaN
+        feat = torch.stack([px * POS_SCALE, py * POS_SCALE, vx * VEL_SCALE, vy * VEL_SCALE, hc, hs,
+                            dist * POS_SCALE], dim=-1)
+        mask = (xp[..., FutureFeature.VALID] > 0.5) & gate[..., None]
+        return self.plan_token(feat) + self.plan_time, mask
 
     def forward(self, graph: GraphBatch) -> CoMTPOutput:
         """``decode_conditioned(encode_shared(graph), graph.plan)``."""

@@ -18,6 +18,7 @@ def test_presets():
     assert small.history_steps == TimeConfig().history_steps and small.future_steps == TimeConfig().future_steps
     assert (small.cls_weight, small.reg_weight) == (0.1, 10.0)
     assert small.graph.max_in_edges == 16 and paper.graph.max_in_edges == 32
+    assert small.plan_fusion == "decoder" and paper.plan_fusion == "graph"  # the paper's plan node in the graph
 
 
 @pytest.mark.parametrize("name", sorted(VARIANTS))
@@ -50,6 +51,8 @@ def test_bad_values_are_rejected():
         GraphConfig(future_mode="median")
     with pytest.raises(ConfigError, match="wta_metric"):
         CoMTPConfig(wta_metric="best")
+    with pytest.raises(ConfigError, match="plan_fusion must be one of"):
+        CoMTPConfig(plan_fusion="both")
 
 
 def test_round_trip_and_fingerprint():
@@ -59,3 +62,16 @@ def test_round_trip_and_fingerprint():
     assert dataclasses.replace(cfg, hidden=128).fingerprint() != cfg.fingerprint()
     with pytest.raises(ConfigError, match="unknown CoMTPConfig fields"):
         CoMTPConfig.from_dict({**cfg.to_dict(), "width": 3})
+
+
+def test_fingerprint_of_configs_saved_before_plan_fusion_is_unchanged():
+    """A config dict without ``plan_fusion`` (checkpoints saved before the field) keeps its hash, and
+    the field then takes the value those models had ("graph")."""
+    import hashlib
+    import json
+
+    legacy = {k: v for k, v in CoMTPConfig.small(plan_fusion="graph").to_dict().items() if k != "plan_fusion"}
+    old_hash = hashlib.sha256(json.dumps(legacy, sort_keys=True).encode()).hexdigest()[:16]
+    cfg = CoMTPConfig.from_dict(legacy)
+    assert cfg.plan_fusion == "graph" and cfg.fingerprint() == old_hash
+    assert CoMTPConfig.small().fingerprint() != old_hash  # "decoder" is hashed

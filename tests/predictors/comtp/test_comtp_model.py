@@ -69,13 +69,28 @@ def test_paper_preset_with_agent2lane_trains_every_parameter(samples):
 
 
 def test_variants_use_their_relations():
-    names = {v: [r.name for r in model_relations(CoMTPConfig.variant(v))] for v in VARIANTS}
+    names = {v: [r.name for r in model_relations(CoMTPConfig.variant(v, plan_fusion="graph"))] for v in VARIANTS}
     assert "infra2agent" not in names["stitch"] and "infra2agent" in names["stitch_full_infra"]
     assert "plan2agent" in names["ego_plan"] and "future2agent" not in names["ego_plan"]
     assert "future2agent" in names["others_future"] and "plan2agent" not in names["others_future"]
     assert {"plan2agent", "future2agent", "infra2agent"} <= set(names["full"])
     assert {"plan2agent", "future2agent"} <= set(names["co_http"]) and "infra2agent" not in names["co_http"]
     assert names["vehicle_only"] == names["infra_only"] == names["stitch"]
+    decoder = {v: [r.name for r in model_relations(CoMTPConfig.variant(v, plan_fusion="decoder"))] for v in VARIANTS}
+    assert not any("plan2agent" in r for r in decoder.values())  # the plan goes to the decoder instead
+    assert decoder["full"] == [n for n in names["full"] if n != "plan2agent"]
+
+
+@pytest.mark.parametrize("plan_fusion", ["graph", "decoder"])
+def test_plan_gradients_reach_the_plan_states(samples, synth, tiny_config, plan_fusion):
+    """d(prediction)/d(plan) is non-zero wherever the plan enters, so a differentiable planner can use it."""
+    cfg = dataclasses.replace(tiny_config, plan_fusion=plan_fusion)
+    sample = samples[12]
+    g = build_graph([sample.scene], [synth.plans_for(sample, 2)], cfg)
+    x_plan = g.plan.x_plan.clone().requires_grad_(True)
+    g = dataclasses.replace(g, plan=dataclasses.replace(g.plan, x_plan=x_plan))
+    CoMTPModel(cfg)(g).trajectories.square().sum().backward()
+    assert torch.isfinite(x_plan.grad).all() and (x_plan.grad[:, :, :, :6].abs().sum((1, 2, 3)) > 0).all()
 
 
 def test_scene_without_neighbours_or_map(synth, tiny_config):

@@ -12,9 +12,11 @@ from predictors.comtp import (CoMTPConfig, CoMTPModel, CoMTPPredictor, FutureSou
                               InfraModelSource, build_graph, scene_future_source)
 
 
-@pytest.fixture
-def predictor(tiny_config):
-    return CoMTPPredictor.from_config(tiny_config, others_future=GroundTruthSource(0.1, seed=3))
+@pytest.fixture(params=["decoder", "graph"])
+def predictor(request, tiny_config):
+    """A random-weight predictor for each place the plan can enter (``plan_fusion``)."""
+    cfg = dataclasses.replace(tiny_config, plan_fusion=request.param)
+    return CoMTPPredictor.from_config(cfg, others_future=GroundTruthSource(0.1, seed=3))
 
 
 def test_implements_the_protocol(predictor):
@@ -75,8 +77,35 @@ def test_shared_encoders_run_once_for_all_candidates(predictor, samples, synth):
     assert calls["history"] == [n_agents, n_infra]  # once per node type, never x8
     assert calls["lane"] == [scene.map.num_lanes] and calls["polygon"] == [scene.map.num_polygons]
     assert calls["light"] == [scene.traffic_lights.num_signals]
-    assert len(calls["future"]) == 2 and calls["future"][1] == 8  # others' future once, then the 8 plans
     assert edge_updates == [1]  # candidate-independent edges updated once, with candidate axis 1
+    if predictor.config.plan_fusion == "graph":
+        assert len(calls["future"]) == 2 and calls["future"][1] == 8  # others' future once, then the 8 plans
+    else:  # the plans never reach the fusion: others' future once, the 8 plans become decoder tokens
+        assert calls["future"] == [calls["future"][0]] and not model.fusion.conditioned
+
+
+def test_plan_in_the_decoder_conditions_only_the_targets_it_passes(samples, synth, tiny_config):
+    """plan_fusion="decoder": targets outside every candidate's plan gate are decoded once and equal the
+    unconditioned prediction; the fusion's agents never see a candidate axis."""
+    predictor = CoMTPPredictor.from_config(dataclasses.replace(tiny_config, plan_fusion="decoder"), seed=2)
+    sample = samples[12]
+    plans = synth.plans_for(sample, 4)
+    agents = predicted_agents(sample.scene)
+    graph = build_graph([sample.scene], [plans], predictor.config, targets=[agents])
+    linked = graph.plan.plan2agent.mask[:, :, 0].any(0).numpy()[agents]
+    assert linked.any() and not linked.all()  # the fixture scene has both kinds
+    widths = []
+    hook = predictor.model.fusion.layers[-1].ffn["agent"].register_forward_hook(
+        lambda m, args, out: widths.append(out.shape[0]))
+    try:
+        cond = predictor.predict(sample.scene, plans)
+    finally:
+        hook.remove()
+    assert widths == [1]
+    free = predictor.predict(sample.scene)
+    assert np.allclose(cond.trajectories[:, ~linked], free.trajectories[~linked], atol=1e-5, rtol=0)
+    assert np.allclose(cond.probabilities[:, ~linked], free.probabilities[~linked], atol=1e-6, rtol=0)
+    assert np.abs(cond.trajectories[:, linked] - free.trajectories[linked]).max() > 1e-3
 
 
 def test_encode_once_decode_many(predictor, samples, synth):

@@ -2,6 +2,8 @@
 
     python bench/release_checkpoint.py runs/small_full/last.pt --heldout D1 D2 D3 \
         [--out predictors/comtp/pretrained/comtp_small_sim.pt]
+    python bench/release_checkpoint.py runs/infra_only/last.pt --heldout D1 D2 D3 \
+        --out predictors/comtp/pretrained/comtp_infra_only_sim.pt
 
 Writes the weights and config without the optimiser state (so it stays small), plus ``meta``:
 the training config and history, the training data roots with their simulation seeds
@@ -29,6 +31,13 @@ def _seeds(root: str) -> dict:
     return {"seed": meta["seed"], "net": meta["net"], "scenes_requested": meta["scenes_requested"]}
 
 
+def _inputs(cfg) -> str:
+    """What the evaluated model reads besides the history and the map."""
+    used = [text for on, text in ((cfg.use_ego_plan, "the ego plan (quintic fit of its true future)"),
+                                  (cfg.use_others_future, "the stored intentions")) if on]
+    return f"{cfg.agent_view.value} history" + (" + " + " and ".join(used) if used else " only")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("ckpt")
@@ -40,10 +49,10 @@ def main() -> None:
     data = SampleSet(args.heldout, ("train", "val"))
     report = {"data": "simulated (SUMO via coplan.sim), held-out seeds, every split",
               "heldout": {r: _seeds(r) for r in args.heldout}, "samples": len(data),
-              "comtp_inputs": "the ego plan (quintic fit of its true future) and the stored intentions",
+              "comtp_inputs": _inputs(model.config),
               "comtp": evaluate_model(model, data, protocols=PROTOCOLS, plans=True, progress=False),
               "constant_velocity": {p: evaluate_predictor(ConstantVelocity(6), data, p) for p in PROTOCOLS}}
-    print(format_report(report["comtp"], "Co-MTP (shipped)"))
+    print(format_report(report["comtp"], f"Co-MTP {model.config.variant} ({report['comtp_inputs']})"))
     print(format_report(report["constant_velocity"], "constant velocity"))
     meta["eval"] = report
     meta["data_seeds"] = {r: _seeds(r) for r in meta.get("data", [])}

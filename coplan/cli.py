@@ -173,9 +173,18 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         title = "constant velocity"
     else:
         predictor = load_pretrained(path=None if args.ckpt == "pretrained" else args.ckpt)
+        others = args.others_future
+        if others == "infra_model":
+            from predictors.comtp.predictor import InfraModelSource
+
+            infra = load_pretrained("infra_only", path=args.infra_ckpt)
+            if infra.config.variant != "infra_only":
+                raise CoplanError(f"--infra-ckpt {args.infra_ckpt}: variant {infra.config.variant!r}, "
+                                  f"expected 'infra_only'")
+            others = InfraModelSource(infra)
         report = evaluate_model(predictor, data, protocols=protocols, batch_size=args.batch_size,
-                                others=args.others_future, plans=args.condition, progress=not args.no_progress)
-        title = f"Co-MTP {predictor.config.variant} ({args.ckpt})"
+                                others=others, plans=args.condition, progress=not args.no_progress)
+        title = f"Co-MTP {predictor.config.variant} ({args.ckpt}; others' future: {args.others_future})"
     print(format_report(report, title))
     if args.json:
         from pathlib import Path
@@ -356,8 +365,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--protocol", default="both", choices=("devkit", "comtp-paper", "both"))
     ev.add_argument("--noise", type=float, default=0.0, help="[m] noise on what the infrastructure shares")
     ev.add_argument("--delay", type=float, default=0.0, help="[s] delay of what the infrastructure shares")
-    ev.add_argument("--others-future", default="scene", choices=("scene", "intentions_only", "ground_truth", "none"),
-                    help="others' future input: stored intentions (else ground truth + 0.2 m), or ...")
+    ev.add_argument("--others-future", default="scene",
+                    choices=("scene", "intentions_only", "ground_truth", "none", "infra_model"),
+                    help="others' future input: stored intentions (else ground truth + 0.2 m), ..., or "
+                         "infra_model: an infrastructure-only Co-MTP's predictions (the shipped one or --infra-ckpt)")
+    ev.add_argument("--infra-ckpt", default=None, help="infrastructure-only checkpoint for --others-future infra_model")
     ev.add_argument("--condition", action="store_true", help="condition on each sample's true ego plan")
     ev.add_argument("--limit", type=int, default=None, help="only the first N scenes per root")
     ev.add_argument("--batch-size", type=int, default=32)

@@ -32,7 +32,9 @@ from predictors.comtp.model import CoMTPModel
 FORMAT = "coplan.comtp"
 FORMAT_VERSION = 1
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
-PRETRAINED = {"small": "comtp_small_sim.pt"}
+# name -> file in PRETRAINED_DIR: the full small model, and the infrastructure-only one whose predictions
+# can be the full model's "others' future" input (``InfraModelSource``)
+PRETRAINED = {"small": "comtp_small_sim.pt", "infra_only": "comtp_infra_only_sim.pt"}
 
 
 class CheckpointError(ConfigError):
@@ -130,7 +132,8 @@ def load_pretrained(name: str = "small", *, path: str | Path | None = None, devi
     """The shipped Co-MTP (or the checkpoint at ``path``) as a ``CoMTPPredictor``.
 
     ``name="small"``: the small config trained on simulated SUMO data (its training config,
-    data seeds and evaluation report are in ``predictor.checkpoint["meta"]``).
+    data seeds and evaluation report are in ``predictor.checkpoint["meta"]``);
+    ``name="infra_only"``: the small infrastructure-only variant, for ``InfraModelSource``.
     ``others_future``: the others'-future source (default: ``scene.infra_prediction``).
     """
     from predictors.comtp.predictor import CoMTPPredictor

@@ -104,18 +104,25 @@ class TrainResult:
 
 
 # ------------------------------------------------------------------ batches
+OTHERS_INPUTS = ("scene", "ground_truth", "intentions_only", "none")
+
+
 def batch_inputs(samples: Sequence, config: CoMTPConfig, *, rng: np.random.Generator | None = None,
                  others_noise: float = 0.2, drop_plan: float = 0.0, drop_others: float = 0.0,
                  others: str = "scene", targets: str = "tagged", plans: bool = True):
     """Samples -> (GraphBatch, TargetBatch, target rows per scene).
 
     others:  "scene" (``scene.infra_prediction`` when present, else ground truth + ``others_noise``),
-             "ground_truth" (+ noise), "intentions_only" (``scene.infra_prediction`` or nothing), "none".
+             "ground_truth" (+ noise), "intentions_only" (``scene.infra_prediction`` or nothing), "none",
+             or a source ``Scene -> OthersFuture | None`` (e.g. ``InfraModelSource``: an
+             infrastructure model's predictions, which keep the targets' own futures).
     targets: "tagged" (``scene.target_indices``: what training supervises), "target_agent"
              (the TARGET_AGENT only: the devkit protocol) or "all" (every predicted agent). The
              others' future of every target is withheld (``FutureSource.leaks_targets``).
     plans:   give each sample its ego plan (``Sample.ego_plan``).
     """
+    if not callable(others) and others not in OTHERS_INPUTS:
+        raise ConfigError(f"others must be one of {OTHERS_INPUTS} or a Scene -> OthersFuture source, got {others!r}")
     rng = rng if rng is not None else np.random.default_rng(0)
     scenes = [s.scene for s in samples]
     ego = []
@@ -124,7 +131,9 @@ def batch_inputs(samples: Sequence, config: CoMTPConfig, *, rng: np.random.Gener
         keep_plan = plans and s.ego_plan is not None and not (drop_plan and rng.random() < drop_plan)
         ego.append(s.ego_plan.states[None] if keep_plan else None)
         of = None
-        if others != "none" and not (drop_others and rng.random() < drop_others):
+        if callable(others):
+            of = None if drop_others and rng.random() < drop_others else others(s.scene)
+        elif others != "none" and not (drop_others and rng.random() < drop_others):
             if others in ("scene", "intentions_only") and s.scene.infra_prediction is not None:
                 of = OthersFuture(s.scene.infra_prediction, FutureSource.SIMULATOR)
             elif others in ("scene", "ground_truth"):
@@ -350,7 +359,8 @@ def evaluate_model(model, samples, *, protocols: Sequence[str] = ("devkit", "com
     is scored, the others'-future input is therefore empty, under devkit it holds everyone
     but the TARGET_AGENT.
     others: the others'-future input (``batch_inputs``): "scene" (stored intentions, else
-        ground truth + 0.2 m), "intentions_only", "ground_truth", "none".
+        ground truth + 0.2 m), "intentions_only", "ground_truth", "none", or a source such as
+        ``InfraModelSource`` (a model's predictions are no leak: they stay inputs for scored agents).
     plans:  condition on each sample's true ego plan (the quintic fit of its future).
     observed_only: score only agents the model's view observed (``GraphBatch.observed_agent``;
         matters for the vehicle-only / infrastructure-only variants).

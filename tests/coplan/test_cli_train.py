@@ -47,6 +47,23 @@ def test_evaluate_constant_velocity_and_bad_checkpoint(run, capsys, tmp_path):
     assert "not a readable Co-MTP checkpoint" in capsys.readouterr().err
 
 
+def test_evaluate_with_an_infrastructure_model_as_the_others_future(run, capsys, tmp_path):
+    """--others-future infra_model: an infrastructure-only checkpoint predicts the others; a checkpoint
+    of another variant is refused by name."""
+    infra = tmp_path / "infra"
+    assert main(["train", "--data", FIXTURE, "--out", str(infra), "--cache", str(tmp_path / "c"), "--variant",
+                 "infra_only", "--epochs", "1", "--batch-size", "8", "--max-steps", "2", "--warmup-steps", "1",
+                 "--val-samples", "8", "--threads", "1", "--no-progress"]) == 0
+    capsys.readouterr()
+    args = ["evaluate", "--ckpt", str(run / "last.pt"), "--data", FIXTURE, "--split", "val", "--protocol",
+            "comtp-paper", "--cache", str(tmp_path / "c"), "--others-future", "infra_model", "--no-progress"]
+    assert main(args + ["--infra-ckpt", str(infra / "last.pt"), "--json", str(tmp_path / "r.json")]) == 0
+    assert "others' future: infra_model" in capsys.readouterr().out
+    assert json.loads((tmp_path / "r.json").read_text())["comtp-paper"]["count"] > 0
+    assert main(args + ["--infra-ckpt", str(run / "last.pt")]) == 2
+    assert "expected 'infra_only'" in capsys.readouterr().err
+
+
 def test_train_refuses_an_unknown_variant(tmp_path, capsys):
     assert main(["train", "--data", FIXTURE, "--out", str(tmp_path), "--variant", "nope", "--cache", str(tmp_path),
                  "--no-progress"]) == 2

@@ -103,3 +103,21 @@ def test_the_shipped_checkpoint_loads_and_carries_its_report(fixture_samples):
     plans = fixture_samples[3].ego_plan.states[None].repeat(3, 0)
     pred = predictor.predict(scene, plans)
     assert pred.trajectories.shape[:1] == (3,) and torch.isfinite(torch.from_numpy(pred.trajectories)).all()
+
+
+def test_the_shipped_infrastructure_model_feeds_the_full_model(fixture_samples):
+    from predictors.base import predicted_agents
+    from predictors.comtp.predictor import InfraModelSource
+
+    infra = load_pretrained("infra_only")
+    assert infra.config == CoMTPConfig.variant("infra_only") and "eval" in infra.checkpoint["meta"]
+    scene = fixture_samples[3].scene
+    source = InfraModelSource(infra)
+    fut = source(scene)
+    rows = predicted_agents(scene)
+    assert fut is not None and len(fut.prediction.agent_ids) == int((scene.infra_partner[rows] >= 0).sum())
+    full = load_pretrained(others_future=source)
+    pred = full.predict(scene)
+    assert pred.trajectories.shape == (len(rows), 6, 25, 2) and torch.isfinite(torch.from_numpy(pred.trajectories)).all()
+    with pytest.raises(CheckpointError, match="no pretrained Co-MTP named 'paper'"):
+        pretrained_path("paper")

@@ -97,3 +97,21 @@ def test_batched_evaluation_matches_the_per_scene_predictor(fixture_samples):
         one = evaluate_predictor(predictor, samples, protocol)
         for name in ("minADE", "minFDE", "MR", "count"):
             assert batched[protocol][name] == pytest.approx(one[name], rel=1e-4, abs=1e-5), (protocol, name)
+
+
+def test_batch_inputs_take_an_others_future_source(fixture_samples):
+    """A callable source feeds the future nodes; a model's predictions (INFRA_MODEL) keep the scored
+    agents' own futures, ground truth drops them; an unknown name is refused."""
+    from predictors.comtp.graph import FutureSource, ground_truth_future
+
+    cfg = CoMTPConfig.small(hidden=32, num_heads=4, refine_channels=16)
+    batch = [fixture_samples[i] for i in (3, 11)]
+    counts = {}
+    for source in (FutureSource.INFRA_MODEL, FutureSource.GROUND_TRUTH):
+        graph, _ = batch_inputs(batch, cfg, others=lambda scene: ground_truth_future(scene, source=source),
+                                targets="all")
+        counts[source] = graph.x_future.shape[0]
+    assert counts[FutureSource.GROUND_TRUTH] == 0  # every agent is scored: nothing left to show
+    assert counts[FutureSource.INFRA_MODEL] == sum(int(s.scene.future_valid.any(1).sum()) - 1 for s in batch)
+    with pytest.raises(ConfigError, match="others must be one of"):
+        batch_inputs(batch, cfg, others="oracle")

@@ -9,7 +9,9 @@
   sensor and V2X models and the data path (``coplan.sim.online.scene_from_truth``), with
   or without the infrastructure;
 * ``true_future``: the others' ground-truth futures at the planner's 5 Hz steps, to score a
-  plan against what really happened (``coplan.api.truth_metrics``).
+  plan against what really happened (``coplan.api.truth_metrics``);
+* ``dataset_root`` / ``fragment_samples``: a simulated TFD dataset (``--data`` or a fresh one)
+  and the samples of each of its fragments.
 
 Everything is deterministic per seed; SUMO and the network build write only to temporary
 folders and ``out/``.
@@ -350,3 +352,33 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+# ----------------------------------------------------------------------------- simulated datasets
+def dataset_root(data: Path | None, tmp: str | Path, scenes: int, seed: int) -> Path:
+    """``data`` when given, else a fresh ``coplan.sim`` dataset of ``scenes`` signalised_4way scenes in ``tmp``."""
+    if data is not None:
+        return data
+    from coplan.sim.dataset import simulate_dataset
+
+    t0 = time.perf_counter()
+    report = simulate_dataset(Path(tmp) / "sim", scenes, seed=seed)
+    print(f"simulated {sum(report.scenes.values())} scenes (signalised_4way, seed {seed}) "
+          f"in {time.perf_counter() - t0:.1f} s")
+    return report.out
+
+
+def fragment_samples(root: Path):
+    """Yield (split, scene id, samples) for every fragment of a TFD root, train then val (a missing split is skipped)."""
+    from coplan.data import TFDDataset, build_samples, segment_map
+    from coplan.errors import LayoutError
+
+    ds = TFDDataset(root)
+    for split in ("train", "val"):
+        try:
+            ids = ds.scene_ids(split)
+        except LayoutError:  # small simulations may have no val split
+            continue
+        for sid in ids:
+            fragment = ds.load(sid, split)
+            yield split, sid, build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id))).samples

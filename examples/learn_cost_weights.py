@@ -35,28 +35,22 @@ import torch
 import coplan
 from coplan.api import plan_differentiable
 from coplan.candidates import LatticeConfig
-from coplan.data import TFDDataset, build_samples, segment_map
-from coplan.errors import CoplanError, LayoutError
+from coplan.errors import CoplanError
 from planners.refine_qp import CostWeight
+
+from _common import dataset_root, fragment_samples
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def demonstrations(root: Path, stride: int) -> dict[str, list]:
     """{fragment id: [scene, ...]} of the samples whose ego future is complete (every ``stride``-th)."""
-    ds = TFDDataset(root)
     out: dict[str, list] = {}
-    for split in ("train", "val"):
-        try:
-            ids = ds.scene_ids(split)
-        except LayoutError:  # small simulations may have no val split
-            continue
-        for sid in ids:
-            fragment = ds.load(sid, split)
-            for sample in build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id))).samples[::stride]:
-                sc = sample.scene
-                if sc.future is not None and sc.future_valid[sc.ego_index].all():
-                    out.setdefault(f"{split}/{sid}", []).append(sc)
+    for split, sid, samples in fragment_samples(root):
+        for sample in samples[::stride]:
+            sc = sample.scene
+            if sc.future is not None and sc.future_valid[sc.ego_index].all():
+                out.setdefault(f"{split}/{sid}", []).append(sc)
     return out
 
 
@@ -102,15 +96,7 @@ def main() -> None:
     t_start = time.perf_counter()
 
     with tempfile.TemporaryDirectory() as tmp:
-        root = args.data
-        if root is None:
-            from coplan.sim.dataset import simulate_dataset
-
-            report = simulate_dataset(Path(tmp) / "sim", args.scenes, seed=args.seed)
-            root = report.out
-            print(f"simulated {sum(report.scenes.values())} scenes (signalised_4way, seed {args.seed}) "
-                  f"in {time.perf_counter() - t_start:.1f} s")
-        by_fragment = demonstrations(root, args.stride)
+        by_fragment = demonstrations(dataset_root(args.data, tmp, args.scenes, args.seed), args.stride)
     fragments = sorted(by_fragment)
     n_train = max(1, int(round(0.7 * len(fragments))))
     if len(fragments) < 2:

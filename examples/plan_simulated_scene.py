@@ -26,25 +26,15 @@ import numpy as np
 
 import coplan
 from coplan.candidates import LatticeConfig
-from coplan.data import TFDDataset, build_samples, segment_map
-from coplan.errors import LayoutError
+
+from _common import dataset_root, fragment_samples
 
 REPO = Path(__file__).resolve().parents[1]
 LATTICES = {"compact": LatticeConfig.compact, "standard": LatticeConfig.standard, "full": LatticeConfig}
 
 
 def samples_of(root: Path) -> list:
-    ds = TFDDataset(root)
-    out = []
-    for split in ("train", "val"):
-        try:
-            ids = ds.scene_ids(split)
-        except LayoutError:  # small simulations may have no val split
-            continue
-        for sid in ids:
-            fragment = ds.load(sid, split)
-            out += build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id))).samples
-    return out
+    return [s for _, _, samples in fragment_samples(root) for s in samples]
 
 
 def make_predictor(name: str):
@@ -77,14 +67,7 @@ def main() -> None:
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
-        root = args.data
-        if root is None:
-            from coplan.sim.dataset import simulate_dataset
-
-            report = simulate_dataset(Path(tmp) / "sim", args.scenes, seed=args.seed)
-            root = report.out
-            print(f"simulated {sum(report.scenes.values())} scenes (signalised_4way, seed {args.seed})")
-        samples = samples_of(root)
+        samples = samples_of(dataset_root(args.data, tmp, args.scenes, args.seed))
     scene = min(samples, key=lambda s: (abs(s.scene.fused.num_agents - 1 - args.agents), s.scene.scene_id)).scene
     predictor, label = make_predictor(args.predictor)
     speed = float(np.hypot(*scene.ego_state[3:5]))

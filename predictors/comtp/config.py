@@ -209,6 +209,11 @@ class CoMTPConfig:
     def dt(self) -> float:
         return self.time.dt
 
+    @property
+    def plan_in_decoder(self) -> bool:
+        """The ego plan is read by the decoder (``plan_fusion="decoder"``), not a graph node."""
+        return self.use_ego_plan and self.plan_fusion == "decoder"
+
     # ------------------------------------------------------------------------ presets
     @classmethod
     def small(cls, **overrides) -> "CoMTPConfig":

@@ -47,7 +47,7 @@ def model_relations(config: CoMTPConfig) -> list[Relation]:
     names += ["lane2agent", "polygon2agent"]
     if config.use_others_future:
         names.append("future2agent")
-    if config.use_ego_plan and config.plan_fusion == "graph":
+    if config.use_ego_plan and not config.plan_in_decoder:
         names.append("plan2agent")
     names.append("lane2lane")
     if config.use_agent2lane:
@@ -57,7 +57,7 @@ def model_relations(config: CoMTPConfig) -> list[Relation]:
 
 def conditioned_types(config: CoMTPConfig) -> set[str]:
     """Node types whose features may depend on the ego candidate (none when the decoder reads the plan)."""
-    if config.use_ego_plan and config.plan_fusion == "decoder":
+    if config.plan_in_decoder:
         return set()
     return {"agent", "plan"} | ({"lane"} if config.use_agent2lane else set())
 
@@ -143,8 +143,7 @@ class CoMTPModel(nn.Module):
         self.agent_view = "infra" if config.agent_view is AgentView.INFRASTRUCTURE else "vehicle"
         history_views = [self.agent_view] + (["infra"] if config.use_infra_nodes and self.agent_view != "infra"
                                              else [])
-        self.plan_in_decoder = config.use_ego_plan and config.plan_fusion == "decoder"
-        future_views = ((["plan"] if config.use_ego_plan and not self.plan_in_decoder else [])
+        future_views = ((["plan"] if config.use_ego_plan and not config.plan_in_decoder else [])
                         + (["infra"] if config.use_others_future else []))
 
         self.position = PositionEncoder(d)
@@ -168,7 +167,7 @@ class CoMTPModel(nn.Module):
                                          config.decoder_layers, config.mode_attention_repeats,
                                          config.refine_stages, config.refine_channels, config.refine_dilations,
                                          config.dropout)
-        if self.plan_in_decoder:
+        if self.config.plan_in_decoder:
             self.plan_token = MLP(PLAN_TOKEN_FEATURES, d, d)
             self.plan_time = nn.Parameter(torch.randn(config.future_steps, d) * 0.1)
 
@@ -222,7 +221,7 @@ class CoMTPModel(nn.Module):
         ``refine=False`` skips the refinement stages (output = the initial regression, which is
         trained too): ~2.5x faster for many candidates, slightly less accurate.
         """
-        if self.plan_in_decoder:
+        if self.config.plan_in_decoder:
             return self._decode_plan_tokens(shared, plan, refine)
         cfg, graph, d = self.config, shared.graph, self.config.hidden
         edges = {n: (EdgeState(e.index, e.mask, e.gamma, list(e.feats)) if ALL_RELATIONS[n].src in self.conditioned

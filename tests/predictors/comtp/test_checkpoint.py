@@ -18,9 +18,11 @@ def saved(tmp_path):
     return model, save_checkpoint(tmp_path / "m.pt", model, meta={"note": "test", "value": 1.5})
 
 
-def _rewrite(path, **changes):
+def _rewrite(path, config=None, **changes):
+    """Edit a saved checkpoint in place: top-level fields, and ``config`` entries (without re-fingerprinting)."""
     blob = torch.load(path, weights_only=True)
     blob.update(changes)
+    blob["config"].update(config or {})
     torch.save(blob, path)
 
 
@@ -44,18 +46,14 @@ def test_another_format_version_is_refused(saved):
 
 def test_an_edited_config_fails_the_fingerprint(saved):
     _, path = saved
-    blob = torch.load(path, weights_only=True)
-    blob["config"]["hidden"] = 24
-    torch.save(blob, path)
+    _rewrite(path, config={"hidden": 24})
     with pytest.raises(CheckpointError, match="fingerprint"):
         read_checkpoint(path)
 
 
 def test_config_from_another_code_version_is_named(saved):
     _, path = saved
-    blob = torch.load(path, weights_only=True)
-    blob["config"]["no_such_field"] = 1
-    torch.save(blob, path)
+    _rewrite(path, config={"no_such_field": 1})
     with pytest.raises(CheckpointError, match="no_such_field"):
         read_checkpoint(path)
 

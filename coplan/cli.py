@@ -1,7 +1,7 @@
 """The ``coplan`` command.
 
-    coplan data inspect ROOT [--split S ...] [--json] [--limit N]
-    coplan data preprocess ROOT --split train [--workers N] [--cache DIR] [--limit N]
+    coplan data inspect ROOT [--split S ...] [--maps DIR] [--strict] [--no-cooperative] [--json] [--limit N]
+    coplan data preprocess ROOT --split train [--workers N] [--cache DIR] [--maps DIR] [--strict] [--limit N]
     coplan simulate --scenes N --out DIR [--seed S] [--net NAME|PATH] [--workers N] [--render K]
     coplan render ROOT SCENE [--split S] [--out FILE.gif]
     coplan demo [--out demo.png] [--predictor comtp|cv]
@@ -25,7 +25,8 @@ log = logging.getLogger("coplan")
 def _cmd_data_inspect(args: argparse.Namespace) -> int:
     from coplan.data.inspect import format_summary, inspect_dataset
 
-    summary = inspect_dataset(args.root, splits=args.split, limit=args.limit)
+    summary = inspect_dataset(args.root, splits=args.split, limit=args.limit, maps=args.maps, strict=args.strict,
+                              against_cooperative=not args.no_cooperative, progress=not args.no_progress)
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
     return 0
 
@@ -34,7 +35,7 @@ def _cmd_data_preprocess(args: argparse.Namespace) -> int:
     from coplan.data.cache import preprocess
 
     report = preprocess(args.root, args.split, cache_dir=args.cache, workers=args.workers,
-                        progress=not args.no_progress, limit=args.limit)
+                        progress=not args.no_progress, limit=args.limit, maps=args.maps, strict=args.strict)
     if args.json:
         print(json.dumps(report.as_dict(), indent=2))
         return 0
@@ -42,7 +43,9 @@ def _cmd_data_preprocess(args: argparse.Namespace) -> int:
     print(f"{report.split}: {report.scenes} scenes -> {report.samples} samples in {report.seconds:.2f} s "
           f"({rate:.1f} scenes/s) into {report.cache_dir}")
     print(f"  built {report.built}, reused {report.reused}, rebuilt stale {report.rebuilt_stale}, "
-          f"rebuilt partial {report.rebuilt_partial}")
+          f"rebuilt partial {report.rebuilt_partial}, bad {len(report.bad_scenes)}")
+    for bad in report.bad_scenes:
+        print(f"    bad scene {bad['scene']}: {bad['kind']}: {bad['message']}")
     if report.skipped_samples:
         print("  skipped samples: " + ", ".join(f"{k}={v}" for k, v in sorted(report.skipped_samples.items())))
     print(f"  corrupt scenes: {len(report.corrupt_scenes)}")
@@ -142,9 +145,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     print(f"{state}: last {result.last_path}, best {result.best_path}")
     if result.history and "val_minFDE" in result.history[-1]:
         last = result.history[-1]
-        print(format_report({"devkit": {"samples": last["val_samples"], "count": last["val_count"],
-                                        "minADE": last["val_minADE"],
-                                        "minFDE": last["val_minFDE"], "MR": last["val_MR"]}}, "validation:"))
+        print(format_report({"devkit-windows": {"samples": last["val_samples"], "count": last["val_count"],
+                                                "minADE": last["val_minADE"], "minFDE": last["val_minFDE"],
+                                                "MR": last["val_MR"]}}, "validation:"))
     return 0
 
 
@@ -153,21 +156,30 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from predictors.comtp.checkpoint import load_pretrained
     from predictors.comtp.training import evaluate_model, format_report
     from predictors.data import SampleSet
-    from predictors.metrics import evaluate_predictor
+    from predictors.metrics import PROTOCOLS, check_protocol, evaluate_predictor
 
+    from coplan.errors import ConfigError
     from coplan.sim.v2x import V2XLinkConfig
 
+    # "both" keeps its old meaning (the two window protocols); "all" adds the V2X-Seq benchmark.
+    protocols = {"both": ("devkit-windows", "comtp-paper"), "all": PROTOCOLS}.get(args.protocol, (args.protocol,))
+    try:
+        for p in protocols:
+            check_protocol(p)  # "devkit" (renamed "devkit-windows") is refused here, by name
+    except ConfigError as exc:
+        raise ConfigError(f"--protocol: {exc}; or both (devkit-windows and comtp-paper) or all") from None
+    splits = ("train", "val") if "all" in (args.split or []) else tuple(dict.fromkeys(args.split or ["val"]))
     link = None
     if args.noise or args.delay:
         link = V2XLinkConfig(delay=args.delay, position_noise=args.noise)
-    data = SampleSet(args.data, args.split, workers=args.workers, link=link, seed=args.seed,
+    data = SampleSet(args.data, splits, workers=args.workers, link=link, seed=args.seed,
                      limit=args.limit, cache_dir=args.cache, progress=not args.no_progress)
     if not len(data):
-        raise CoplanError(f"no usable {args.split} samples under {args.data}")
-    protocols = ("devkit", "comtp-paper") if args.protocol == "both" else (args.protocol,)
+        raise CoplanError(f"no usable {'+'.join(splits)} samples under {args.data}")
     perturbed = f" (V2X delay {args.delay:g} s, noise {args.noise:g} m" + \
         (f"; {data.dropped} samples without delayed intentions left out)" if data.dropped else ")") if link else ""
-    print(f"{len(data)} {args.split} samples from {len(args.data)} root(s){perturbed}")
+    print(f"{len(data)} {'+'.join(splits)} samples ({data.num_fragments} scenes) from {len(args.data)} "
+          f"root(s){perturbed}")
     if args.ckpt == "cv":
         report = {p: evaluate_predictor(ConstantVelocity(6), data, p) for p in protocols}
         title = "constant velocity"
@@ -298,7 +310,13 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("--split", action="append", choices=("train", "val", "test_obs"),
                      help="split to inspect (repeatable; default: every split present)")
     ins.add_argument("--limit", type=int, default=None, help="only the first N scenes of each split")
+    ins.add_argument("--maps", default=None, help="folder of the HD-map files (default ROOT/maps)")
+    ins.add_argument("--strict", action="store_true", help="stop at the first scene that does not read "
+                                                           "(default: count it as a bad scene and go on)")
+    ins.add_argument("--no-cooperative", action="store_true",
+                     help="skip the comparison of coplan's fusion with the cooperative files")
     ins.add_argument("--json", action="store_true", help="print the summary as JSON")
+    ins.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     ins.set_defaults(func=_cmd_data_inspect)
 
     pre = data_sub.add_parser("preprocess", help="build the sample cache of one split, in parallel")
@@ -307,6 +325,9 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="worker processes")
     pre.add_argument("--cache", default=None, help="cache folder (default ROOT/.coplan-cache)")
     pre.add_argument("--limit", type=int, default=None, help="only the first N scenes")
+    pre.add_argument("--maps", default=None, help="folder of the HD-map files (default ROOT/maps)")
+    pre.add_argument("--strict", action="store_true", help="stop at the first scene that does not read "
+                                                           "(default: report it as a bad scene and go on)")
     pre.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     pre.add_argument("--json", action="store_true", help="print the report as JSON")
     pre.set_defaults(func=_cmd_data_preprocess)
@@ -361,8 +382,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="minADE / minFDE / MR of a checkpoint (or cv) on TFD data")
     ev.add_argument("--ckpt", default="pretrained", help="checkpoint path, 'pretrained' (shipped) or 'cv'")
     ev.add_argument("--data", action="append", required=True, help="TFD root (repeatable)")
-    ev.add_argument("--split", default="val", choices=("train", "val"))
-    ev.add_argument("--protocol", default="both", choices=("devkit", "comtp-paper", "both"))
+    ev.add_argument("--split", action="append", choices=("train", "val", "all"),
+                    help="split to evaluate (repeatable; all: train and val; default val)")
+    ev.add_argument("--protocol", default="both",
+                    help="devkit-windows (the devkit metric on coplan's sliding 3 s + 5 s windows at 5 Hz), "
+                         "comtp-paper, v2x-seq (the V2X-Seq benchmark: one sample per scene, frames 0-49 "
+                         "observed, 50-99 scored at 10 Hz), both (devkit-windows + comtp-paper) or all")
     ev.add_argument("--noise", type=float, default=0.0, help="[m] noise on what the infrastructure shares")
     ev.add_argument("--delay", type=float, default=0.0, help="[s] delay of what the infrastructure shares")
     ev.add_argument("--others-future", default="scene",

@@ -12,6 +12,7 @@ import json
 from dataclasses import dataclass, field
 
 from coplan.errors import ConfigError
+from coplan.types import AgentType, SubType
 
 
 @dataclass(frozen=True)
@@ -98,15 +99,79 @@ class MapConfig:
 
 
 @dataclass(frozen=True)
+class JumpConfig:
+    """When a track's position jumps: a step farther than ``max_speed * gap + jitter``.
+
+    Real V2X-Seq tracks jump 7-14 m in 0.1 s at times (a tracker's identity switch or a
+    bad detection: the source, not a copying error). The sample builder keeps the largest
+    plausible part of each such track and marks the rest invalid (``coplan.data.samples``,
+    "Jumps"); the counts are reported, never hidden.
+    """
+
+    enabled: bool = True
+    max_speed_vehicle: float = 40.0  # [m/s]
+    max_speed_bicycle: float = 20.0  # [m/s] (motorcyclists are BICYCLE in TFD)
+    max_speed_pedestrian: float = 8.0  # [m/s]
+    jitter: float = 0.5  # [m] position noise allowed on top, per step
+
+    def __post_init__(self):
+        for name in ("max_speed_vehicle", "max_speed_bicycle", "max_speed_pedestrian"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0 m/s, got {getattr(self, name)!r}")
+        if not self.jitter >= 0:
+            raise ConfigError(f"jitter must be >= 0 m, got {self.jitter!r}")
+
+    def max_speed(self, agent_type: int) -> float:
+        """[m/s] the limit of one ``AgentType`` code."""
+        return {AgentType.VEHICLE: self.max_speed_vehicle, AgentType.BICYCLE: self.max_speed_bicycle,
+                AgentType.PEDESTRIAN: self.max_speed_pedestrian}[AgentType(agent_type)]
+
+
+@dataclass(frozen=True)
+class ReaderConfig:
+    """What the TFD reader puts in the fields that the V2X-Seq release leaves empty.
+
+    The released vehicle and cooperative files leave ``type``/``sub_type`` and the box size
+    of the AV's rows (tag AV) empty; the reader fills them with these values, with one
+    warning per file (``coplan.data.tfd``, "Empty fields"). The defaults are the
+    simulator's AV (``coplan.sim.cosim.EgoSpec``): a car of 4.6 x 1.85 x 1.5 m.
+    """
+
+    av_type: str = "VEHICLE"  # AgentType name
+    av_sub_type: str = "CAR"  # SubType name
+    av_length: float = 4.6  # [m]
+    av_width: float = 1.85  # [m]
+    av_height: float = 1.5  # [m]
+
+    def __post_init__(self):
+        if self.av_type not in AgentType.__members__:
+            raise ConfigError(f"av_type must be one of {', '.join(AgentType.__members__)}, got {self.av_type!r}")
+        if self.av_sub_type not in SubType.__members__:
+            raise ConfigError(f"av_sub_type must be one of {', '.join(SubType.__members__)}, "
+                              f"got {self.av_sub_type!r}")
+        for name in ("av_length", "av_width", "av_height"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0.0 < value < 30.0):
+                raise ConfigError(f"{name} must be a size in (0, 30) m, got {value!r}")
+
+
+@dataclass(frozen=True)
 class SampleConfig:
     """Everything that decides what a preprocessed sample contains (hashed into the cache key)."""
 
+    reader: ReaderConfig = field(default_factory=ReaderConfig)
     time: TimeConfig = field(default_factory=TimeConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
+    jumps: JumpConfig = field(default_factory=JumpConfig)
     map: MapConfig = field(default_factory=MapConfig)
     corrupt_av_distance: float = 200.0  # [m] AV farther than this from every agent -> corrupt scene
 
     def fingerprint(self) -> str:
         """Stable 16-hex-digit hash of every field (used in cache keys)."""
-        blob = json.dumps(dataclasses.asdict(self), sort_keys=True).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        return fingerprint(self)
+
+
+def fingerprint(config) -> str:
+    """Stable 16-hex-digit hash of every field of a config dataclass (nested ones included)."""
+    blob = json.dumps(dataclasses.asdict(config), sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]

@@ -273,12 +273,18 @@ def polyline_heading(points: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ distances, polygons
-def point_segment_distance(points: np.ndarray, polylines: np.ndarray) -> np.ndarray:
+def point_segment_distance(points: np.ndarray, polylines: np.ndarray, *,
+                           origin: np.ndarray | None = None) -> np.ndarray:
     """Shortest Euclidean distance [m] from each point to each polyline.
 
     Args:
         points:    [P,2] query points [m].
         polylines: [L,W,2] polylines [m] (W >= 1; a polyline with W == 1 is a point).
+        origin:    [2] the local reference point [m] that coordinates are taken relative to
+                   (for precision with UTM-like coordinates); default the first point of the
+                   first polyline. Each entry depends only on its point, its polyline and
+                   ``origin``: the distances to a subset of polylines, computed with the
+                   origin of the whole set, are bit-identical to those columns of the whole.
     Returns:
         [P,L] min over the W-1 segments of each polyline. Vectorised over P, L and the
         segments; P is processed in chunks so temporaries stay below a few hundred MB.
@@ -289,12 +295,14 @@ def point_segment_distance(points: np.ndarray, polylines: np.ndarray) -> np.ndar
         raise ShapeError(f"points must be [P,2], got shape {q.shape}")
     if lines.ndim != 3 or lines.shape[2] != 2 or lines.shape[1] < 1:
         raise ShapeError(f"polylines must be [L,W,2] with W >= 1, got shape {lines.shape}")
+    if origin is not None and np.shape(origin) != (2,):
+        raise ShapeError(f"origin must be one point [2], got shape {np.shape(origin)}")
     n_p, n_l = q.shape[0], lines.shape[0]
     if n_p == 0 or n_l == 0:
         return np.zeros((n_p, n_l))
     if lines.shape[1] == 1:
         lines = np.concatenate([lines, lines], axis=1)
-    ref = lines[0, 0]
+    ref = lines[0, 0] if origin is None else np.asarray(origin, dtype=np.float64)
     lines = lines - ref
     q = q - ref
     a = lines[:, :-1]  # [L,S,2]

@@ -1,7 +1,8 @@
 """On-disk cache of preprocessed samples, and the parallel preprocessing that fills it.
 
 Layout: ``<cache_dir>/<split>/<scene_id>.pkl``, one file per fragment holding its samples
-and skip report. Every file carries a header with its key: a hash of the sample config,
+and skip report, and ``<cache_dir>/maps/`` holding each segmented HD map once
+(``coplan.data.mapcache``: a released map reads and segments in ~2.5 s, loads in ~0.1 s). Every file carries a header with its key: a hash of the sample config,
 the bytes of every source file (vehicle, infrastructure, traffic-light CSVs and the map)
 and the code version (a hash of the data-path modules' source). A file whose key differs
 is *stale*; a file that is truncated or fails its checksum is *partial*. Both are
@@ -25,8 +26,9 @@ from functools import lru_cache
 from pathlib import Path
 
 from coplan.config import SampleConfig
+from coplan.data.mapcache import file_digest, source_digest
 from coplan.data.samples import FragmentSamples, Skipped, build_samples
-from coplan.errors import CacheError, CorruptSceneError
+from coplan.errors import CacheError, CorruptSceneError, DataFormatError, LayoutError
 
 log = logging.getLogger(__name__)
 
@@ -42,24 +44,7 @@ _CODE_MODULES = ("config.py", "types.py", "geometry.py", "candidates.py",
 @lru_cache(maxsize=1)
 def code_version() -> str:
     """Hex digest of the data-path source files (changes whenever that code changes)."""
-    root = Path(__file__).resolve().parent.parent
-    h = hashlib.sha256()
-    for rel in _CODE_MODULES:
-        h.update(rel.encode())
-        h.update((root / rel).read_bytes())
-    return h.hexdigest()[:16]
-
-
-_DIGESTS: dict[tuple[str, int, int], str] = {}
-
-
-def _file_digest(path: Path) -> str:
-    """Content hash of a file, remembered per (path, size, mtime) so a shared map is hashed once."""
-    st = path.stat()
-    stamp = (str(path), st.st_size, st.st_mtime_ns)
-    if stamp not in _DIGESTS:
-        _DIGESTS[stamp] = hashlib.blake2b(path.read_bytes(), digest_size=16).hexdigest()
-    return _DIGESTS[stamp]
+    return source_digest(_CODE_MODULES)
 
 
 def cache_key(config: SampleConfig, sources: dict[str, Path]) -> bytes:
@@ -69,7 +54,7 @@ def cache_key(config: SampleConfig, sources: dict[str, Path]) -> bytes:
     h.update(code_version().encode())
     for name in sorted(sources):
         h.update(name.encode())
-        h.update(_file_digest(Path(sources[name])).encode())
+        h.update(file_digest(Path(sources[name])).encode())
     return h.digest()
 
 
@@ -125,6 +110,7 @@ class PreprocessReport:
     samples: int = 0
     skipped_samples: dict[str, int] = field(default_factory=dict)
     corrupt_scenes: list[tuple[str, str]] = field(default_factory=list)  # (scene id, reasons)
+    bad_scenes: list[dict] = field(default_factory=list)  # scenes whose files do not read (bad_scene_record)
     seconds: float = 0.0
 
     def as_dict(self) -> dict:
@@ -137,21 +123,24 @@ class PreprocessReport:
 _WORKER: dict = {}
 
 
-def _worker_init(root: str, config: SampleConfig) -> None:
+def _worker_init(root: str, config: SampleConfig, maps: str | None = None, cache_dir: str | None = None) -> None:
+    """Per-process state: the dataset, the config and, given ``cache_dir`` (the run's cache
+    folder), the on-disk map cache ``<cache_dir>/maps``; without it maps are memoised in
+    process only (``coplan.data.mapcache``)."""
     from coplan.data.tfd import TFDDataset
 
-    _WORKER["dataset"] = TFDDataset(root)
+    _WORKER["dataset"] = TFDDataset(root, reader=config.reader, maps=maps)
     _WORKER["config"] = config
-    _WORKER["maps"] = {}
+    _WORKER["map_cache"] = None if cache_dir is None else Path(cache_dir) / "maps"
 
 
 def _segmented_map(intersect_id: str):
-    from coplan.data.mapfeatures import segment_map
+    """The segmented map of an intersection: read and segmented once per map file content and
+    process (then memoised, and cached on disk when the worker has a map cache)."""
+    from coplan.data.mapcache import load_segmented_map
 
-    maps = _WORKER["maps"]
-    if intersect_id not in maps:
-        maps[intersect_id] = segment_map(_WORKER["dataset"].hdmap(intersect_id), _WORKER["config"].map)
-    return maps[intersect_id]
+    return load_segmented_map(_WORKER["dataset"].map_path(intersect_id), _WORKER["config"].map,
+                              _WORKER.get("map_cache"))
 
 
 def _map_path(ds, scene_id: str, split: str) -> Path:
@@ -167,36 +156,49 @@ def _map_path(ds, scene_id: str, split: str) -> Path:
     return ds.map_path(row[header.index("intersect_id")].strip())
 
 
-def _process_one(args: tuple[str, str, str]) -> tuple[str, str, FragmentSamples | None]:
-    """Build or reuse one fragment's entry. Returns (scene id, outcome, result)."""
-    split, scene_id, cache_dir = args
+def _process_one(args: tuple[str, str, str, bool]) -> tuple[str, str, FragmentSamples | dict]:
+    """Build or reuse one fragment's entry.
+
+    Returns (scene id, outcome, result): outcome "built", "reused", "rebuilt_stale",
+    "rebuilt_partial" with the ``FragmentSamples``, or "bad" with ``bad_scene_record``
+    (nothing is written for a scene that does not read). ``strict`` re-raises instead.
+    """
+    from coplan.data.tfd import bad_scene_record
+
+    split, scene_id, cache_dir, strict = args
     ds, config = _WORKER["dataset"], _WORKER["config"]
-    sources = dict(ds.paths(scene_id, split))
-    sources.pop("cooperative", None)  # reference only: not an input of the samples
-    sources["map"] = _map_path(ds, scene_id, split)
-    key = cache_key(config, {k: v for k, v in sources.items() if v is not None})
-    path = Path(cache_dir) / split / f"{scene_id}.pkl"
-    outcome = "built"
-    if path.exists():
-        try:
-            return scene_id, "reused", read_entry(path, key)
-        except CacheError as exc:
-            log.warning("%s; rebuilding", exc)
-            outcome = "rebuilt_stale" if exc.kind == "stale" else "rebuilt_partial"
     try:
-        fragment = ds.load(scene_id, split, cooperative=False)
-    except CorruptSceneError as exc:
-        log.warning("%s; counted as a corrupt scene", exc)
-        result = FragmentSamples(scene_id, None, [], [Skipped(scene_id, None, exc.reason)], config)
-    else:
-        result = build_samples(fragment, _segmented_map(fragment.intersect_id), config)
+        sources = dict(ds.paths(scene_id, split))
+        sources.pop("cooperative", None)  # reference only: not an input of the samples
+        sources["map"] = _map_path(ds, scene_id, split)
+        key = cache_key(config, {k: v for k, v in sources.items() if v is not None})
+        path = Path(cache_dir) / split / f"{scene_id}.pkl"
+        outcome = "built"
+        if path.exists():
+            try:
+                return scene_id, "reused", read_entry(path, key)
+            except CacheError as exc:
+                log.warning("%s; rebuilding", exc)
+                outcome = "rebuilt_stale" if exc.kind == "stale" else "rebuilt_partial"
+        try:
+            fragment = ds.load(scene_id, split, cooperative=False)
+        except CorruptSceneError as exc:
+            log.warning("%s; counted as a corrupt scene", exc)
+            result = FragmentSamples(scene_id, None, [], [Skipped(scene_id, None, exc.reason)], config)
+        else:
+            result = build_samples(fragment, _segmented_map(fragment.intersect_id), config)
+    except (DataFormatError, LayoutError) as exc:
+        if strict:
+            raise
+        log.warning("bad scene %s/%s: %s", split, scene_id, exc)
+        return scene_id, "bad", bad_scene_record(split, scene_id, exc)
     write_entry(path, key, result)
     return scene_id, outcome, result
 
 
 def preprocess(root: str | Path, split: str, *, cache_dir: str | Path | None = None,
                config: SampleConfig = SampleConfig(), workers: int = 1, progress: bool = False,
-               limit: int | None = None) -> PreprocessReport:
+               limit: int | None = None, maps: str | Path | None = None, strict: bool = False) -> PreprocessReport:
     """Preprocess every fragment of ``split`` into the cache (reusing valid entries).
 
     Args:
@@ -206,6 +208,9 @@ def preprocess(root: str | Path, split: str, *, cache_dir: str | Path | None = N
         workers: processes; 1 runs in this process.
         progress: show a tqdm progress bar.
         limit: only the first ``limit`` scenes (for quick looks).
+        maps: the folder of the HD maps (default ``<root>/maps``).
+        strict: raise the first bad scene's error; by default a scene whose files do not read
+            is reported in ``PreprocessReport.bad_scenes`` (file, line, field) and skipped.
     """
     import time
 
@@ -214,21 +219,25 @@ def preprocess(root: str | Path, split: str, *, cache_dir: str | Path | None = N
     from coplan.data.tfd import TFDDataset
 
     start = time.perf_counter()
-    ds = TFDDataset(root)
+    ds = TFDDataset(root, reader=config.reader, maps=maps)
     cache_dir = Path(cache_dir) if cache_dir is not None else Path(ds.root) / ".coplan-cache"
-    ids = ds.scene_ids(split)[:limit]
+    ids = ds.scene_ids(split, require_infrastructure=strict)[:limit]
     report = PreprocessReport(split=split, cache_dir=cache_dir, scenes=len(ids))
-    jobs = [(split, sid, str(cache_dir)) for sid in ids]
+    jobs = [(split, sid, str(cache_dir), strict) for sid in ids]
+    maps = None if maps is None else str(maps)
     if workers <= 1:
-        _worker_init(str(root), config)
+        _worker_init(str(root), config, maps, str(cache_dir))
         results = map(_process_one, jobs)
         pool = None
     else:
-        pool = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(str(root), config))
+        pool = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(str(root), config, maps, str(cache_dir)))
         results = pool.map(_process_one, jobs, chunksize=max(1, len(jobs) // (8 * workers)))
     try:
         for scene_id, outcome, result in tqdm(results, total=len(jobs), disable=not progress,
                                               desc=f"preprocess {split}", unit="scene"):
+            if outcome == "bad":
+                report.bad_scenes.append(result)
+                continue
             setattr(report, outcome, getattr(report, outcome) + 1)
             report.samples += len(result.samples)
             for s in result.skipped:

@@ -97,6 +97,7 @@ Example::
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 
@@ -860,3 +861,136 @@ def identity_precision_recall(result: FusionResult, truth_of: dict[str, str]) ->
     precision = same_both / same_pred if same_pred else 1.0
     recall = same_both / same_true if same_true else 1.0
     return float(precision), float(recall)
+
+
+# ------------------------------------------------------------- the official fusion
+@dataclass(frozen=True)
+class CooperativeComparison:
+    """coplan's fusion of one scene against the dataset's own cooperative file.
+
+    The cooperative file (``cooperative-trajectories``) holds the AV and the tagged agents
+    (TARGET_AGENT, AGENT_k) under renumbered ids; each row names its vehicle-side track
+    (``car_side_id``) and, at frames where the infrastructure matched it, its
+    infrastructure-side track (``road_side_id``, -1 otherwise). An *official association*
+    is a (car_side_id, road_side_id) pair of a tagged agent (the AV excluded).
+
+    Fields:
+        official       official associations, sorted
+        coplan         coplan's associations (``FusionResult.matches``) of the tagged agents' vehicle tracks
+        frames         official (vehicle id, frame) rows of the tagged agents that name a road_side_id
+        frames_agree   of those, the rows where coplan's fused track has that infrastructure row too
+        frames_extra   rows the file gives no road_side_id where coplan's fused track has an
+                       infrastructure row (coplan marks every frame its partner track was seen)
+        points         cooperative rows of the tagged agents with a vehicle-side track
+        points_fused   of those, the rows coplan's fused track of that vehicle track has at that frame
+        offset_mean / offset_max  [m] distance between those rows' positions (NaN when none)
+        target_frames / target_frames_fused  frames the cooperative file / coplan's fused track give
+                       the TARGET_AGENT; ``target_frames_equal`` when they are the same set
+        num_frames     frames fused (the whole scene, as the cooperative file covers it)
+    """
+
+    official: tuple[tuple[str, str], ...]
+    coplan: tuple[tuple[str, str], ...]
+    frames: int
+    frames_agree: int
+    frames_extra: int
+    points: int
+    points_fused: int
+    offset_mean: float
+    offset_max: float
+    target_frames: tuple[int, ...]
+    target_frames_fused: tuple[int, ...]
+    num_frames: int
+
+    @property
+    def matched(self) -> int:
+        """Associations both coplan and the file make."""
+        return len(set(self.official) & set(self.coplan))
+
+    @property
+    def recall(self) -> float:
+        """Share of the official associations coplan makes too (1.0 when the file has none)."""
+        return self.matched / len(self.official) if self.official else 1.0
+
+    @property
+    def precision(self) -> float:
+        """Share of coplan's associations of the tagged agents that the file has (1.0 when none)."""
+        return self.matched / len(self.coplan) if self.coplan else 1.0
+
+    @property
+    def target_frames_equal(self) -> bool:
+        return self.target_frames == self.target_frames_fused
+
+    def as_dict(self) -> dict:
+        return {"official": [list(p) for p in self.official], "coplan": [list(p) for p in self.coplan],
+                "matched": self.matched, "recall": self.recall, "precision": self.precision,
+                "frames": self.frames, "frames_agree": self.frames_agree, "frames_extra": self.frames_extra,
+                "points": self.points,
+                "points_fused": self.points_fused, "offset_mean_m": self.offset_mean, "offset_max_m": self.offset_max,
+                "target_frames": len(self.target_frames), "target_frames_fused": len(self.target_frames_fused),
+                "target_frames_equal": self.target_frames_equal, "num_frames": self.num_frames}
+
+
+def compare_with_cooperative(vehicle: pd.DataFrame, infrastructure: pd.DataFrame, cooperative: pd.DataFrame, *,
+                             config: FusionConfig = FusionConfig(), time: TimeConfig = TimeConfig(),
+                             t0: float | None = None) -> CooperativeComparison:
+    """Fuse one scene over all its frames and compare it with the dataset's cooperative file.
+
+    The cooperative file covers the whole scene (observed part and future), so coplan's
+    fusion runs here on every frame of the vehicle file (``observed_frames`` widened to the
+    scene's length); everything else is ``fuse`` as the sample builder runs it.
+
+    Args:
+        vehicle, infrastructure: trajectory tables of the scene's two views.
+        cooperative: its cooperative trajectory table (``read_trajectory_csv(cooperative=True)``).
+        config, time: the fusion rule and time base; t0 [s] frame 0 (default the first vehicle time).
+    Returns:
+        ``CooperativeComparison`` (recall and precision of the associations, per-frame
+        agreement, position offsets, the TARGET_AGENT's frames).
+    Raises:
+        DataFormatError: the cooperative table lacks its extra columns.
+    """
+    missing = [c for c in ("car_side_id", "road_side_id") if c not in cooperative.columns]
+    if missing:
+        raise DataFormatError(f"cooperative table lacks column(s) {missing}", field=missing[0])
+    t0 = float(vehicle["timestamp"].min()) if t0 is None else float(t0)
+    num_frames = int(frame_index(np.asarray([vehicle["timestamp"].max()]), t0, time.raw_dt)[0]) + 1
+    whole = dataclasses.replace(time, observed_frames=max(num_frames, time.observed_frames))
+    result = fuse(vehicle, infrastructure, config=config, time=whole, t0=t0)
+
+    coop = cooperative[cooperative["tag"].to_numpy() != int(Tag.AV)]
+    car = coop["car_side_id"].astype(str).str.strip().to_numpy()
+    road = coop["road_side_id"].astype(str).str.strip().to_numpy()
+    frame = frame_index(coop["timestamp"].to_numpy(), t0, time.raw_dt)
+    has_car, has_road = car != "-1", road != "-1"
+    official = tuple(sorted({(c, r) for c, r in zip(car[has_car & has_road], road[has_car & has_road])}))
+    tagged_vehicle = sorted(set(car[has_car]))
+    ours = tuple(sorted((v, r) for v in tagged_vehicle for r in result.matches.get(v, ())))
+
+    # Per-row agreement: the row of the vehicle track's fused track at the same frame (the first
+    # one where a bin holds two rows of one id).
+    fused = result.table
+    first = ~pd.MultiIndex.from_arrays([fused["id"].to_numpy(), fused["frame"].to_numpy()]).duplicated()
+    fused = fused[first].reset_index(drop=True)
+    fused_key = pd.MultiIndex.from_arrays([fused["id"].to_numpy(), fused["frame"].to_numpy()])
+    unified = np.array([result.vehicle_id_map.get(c, "") for c in car], dtype=object)
+    pos = fused_key.get_indexer(pd.MultiIndex.from_arrays([unified, frame]))
+    found = has_car & (pos >= 0)
+    infra_at = np.where(found, fused["infra_id"].to_numpy()[np.maximum(pos, 0)], "")
+    frames = int((has_car & has_road).sum())
+    frames_agree = int((has_car & has_road & found & (infra_at == road)).sum())
+    frames_extra = int((has_car & ~has_road & found & (infra_at != "")).sum())
+    dx = coop["x"].to_numpy()[found] - fused["x"].to_numpy()[pos[found]]
+    dy = coop["y"].to_numpy()[found] - fused["y"].to_numpy()[pos[found]]
+    offsets = np.hypot(dx, dy)
+
+    is_target = coop["tag"].to_numpy() == int(Tag.TARGET_AGENT)
+    target_frames = tuple(sorted(set(frame[is_target].tolist())))
+    target_ids = set(unified[is_target & has_car].tolist()) - {""}
+    fused_target = fused["frame"].to_numpy()[np.isin(fused["id"].to_numpy(), list(target_ids))]
+    return CooperativeComparison(
+        official=official, coplan=ours, frames=frames, frames_agree=frames_agree, frames_extra=frames_extra,
+        points=int(has_car.sum()),
+        points_fused=int(found.sum()), offset_mean=float(offsets.mean()) if offsets.size else float("nan"),
+        offset_max=float(offsets.max()) if offsets.size else float("nan"), target_frames=target_frames,
+        target_frames_fused=tuple(sorted(set(fused_target.tolist()))), num_frames=num_frames)

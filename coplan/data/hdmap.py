@@ -18,6 +18,11 @@ float syntax) or JSON lists ``[x, y(, z)]``. Coordinates are global metric map c
 ``"None"``, ``null`` or ``""``. Errors are ``MapError`` with the file, the JSON line where
 known, and a field path such as ``LANE/<id>/centerline[3]``.
 
+Size: a released map (41 MB, 25k lanes, about 0.8 M points) reads in about 1 s. Points in
+the canonical form ``"(x, y)"`` are joined per list while the JSON is decoded and then
+converted in vectorised batches; any other form is parsed point by point (slower, same
+values). ``coplan.data.mapcache`` reads and segments each map once and caches the result.
+
 Example::
 
     m = read_hdmap("maps/yizhuang_hdmap4.json")
@@ -30,6 +35,7 @@ import json
 import logging
 import math
 import re
+import warnings
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 from typing import Any, Mapping
@@ -54,12 +60,14 @@ _LANE_KEYS = frozenset(_LANE_REQUIRED + ("lane_type", "left_boundary", "right_bo
 # One number in Python float syntax (finite literals only; no nan / inf / underscores).
 _NUM = r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?"
 _POINT_RE = re.compile(rf"\s*\(\s*({_NUM})\s*,\s*({_NUM})\s*(?:,\s*({_NUM})\s*)?\)\s*")
-# Fast path over all point strings of a map joined by "\n": the canonical "(x, y)" shape
-# (spaces only). Components are checked for float syntax by the float conversion after.
-_COMP = r" *[-+0-9.eE]+ *"
-_FAST_POINT = rf"\({_COMP},{_COMP}(?:,{_COMP})?\)"
-_FAST_ALL_RE = re.compile(rf"(?:{_FAST_POINT}\n)*{_FAST_POINT}")
-_FAST_TRANSLATE = str.maketrans("(),\n", "    ")
+# Fast path over the point strings of many polylines joined by "\n": the canonical shape
+# "(x, y)" / "(x, y, z)" (one space after each comma, none elsewhere), as in the released
+# maps and as ``write_hdmap`` writes. It is checked with whole-text scans (no per-point
+# Python work); anything else takes the exact per-point path.
+_NUMBER_CHARS = "+-0123456789.eE"
+_DELETE_NUMBERS = str.maketrans("", "", _NUMBER_CHARS)
+_SEPARATORS_TO_SPACE = str.maketrans("(),\n", "    ")
+_FAST_BATCH_POINTS = 1 << 20  # points per batch: bounds the joined text to ~40 MB whatever the map size
 _NON_FINITE_RE = re.compile(r"nan|inf", re.IGNORECASE)
 _EMPTY_XY = np.zeros((0, 2), dtype=np.float64)
 
@@ -246,9 +254,10 @@ class HDMap:
             for key, arr in getattr(self, attr).items():
                 _check_points(arr, f"{section}/{key}/{_POINTS_KEY[section]}", _MIN_POINTS[section],
                               self.source)
-        n = self.dangling_references
-        if n:
-            logger.debug("map %s: %d references to lanes outside the map", self.source or "<memory>", n)
+        if logger.isEnabledFor(logging.DEBUG):  # counting walks every reference of the map
+            n = self.dangling_references
+            if n:
+                logger.debug("map %s: %d references to lanes outside the map", self.source or "<memory>", n)
         return self
 
 
@@ -311,6 +320,27 @@ def parse_point(s: Any, *, path: str | Path | None = None, field: str | None = N
     return x, y
 
 
+class _JoinedPoints:
+    """The point strings of one JSON list, joined by "\n" while the JSON is decoded.
+
+    A real-size map holds millions of point strings; joining each list as soon as its
+    object is decoded keeps them from all living at once (a few hundred bytes of object
+    overhead per point otherwise). Only lists of strings none of which holds a "\n" are
+    joined, so ``strings()`` gives the original list back exactly.
+    """
+
+    __slots__ = ("text", "count")
+
+    def __init__(self, text: str, count: int):
+        self.text, self.count = text, count
+
+    def __len__(self) -> int:
+        return self.count
+
+    def strings(self) -> list[str]:
+        return self.text.split("\n")
+
+
 def _parse_polyline_slow(points: list, path: Path | None, where: str) -> np.ndarray:
     out = np.empty((len(points), 2), dtype=np.float64)
     for i, p in enumerate(points):
@@ -318,35 +348,76 @@ def _parse_polyline_slow(points: list, path: Path | None, where: str) -> np.ndar
     return out
 
 
-def _parse_polylines(polylines: list[tuple[str, list]], path: Path | None) -> list[np.ndarray]:
-    """[N_i,2] float64 arrays for (field path, list of points) pairs.
+def _parse_canonical(joined: str, total: int) -> np.ndarray | None:
+    """[total,2] float64 from ``total`` canonical points "(x, y)" (or "(x, y, z)"; z dropped)
+    joined by "\n"; None when the text is not exactly that (the caller then parses point by
+    point, which also names the bad point).
 
-    Fast path: all points of all polylines are canonical "(x, y)" strings: one regex check
-    over the joined text and one vectorised float conversion. Otherwise each polyline is
-    parsed point by point, which also gives the exact field of a bad point.
+    The checks, each one scan of the text, leave exactly the strings that match
+    ``(N, N)`` / ``(N, N, N)`` point by point, N a non-empty run of ``[-+0-9.eE]``:
+    without the number characters every point reads "(, )" and the newlines separate
+    exactly ``total`` of them; each comma is followed by its space; no number between the
+    separators is empty ("(,", ", ,", " )"). So each point holds its ``dims`` numbers plus,
+    possibly, runs before its "(" or after its ")"; the float conversion must then give
+    exactly dims * total values, which leaves no room for such runs, and it rejects any run
+    that is not one float literal. The values equal Python's ``float`` of each component.
     """
+    commas = joined.count(",")
+    dims = 2 if commas == total else 3 if commas == 2 * total else 0
+    if not dims:
+        return None
+    shape = "(" + ", " * (dims - 1) + ")"
+    if joined.count(", ") != (dims - 1) * total or "(," in joined or ", ," in joined or " )" in joined:
+        return None
+    if joined.translate(_DELETE_NUMBERS) != (shape + "\n") * (total - 1) + shape:
+        return None
+    try:
+        with warnings.catch_warnings():  # numpy < 2.3 warns (instead of raising) on unparsed text
+            warnings.simplefilter("error", DeprecationWarning)
+            flat = np.fromstring(joined.translate(_SEPARATORS_TO_SPACE), dtype=np.float64, sep=" ")
+    except (ValueError, DeprecationWarning):
+        return None
+    if flat.size != dims * total:
+        return None
+    xy = flat.reshape(total, dims)[:, :2]
+    if not np.isfinite(xy).all():
+        return None  # the per-point path names the non-finite point
+    return np.ascontiguousarray(xy)
+
+
+def _parse_batch(polylines: list[tuple[str, list | _JoinedPoints]], path: Path | None) -> list[np.ndarray]:
     counts = [len(pts) for _, pts in polylines]
     total = sum(counts)
     if total == 0:
         return [_EMPTY_XY.copy() for _ in polylines]
     try:
-        joined = "\n".join(p for _, pts in polylines for p in pts)
+        joined = "\n".join(pts.text if type(pts) is _JoinedPoints else "\n".join(pts)
+                           for _, pts in polylines if len(pts))
     except TypeError:  # a non-string point somewhere (JSON list or garbage)
         joined = None
-    if joined is not None and joined.count("\n") == total - 1 and _FAST_ALL_RE.fullmatch(joined):
-        commas = joined.count(",")
-        dims = 2 if commas == total else 3 if commas == 2 * total else 0
-        if dims:
-            try:
-                flat = np.array(joined.translate(_FAST_TRANSLATE).split(), dtype=np.float64)
-            except ValueError:
-                flat = None
-            if flat is not None and flat.size == dims * total:
-                xy = flat.reshape(total, dims)[:, :2]
-                if np.isfinite(xy).all():
-                    xy = np.ascontiguousarray(xy)
-                    return [a.copy() for a in np.split(xy, np.cumsum(counts)[:-1])]
-    return [_parse_polyline_slow(pts, path, where) for where, pts in polylines]
+    xy = _parse_canonical(joined, total) if joined is not None else None
+    if xy is None:
+        return [_parse_polyline_slow(pts.strings() if type(pts) is _JoinedPoints else pts, path, where)
+                for where, pts in polylines]
+    return [a.copy() for a in np.split(xy, np.cumsum(counts)[:-1])]
+
+
+def _parse_polylines(polylines: list[tuple[str, list | _JoinedPoints]], path: Path | None) -> list[np.ndarray]:
+    """[N_i,2] float64 arrays for (field path, list of points) pairs.
+
+    Polylines are parsed in batches of about ``_FAST_BATCH_POINTS`` points. A batch whose
+    points are all canonical "(x, y)" strings is converted in one vectorised pass
+    (``_parse_canonical``); any other batch point by point (``parse_point``), which accepts
+    every documented point form and gives the exact field of a bad point.
+    """
+    out: list[np.ndarray] = []
+    start, points = 0, 0
+    for i, (_, pts) in enumerate(polylines):
+        points += len(pts)
+        if points >= _FAST_BATCH_POINTS or i == len(polylines) - 1:
+            out += _parse_batch(polylines[start:i + 1], path)
+            start, points = i + 1, 0
+    return out
 
 
 # ------------------------------------------------------------------------------ fields
@@ -387,8 +458,8 @@ def _parse_refs(value: Any, path: Path, where: str) -> tuple[str, ...]:
     return tuple(r for r in refs if r is not None)
 
 
-def _point_list(value: Any, path: Path, where: str) -> list:
-    if not isinstance(value, list):
+def _point_list(value: Any, path: Path, where: str) -> list | _JoinedPoints:
+    if not isinstance(value, (list, _JoinedPoints)):
         raise MapError(f"expected a list of points, got {type(value).__name__} {str(value)[:100]!r}",
                        path=path, field=where)
     return value
@@ -412,17 +483,36 @@ def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict:
     return d
 
 
+_POINT_FIELDS = frozenset(("centerline", "left_boundary", "right_boundary", "polygon"))
+
+
+def _decode_object(pairs: list[tuple[str, Any]]) -> dict:
+    """JSON object hook: rejects duplicated keys and joins the point lists (``_JoinedPoints``)."""
+    d = _no_duplicates(pairs)
+    for key in _POINT_FIELDS.intersection(d):
+        pts = d[key]
+        if type(pts) is list and len(pts) > 1:
+            try:
+                text = "\n".join(pts)
+            except TypeError:  # not all strings: left for the per-point path
+                continue
+            if text.count("\n") == len(pts) - 1:
+                d[key] = _JoinedPoints(text, len(pts))
+    return d
+
+
 def _load_json(path: Path) -> Any:
     raw = path.read_bytes()
-    if not raw.strip():
+    if not raw or raw.isspace():
         raise MapError("empty file; expected a JSON object with a LANE key", path=path)
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise MapError(f"not valid UTF-8 text at byte offset {exc.start}: {exc.reason}",
                        path=path, row=raw.count(b"\n", 0, exc.start) + 1) from None
+    del raw  # a real map's bytes need not stay alive next to its text and its parsed document
     try:
-        return json.loads(text, object_pairs_hook=_no_duplicates)
+        return json.loads(text, object_pairs_hook=_decode_object)
     except json.JSONDecodeError as exc:
         raise MapError(f"invalid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})",
                        path=path, row=exc.lineno) from None
@@ -527,9 +617,10 @@ def read_hdmap(path: str | Path) -> HDMap:
     hdmap = HDMap(lanes=lanes, stop_lines=parsed["STOPLINE"], crosswalks=parsed["CROSSWALK"],
                   junctions=parsed["JUNCTION"], source=path)
     hdmap.validate()
-    logger.debug("read map %s: %d lanes, %d stop lines, %d crosswalks, %d junctions, %d dangling refs",
-                 path, len(lanes), len(hdmap.stop_lines), len(hdmap.crosswalks), len(hdmap.junctions),
-                 hdmap.dangling_references)
+    if logger.isEnabledFor(logging.DEBUG):
+        logger.debug("read map %s: %d lanes, %d stop lines, %d crosswalks, %d junctions, %d dangling refs",
+                     path, len(lanes), len(hdmap.stop_lines), len(hdmap.crosswalks), len(hdmap.junctions),
+                     hdmap.dangling_references)
     return hdmap
 
 

@@ -13,6 +13,14 @@ holds, 20 times smaller than 20 separate scenes.
 
 Samples that cannot be used are never dropped silently: each is returned in
 ``FragmentSamples.skipped`` with its reason, and the CLI reports the counts.
+
+Jumps. Real tracks sometimes jump farther in 0.1 s than their agent type can move (V2X-Seq
+train/10002: cyclists 7-14 m in one frame). Before fusion, ``plausible_rows`` keeps the
+plausible part of each track (``SampleConfig.jumps``); the rows left out take no part in
+fusion or history, and are masked out of the ground truth (``future_valid``) while
+``FragmentArrays.future_jump`` remembers them, so that a benchmark that scores the file as
+it is can still do so (``FragmentSamples.raw_future(i, include_jumps=True)``). Missing
+traffic-light frames are carried forward per lane. ``FragmentSamples.checks`` counts both.
 """
 from __future__ import annotations
 
@@ -24,12 +32,13 @@ import numpy as np
 import pandas as pd
 
 from coplan.candidates import fit_quintic_plans
-from coplan.config import SampleConfig
+from coplan.config import JumpConfig, SampleConfig
+from coplan.errors import ShapeError
 from coplan.data.fusion import frame_index, fuse
 from coplan.data.mapfeatures import element_distances, map_subset
 from coplan.data.tfd import Fragment
 from coplan.geometry import wrap_angle
-from coplan.types import (AgentState, AgentTracks, LightColor, MapData, Provenance, Scene, Tag, TrafficLights,
+from coplan.types import (AgentState, AgentTracks, AgentType, LightColor, MapData, Provenance, Scene, Tag, TrafficLights,
                           Trajectory, V2XMeta)
 
 log = logging.getLogger(__name__)
@@ -165,11 +174,81 @@ def track_arrays(table: pd.DataFrame, frames: np.ndarray, num_frames: int,
     return arrays, np.where(kept, codes, -1), kept
 
 
+# ---------------------------------------------------------------------------- jumps
+def plausible_rows(table: pd.DataFrame, frames: np.ndarray, raw_dt: float, config: JumpConfig) -> np.ndarray:
+    """Which rows of a trajectory table belong to the plausible part of their track: [N] bool.
+
+    Within one id, in frame order, row b is *reachable* from row a when
+    ``|xy_b - xy_a| <= max_speed(type) * (frame_b - frame_a) * raw_dt + jitter``; a step
+    between consecutive rows that is not is a *jump*. A track with jumps is cut into the
+    pieces between them; its longest piece (the earliest of equals) is kept, then, going
+    forward (backward) from it, the rows of each later (earlier) piece are kept from the
+    first (up to the last) one reachable from the last (first) kept row. So a one-frame
+    spike, a stretch displaced and back, or a tracker's identity switch loses the
+    implausible part only, and a small persistent offset costs the rows until the limit
+    allows it. All True when ``config.enabled`` is False.
+    """
+    n = len(table)
+    keep = np.ones(n, dtype=bool)
+    if not config.enabled or n < 2:
+        return keep
+    codes, _ = pd.factorize(table["id"].to_numpy())
+    order = np.lexsort((frames, codes))
+    xy = np.stack([table["x"].to_numpy(), table["y"].to_numpy()], axis=-1)[order]
+    fr = frames[order]
+    vmax = np.array([config.max_speed(t) for t in range(len(AgentType))])[table["type"].to_numpy()[order]]
+    same = codes[order][1:] == codes[order][:-1]
+    reach = vmax[1:] * (fr[1:] - fr[:-1]) * raw_dt + config.jitter
+    jump = same & (np.linalg.norm(xy[1:] - xy[:-1], axis=-1) > reach)
+    if not jump.any():
+        return keep
+    bounds = np.flatnonzero(np.concatenate([[True], ~same, [True]]))  # track starts in ``order`` (+ end)
+    for track in np.unique(np.searchsorted(bounds, np.flatnonzero(jump), side="right") - 1):
+        lo, hi = int(bounds[track]), int(bounds[track + 1])
+        rows = _plausible_track(xy[lo:hi], fr[lo:hi], vmax[lo], raw_dt, config.jitter, jump[lo:hi - 1])
+        keep[order[lo:hi]] = rows
+    return keep
+
+
+def _plausible_track(xy: np.ndarray, frames: np.ndarray, vmax: float, raw_dt: float, jitter: float,
+                     jump: np.ndarray) -> np.ndarray:
+    """``plausible_rows`` for one track: xy [n,2], frames [n] sorted, jump [n-1] -> keep [n] bool."""
+    starts = np.concatenate([[0], np.flatnonzero(jump) + 1])
+    ends = np.concatenate([starts[1:], [len(xy)]])  # exclusive
+    best = int(np.argmax(ends - starts))
+    keep = np.zeros(len(xy), dtype=bool)
+    keep[starts[best]:ends[best]] = True
+
+    def reachable(anchor: int, rows: np.ndarray) -> np.ndarray:
+        gap = np.abs(frames[rows] - frames[anchor]) * raw_dt
+        return np.linalg.norm(xy[rows] - xy[anchor], axis=-1) <= vmax * gap + jitter
+
+    last = ends[best] - 1
+    for k in range(best + 1, len(starts)):
+        ok = np.flatnonzero(reachable(last, np.arange(starts[k], ends[k])))
+        if ok.size:
+            keep[starts[k] + ok[0]:ends[k]] = True
+            last = ends[k] - 1
+    first = starts[best]
+    for k in range(best - 1, -1, -1):
+        ok = np.flatnonzero(reachable(first, np.arange(starts[k], ends[k])))
+        if ok.size:
+            keep[starts[k]:starts[k] + ok[-1] + 1] = True
+            first = starts[k]
+    return keep
+
+
 # ------------------------------------------------------------------- traffic lights
 def _dense_lights(table: pd.DataFrame | None, t0: float, raw_dt: float, num_frames: int):
-    """Per-lane colour [S,NF] and remaining time [S,NF], carried forward over missing frames."""
+    """Per-lane colour [S,NF] and remaining time [S,NF], carried forward over missing frames.
+
+    Returns (lane ids [S], positions [S,2], colours, remaining, counts) where counts holds
+    ``light_frames_missing`` (frames with no light row at all; 0 without a light file) and
+    ``light_states_carried`` (lane-frames whose state was carried forward).
+    """
     if table is None or table.empty:
-        return np.zeros(0, dtype=str), np.zeros((0, 2)), np.zeros((0, num_frames), np.int8), np.zeros((0, num_frames))
+        return (np.zeros(0, dtype=str), np.zeros((0, 2)), np.zeros((0, num_frames), np.int8),
+                np.zeros((0, num_frames)), {"light_frames_missing": 0, "light_states_carried": 0})
     fr = frame_index(table["timestamp"].to_numpy(), t0, raw_dt)
     inside = (fr >= 0) & (fr < num_frames)
     table, fr = table[inside], fr[inside]
@@ -195,7 +274,9 @@ def _dense_lights(table: pd.DataFrame | None, t0: float, raw_dt: float, num_fram
     elapsed = (np.arange(num_frames)[None, :] - safe) * raw_dt
     remain = np.where(known, remain[rows, safe] - elapsed, np.nan)
     remain = np.where(remain >= 0, remain, np.nan)
-    return np.asarray(lanes, dtype=str), positions, color, remain
+    counts = {"light_frames_missing": int(num_frames - np.unique(fr).size),
+              "light_states_carried": int((known & ~has).sum())}
+    return np.asarray(lanes, dtype=str), positions, color, remain, counts
 
 
 # ------------------------------------------------------------------------ the builder
@@ -208,7 +289,8 @@ class FragmentArrays:
     partner        [A,NF] int32 infrastructure row seen with the fused track at that step, -1 if none
     future_xy      [A,NA,2] ground-truth positions of the fused tracks over all NA frames of the
                    vehicle file (vehicle side, rule 7 of the fusion), or None for test_obs
-    future_valid   [A,NA] bool, or None
+    future_valid   [A,NA] bool, or None (False at steps ``plausible_rows`` found to jump)
+    future_jump    [A,NA] bool: the ground-truth steps left out as jumps, or None
     light_lane_ids [S] str; light_positions [S,2]; light_colors [S,NF] int8; light_remaining [S,NF] [s]
     map            MapData: the union of the samples' crops
     """
@@ -229,6 +311,7 @@ class FragmentArrays:
     light_colors: np.ndarray
     light_remaining: np.ndarray
     map: MapData
+    future_jump: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -251,7 +334,13 @@ class SampleSpec:
 
 @dataclass(frozen=True)
 class FragmentSamples:
-    """Result of ``build_samples``: the usable samples (sliced on demand) and every skipped one."""
+    """Result of ``build_samples``: the usable samples (sliced on demand) and every skipped one.
+
+    ``checks`` counts what the builder repaired in the source: ``jump_rows_vehicle`` /
+    ``jump_rows_infrastructure`` (rows left out by ``plausible_rows``), ``jump_tracks``,
+    ``light_frames_missing`` / ``light_states_carried`` (``_dense_lights``) and
+    ``av_rows_filled`` (AV rows whose empty fields the reader filled).
+    """
 
     fragment: str
     arrays: FragmentArrays | None
@@ -259,6 +348,7 @@ class FragmentSamples:
     skipped: list[Skipped]
     config: SampleConfig = field(default_factory=SampleConfig)
     fusion_stats: dict[str, int] = field(default_factory=dict)
+    checks: dict[str, int] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.specs)
@@ -271,6 +361,30 @@ class FragmentSamples:
     @property
     def samples(self) -> list[Sample]:
         return [self.sample(i) for i in range(len(self.specs))]
+
+    def raw_future(self, i: int, *, include_jumps: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth of sample ``i``'s agents at the raw rate (the rows of its ``scene.fused``).
+
+        Returns (xy [n,R,2] [m] global, valid [n,R] bool) for the raw frames t+1 .. t+R after
+        the current frame t, R = ``future_s / raw_dt`` (50 at 10 Hz over 5 s); invalid past
+        the vehicle file's last frame. ``include_jumps=True`` keeps the steps that
+        ``plausible_rows`` left out (the file as it is: what the V2X-Seq benchmark scores).
+
+        Raises:
+            ShapeError: the fragment has no future (a ``test_obs`` scene).
+        """
+        spec, arr, tc = self.specs[i], self.arrays, self.config.time
+        if arr.future_xy is None:
+            raise ShapeError(f"fragment {self.fragment} has no ground-truth future (test_obs split?)")
+        steps = int(round(tc.future_s / arr.raw_dt))
+        f = spec.frame + np.arange(1, steps + 1)
+        inside = f < arr.future_xy.shape[1]
+        fc = np.minimum(f, arr.future_xy.shape[1] - 1)
+        valid = arr.future_valid[np.ix_(spec.agents, fc)]
+        if include_jumps and arr.future_jump is not None:
+            valid = valid | arr.future_jump[np.ix_(spec.agents, fc)]
+        valid &= inside[None, :]
+        return np.where(valid[..., None], arr.future_xy[np.ix_(spec.agents, fc)], 0.0), valid
 
     def sample(self, i: int) -> Sample:
         """Slice sample ``i`` out of the fragment arrays."""
@@ -343,7 +457,21 @@ def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = 
     if require_target and not (vehicle["tag"] == Tag.TARGET_AGENT).any():
         return FragmentSamples(sid, None, [], [Skipped(sid, None, SkipReason.NO_TARGET)], config)
     t0 = float(vehicle["timestamp"].min()) if t0 is None else float(t0)
-    fusion = fuse(vehicle, fragment.infrastructure, config=config.fusion, time=tc, t0=t0)
+    # Jumps: rows off the plausible part of their track take no part in fusion or history,
+    # and are masked out of the ground truth (kept in ``future_jump``).
+    raw_vehicle, veh_frames_all = vehicle, frame_index(vehicle["timestamp"].to_numpy(), t0, tc.raw_dt)
+    keep_v = plausible_rows(vehicle, veh_frames_all, tc.raw_dt, config.jumps)
+    infrastructure = fragment.infrastructure
+    keep_i = plausible_rows(infrastructure, frame_index(infrastructure["timestamp"].to_numpy(), t0, tc.raw_dt),
+                            tc.raw_dt, config.jumps)
+    if not keep_v.all():
+        vehicle = vehicle[keep_v].reset_index(drop=True)
+    if not keep_i.all():
+        infrastructure = infrastructure[keep_i].reset_index(drop=True)
+    checks = {"jump_rows_vehicle": int((~keep_v).sum()), "jump_rows_infrastructure": int((~keep_i).sum()),
+              "jump_tracks": int(raw_vehicle["id"][~keep_v].nunique() + fragment.infrastructure["id"][~keep_i].nunique()),
+              "av_rows_filled": int(fragment.vehicle.attrs.get("av_rows_filled", 0))}
+    fusion = fuse(vehicle, infrastructure, config=config.fusion, time=tc, t0=t0)
     num_obs = tc.observed_frames
 
     ft = fusion.table
@@ -359,21 +487,25 @@ def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = 
     veh_frames = frame_index(vehicle["timestamp"].to_numpy(), t0, tc.raw_dt)
     veh, _, _ = track_arrays(vehicle, veh_frames, num_obs)
 
-    # Ground truth from the vehicle file over all its frames, on the fused rows.
-    num_all = int(veh_frames.max()) + 1
-    future_xy = future_valid = None
+    # Ground truth from the vehicle file over all its frames, on the fused rows; jumps masked.
+    num_all = int(veh_frames_all.max()) + 1
+    future_xy = future_valid = future_jump = None
     if num_all > num_obs:
-        veh_ids = vehicle["id"].to_numpy()
-        codes_v, uniq_v = pd.factorize(veh_ids)
+        codes_v, uniq_v = pd.factorize(raw_vehicle["id"].to_numpy())
         unified = np.array([fusion.vehicle_id_map.get(u, "") for u in uniq_v], dtype=object)[codes_v]
-        gt_table = vehicle.assign(id=pd.Series(unified, index=vehicle.index, dtype=object))
-        gt, _, _ = track_arrays(gt_table, veh_frames, num_all, ids=fused.ids)
-        future_xy, future_valid = gt.states[..., :2].copy(), gt.valid
+        gt_table = raw_vehicle.assign(id=pd.Series(unified, index=raw_vehicle.index, dtype=object))
+        gt, gt_rows, _ = track_arrays(gt_table, veh_frames_all, num_all, ids=fused.ids)
+        future_jump = np.zeros(gt.valid.shape, dtype=bool)
+        bad = ~keep_v & (gt_rows >= 0)
+        future_jump[gt_rows[bad], veh_frames_all[bad]] = True
+        future_xy, future_valid = gt.states[..., :2].copy(), gt.valid & ~future_jump
 
-    lane_ids, light_pos, light_color, light_remain = _dense_lights(fragment.traffic_lights, t0, tc.raw_dt, num_obs)
+    lane_ids, light_pos, light_color, light_remain, light_counts = _dense_lights(
+        fragment.traffic_lights, t0, tc.raw_dt, num_obs)
+    checks.update(light_counts)
     av = int(np.flatnonzero(fused.tags == Tag.AV)[0])
     target_rows = np.flatnonzero(fused.tags == Tag.TARGET_AGENT)
-    lane_d, poly_d = element_distances(map_data, fused.states[av, list(tc.current_frames), :2])
+    lane_d, poly_d = element_distances(map_data, fused.states[av, list(tc.current_frames), :2], max_distance=config.map.crop_radius)
     hist_off = tc.stride * np.arange(-(tc.history_steps - 1), 1)
     fut_off = tc.stride * np.arange(1, tc.future_steps + 1)
     all_rows = np.arange(fused.ids.shape[0])
@@ -430,8 +562,11 @@ def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = 
         fragment=sid, city=fragment.city, t0=t0, raw_dt=tc.raw_dt, fused=fused, provenance=provenance,
         partner=partner, vehicle=veh, infrastructure=infra, future_xy=future_xy, future_valid=future_valid,
         light_lane_ids=lane_ids, light_positions=light_pos, light_colors=light_color, light_remaining=light_remain,
-        map=map_subset(map_data, lanes_used, polys_used))
+        map=map_subset(map_data, lanes_used, polys_used), future_jump=future_jump)
     for s in skipped:
         log.info("fragment %s frame %s skipped: %s", s.fragment, s.frame, s.reason)
-    return FragmentSamples(sid, arrays, specs, skipped, config, dict(fusion.stats))
+    if checks["jump_tracks"]:
+        log.info("fragment %s: %d row(s) of %d track(s) jump implausibly and were left out", sid,
+                 checks["jump_rows_vehicle"] + checks["jump_rows_infrastructure"], checks["jump_tracks"])
+    return FragmentSamples(sid, arrays, specs, skipped, config, dict(fusion.stats), checks)
 

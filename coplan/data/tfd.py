@@ -21,6 +21,28 @@ through an exact tokenizer (the ``csv`` module) that keeps the line of every rec
 that each ``DataFormatError`` names the file, the 1-based line and the field. Both paths
 reach the same result on the same file (property-tested in tests/coplan/test_parsers_fuzz.py).
 
+Empty fields. What the official release (V2X-Seq-TFD-Example, read as shipped) leaves
+empty, and what the reader does with it; any other empty cell is a ``DataFormatError``
+naming the file, the line and the field:
+
+    ===================  ==========================  ================================  =========================================
+    file                 field                       empty where                       coplan
+    ===================  ==========================  ================================  =========================================
+    vehicle, cooperative sub_type                    every row of the AV (tag AV)      ``ReaderConfig.av_sub_type`` (CAR)
+    vehicle, cooperative length, width, height       every row of the AV               ``ReaderConfig.av_length`` / ``av_width``
+                                                                                       / ``av_height`` (4.6, 1.85, 1.5 m)
+    vehicle, cooperative type                        (never seen; allowed on AV rows)  ``ReaderConfig.av_type`` (VEHICLE)
+    cooperative          vic_tag                     every row of the AV               kept as '' (a free-text column)
+    cooperative          road_side_id                never empty: -1 at frames the     kept as written ('-1')
+                                                     infrastructure did not match
+    traffic-light        color_i, remain_i           allowed by the format             UNKNOWN and NaN; the sample builder
+                                                                                       carries each lane's state forward
+    ===================  ==========================  ================================  =========================================
+
+The AV's fills are logged once per file (never per row) and counted in
+``table.attrs["av_rows_filled"]``. Numbers may be written in scientific notation
+(``8.15583248400328e-05``); they read exactly.
+
 Dataset layout (``TFDDataset``)::
 
     <root>/cooperative-vehicle-infrastructure/
@@ -51,6 +73,7 @@ from typing import Iterator, Mapping
 import numpy as np
 import pandas as pd
 
+from coplan.config import ReaderConfig
 from coplan.data import schema
 from coplan.data.hdmap import HDMap, read_hdmap
 from coplan.errors import ConfigError, CorruptSceneError, DataFormatError, LayoutError
@@ -123,6 +146,10 @@ def _traffic_light_spec() -> tuple[_Col, ...]:
             cols.append(_Col(name, _STR))
     return tuple(cols)
 
+
+# Trajectory columns the release leaves empty on the AV's rows -> the ReaderConfig field that fills them.
+_AV_FILLABLE: dict[str, str] = {"type": "av_type", "sub_type": "av_sub_type", "length": "av_length",
+                                "width": "av_width", "height": "av_height"}
 
 _TRAJECTORY_SPEC = _trajectory_spec(cooperative=False)
 _COOPERATIVE_SPEC = _trajectory_spec(cooperative=True)
@@ -222,7 +249,8 @@ def _tokenize_fast(raw: bytes, header: list[str], spec: tuple[_Col, ...]
         if b"\r" in raw:
             return None
     kinds = {c.name: c.kind for c in spec}
-    dtypes = {n: (np.float64 if kinds[n] == _FLOAT else object) for n in header}
+    # Columns the release leaves empty on the AV's rows are read as text and filled first.
+    dtypes = {n: (np.float64 if kinds[n] == _FLOAT and n not in _AV_FILLABLE else object) for n in header}
     try:
         df = pd.read_csv(io.BytesIO(raw), header=0, names=header, dtype=dtypes, na_filter=False,
                          skip_blank_lines=False, engine="c", low_memory=False, encoding="utf-8")
@@ -321,7 +349,9 @@ def _to_float(values: np.ndarray, lines: np.ndarray, name: str, path: Path | Non
     bad = ~np.isfinite(out)
     if bad.any():
         i, line, k = _first_bad(bad, lines)
-        raise _err(f"{_describe_bad_number(str(values[i]))} ({k} bad value(s) in this column)",
+        hint = " (only the AV's rows may leave it empty)" if name in _AV_FILLABLE and not str(values[i]).strip() \
+            else ""
+        raise _err(f"{_describe_bad_number(str(values[i]))}{hint} ({k} bad value(s) in this column)",
                    path, line, name)
     return out
 
@@ -368,6 +398,8 @@ def _to_enum(values: np.ndarray, lines: np.ndarray | None, col: _Col, path: Path
             i, line, count = _first_bad(codes == k, rows)
             allowed = ", ".join(col.codes) + (" or empty" if col.empty_code is not None else "")
             what = "empty value" if key == "" else f"unknown {col.name} {u!r}"
+            if key == "" and col.name in _AV_FILLABLE:
+                what += " (only the AV's rows may leave it empty)"
             where = f" at row {i}" if lines is None else ""
             raise _err(f"{what}{where}; expected one of {allowed} (case-insensitive; "
                        f"{count} such cell(s))", path, None if lines is None else line, col.name)
@@ -375,6 +407,39 @@ def _to_enum(values: np.ndarray, lines: np.ndarray | None, col: _Col, path: Path
         i = int(np.flatnonzero(codes < 0)[0])
         raise _err(f"missing value at row {i}; expected one of {', '.join(col.codes)}", path, None, col.name)
     return mapped.astype(np.int8)[codes]
+
+
+def _fill_av_defaults(columns: dict[str, np.ndarray], reader: ReaderConfig, path: Path | None) -> int:
+    """Fill the empty ``_AV_FILLABLE`` cells of the AV's rows (tag AV) in place; returns the rows filled.
+
+    The release leaves type / sub_type and the box size of the AV empty ("Empty fields" in
+    the module docstring); every other empty cell keeps its error. One warning per file.
+    """
+    tags = pd.Series(columns["tag"], dtype=object).str.strip().str.upper().to_numpy()
+    is_av = tags == "AV"
+    if not is_av.any():
+        return 0
+    filled = np.zeros(is_av.shape, dtype=bool)
+    names = []
+    for name, attr in _AV_FILLABLE.items():
+        values = columns[name]
+        if values.dtype != object:  # already parsed as numbers: nothing is empty
+            continue
+        empty = is_av & (pd.Series(values, dtype=object).str.strip().to_numpy() == "")
+        if empty.any():
+            values = values.copy()
+            default = getattr(reader, attr)
+            values[empty] = default if isinstance(default, str) else repr(float(default))
+            columns[name] = values
+            filled |= empty
+            names.append(name)
+    n = int(filled.sum())
+    if n:
+        logger.warning("%s: %d AV row(s) have an empty %s, as the V2X-Seq release ships them; filled with "
+                       "the AV defaults (%s %s, %g x %g x %g m; coplan.config.ReaderConfig)",
+                       path, n, "/".join(names), reader.av_type, reader.av_sub_type, reader.av_length,
+                       reader.av_width, reader.av_height)
+    return n
 
 
 def _convert(columns: dict[str, np.ndarray], lines: np.ndarray, spec: tuple[_Col, ...],
@@ -438,7 +503,9 @@ def _frame(data: dict[str, np.ndarray], spec: tuple[_Col, ...], lines: np.ndarra
 
 
 def _read_table(path: str | Path, spec: tuple[_Col, ...], *, what: str, allow_no_rows: bool,
-                exact: bool = False) -> tuple[pd.DataFrame, Path]:
+                exact: bool = False, reader: ReaderConfig | None = None) -> tuple[pd.DataFrame, Path]:
+    """Read and convert one CSV; ``reader`` (trajectory files only) fills the AV's empty fields,
+    and the number of rows it filled goes to ``table.attrs["av_rows_filled"]``."""
     path = Path(path)
     raw = _read_raw(path, what, tuple(c.name for c in spec))
     header = _parse_header(raw, spec, path, what)
@@ -448,18 +515,24 @@ def _read_table(path: str | Path, spec: tuple[_Col, ...], *, what: str, allow_no
     columns, lines = tokens
     if lines.size == 0 and not allow_no_rows:
         raise _err(f"{what} file is empty: it has a header but no data rows", path, 1)
-    data = _convert(columns, lines, spec, path)
-    return _frame(data, spec, lines), path
+    filled = _fill_av_defaults(columns, reader, path) if reader is not None else 0
+    table = _frame(_convert(columns, lines, spec, path), spec, lines)
+    if reader is not None:
+        table.attrs["av_rows_filled"] = filled
+    return table, path
 
 
 # ------------------------------------------------------------------------------ readers
-def read_trajectory_csv(path: str | Path, *, cooperative: bool = False, _exact: bool = False) -> pd.DataFrame:
+def read_trajectory_csv(path: str | Path, *, cooperative: bool = False, reader: ReaderConfig = ReaderConfig(),
+                        _exact: bool = False) -> pd.DataFrame:
     """Read a TFD trajectory CSV (vehicle, infrastructure or, with ``cooperative=True``, cooperative view).
 
     Returns a trajectory table (see the module docstring): R rows in file order, columns
     ``schema.TRAJECTORY_COLUMNS`` [+ ``schema.COOPERATIVE_EXTRA_COLUMNS``] + ``line``.
     Columns may appear in any order in the file; ids are kept as written (surrounding
-    whitespace stripped); ``theta`` is not re-wrapped.
+    whitespace stripped); ``theta`` is not re-wrapped. The AV's empty type, sub_type and
+    size cells get ``reader``'s defaults ("Empty fields" in the module docstring), with one
+    warning per file; ``table.attrs["av_rows_filled"]`` counts the rows filled.
 
     Raises:
         DataFormatError: naming the file, line and field, for an empty file (0 bytes or
@@ -473,7 +546,7 @@ def read_trajectory_csv(path: str | Path, *, cooperative: bool = False, _exact: 
     """
     spec = _COOPERATIVE_SPEC if cooperative else _TRAJECTORY_SPEC
     table, p = _read_table(path, spec, what="cooperative trajectory" if cooperative else "trajectory",
-                           allow_no_rows=False, exact=_exact)
+                           allow_no_rows=False, exact=_exact, reader=reader)
     _check_time_order(table["id"].to_numpy(), table["timestamp"].to_numpy(), table["line"].to_numpy(), p)
     return table
 
@@ -1086,11 +1159,20 @@ class TFDDataset:
     Construction only looks at folders; files are read by ``load``. HD maps are parsed on
     first use and cached per dataset.
 
+    Args:
+        root:   the dataset root (the folder holding cooperative-vehicle-infrastructure/ and
+                maps/), the cooperative-vehicle-infrastructure folder itself, or a folder with
+                exactly one such root inside it (an unpacked archive such as
+                ``V2X-Seq-TFD-Example/``; the one found is logged).
+        reader: the values that fill what the release leaves empty (``ReaderConfig``).
+        maps:   the folder of the HD-map files; default ``<root>/maps``.
+
     Attributes:
         root              dataset root: the folder that holds cooperative-vehicle-infrastructure
                           and maps (the parent of the folder passed, when that folder is the
                           cooperative-vehicle-infrastructure folder itself)
         cooperative_root  the cooperative-vehicle-infrastructure folder
+        maps_root         the folder the HD maps are read from
         layout            "data" (``<split>/data/<scene>.csv``) or "flat" (``<split>/<scene>.csv``),
                           as found for the vehicle view
         splits            present splits among ("train", "val", "test_obs"), in that order
@@ -1100,19 +1182,27 @@ class TFDDataset:
             cooperative-vehicle-infrastructure folder, no split folder, or no split with CSVs.
     """
 
-    def __init__(self, root: str | Path):
+    def __init__(self, root: str | Path, *, reader: ReaderConfig = ReaderConfig(), maps: str | Path | None = None):
         given = Path(root).expanduser()
         looked = [given / schema.COOPERATIVE_ROOT, given / schema.VIEW_FOLDERS["vehicle"]]
+        inner = sorted(p.parent for p in given.glob(f"*/{schema.COOPERATIVE_ROOT}") if p.is_dir()) \
+            if given.is_dir() else []
         if looked[0].is_dir():
             coop = looked[0]
         elif (given.name == schema.COOPERATIVE_ROOT and given.is_dir()) or looked[1].is_dir():
             coop = given
+        elif len(inner) == 1:
+            coop = inner[0] / schema.COOPERATIVE_ROOT
+            logger.info("%s holds one V2X-Seq TFD root, %s: reading it", given, inner[0])
         else:
+            several = f"; it holds several roots ({', '.join(str(p) for p in inner)}): name one" if inner else ""
             raise LayoutError(f"{given} is not a V2X-Seq TFD root: no folder "
                               f"{looked[0]} (nor {looked[1]}, when the root is the "
-                              f"{schema.COOPERATIVE_ROOT} folder itself)")
+                              f"{schema.COOPERATIVE_ROOT} folder itself){several}")
         self.cooperative_root: Path = coop
         self.root: Path = coop.parent
+        self.reader: ReaderConfig = reader
+        self.maps_root: Path = Path(maps).expanduser() if maps is not None else self.root / schema.MAPS_FOLDER
         vehicle_root = coop / schema.VIEW_FOLDERS["vehicle"]
         self.splits: tuple[str, ...] = tuple(s for s in schema.SPLITS if (vehicle_root / s).is_dir())
         if not self.splits:
@@ -1181,12 +1271,16 @@ class TFDDataset:
         return [first / f"{scene_id}.csv", second / f"{scene_id}.csv"]
 
     # -- listing
-    def scene_ids(self, split: str) -> list[str]:
+    def scene_ids(self, split: str, *, require_infrastructure: bool = True) -> list[str]:
         """Scene ids of ``split`` in natural order (numeric when the ids are integers).
 
+        ``require_infrastructure=False`` lists every vehicle file's scene and only warns
+        about those without an infrastructure file (loading one raises ``LayoutError``),
+        so that a summary can count them as bad scenes and go on.
+
         Raises:
-            LayoutError: the split is absent (lists the present ones), holds no CSV, or a
-                vehicle file has no infrastructure file (names both).
+            LayoutError: the split is absent (lists the present ones), holds no CSV, or
+                (``require_infrastructure``) a vehicle file has no infrastructure file (names both).
         """
         if split in self._scene_cache:
             return list(self._scene_cache[split])
@@ -1196,6 +1290,10 @@ class TFDDataset:
         infra = {p.stem for d in (infra_base / "data", infra_base) if d.is_dir()
                  for p in d.glob("*.csv") if p.is_file()}
         missing = [s for s in ids if s not in infra]
+        if missing and not require_infrastructure:
+            logger.warning("%d of %d vehicle scenes of %s have no infrastructure file (first: %s)",
+                           len(missing), len(ids), split, missing[0])
+            return ids
         if missing:
             s = missing[0]
             raise LayoutError(f"vehicle file {vdir / (s + '.csv')} has no infrastructure file: looked for "
@@ -1246,9 +1344,9 @@ class TFDDataset:
             paths.pop("cooperative", None)
         frag = Fragment(
             scene_id=scene_id, split=split,
-            vehicle=read_trajectory_csv(paths["vehicle"]),
-            infrastructure=read_trajectory_csv(paths["infrastructure"]),
-            cooperative=(read_trajectory_csv(paths["cooperative"], cooperative=True)
+            vehicle=read_trajectory_csv(paths["vehicle"], reader=self.reader),
+            infrastructure=read_trajectory_csv(paths["infrastructure"], reader=self.reader),
+            cooperative=(read_trajectory_csv(paths["cooperative"], cooperative=True, reader=self.reader)
                          if "cooperative" in paths else None),
             traffic_lights=(read_traffic_light_csv(paths["traffic_light"])
                             if "traffic_light" in paths else None),
@@ -1262,7 +1360,7 @@ class TFDDataset:
 
     # -- maps
     def map_path(self, intersect_id: str) -> Path:
-        """HD-map file of an intersection: ``yizhuang#4-1`` -> ``<root>/maps/yizhuang_hdmap4.json``.
+        """HD-map file of an intersection: ``yizhuang#4-1`` -> ``<maps_root>/yizhuang_hdmap4.json``.
 
         Raises:
             DataFormatError: ``intersect_id`` is not of the form ``<city>#<N>[-<k>]``.
@@ -1272,7 +1370,7 @@ class TFDDataset:
         if m is None:
             raise DataFormatError(f"intersect_id {intersect_id!r} is not of the form <name>#<N>[-<k>] "
                                   f"(e.g. 'yizhuang#4-1')", field="intersect_id")
-        maps = self.root / schema.MAPS_FOLDER
+        maps = self.maps_root
         path = maps / f"{m.group(1)}_hdmap{m.group(2)}.json"
         if not path.is_file():
             present = sorted(p.name for p in maps.glob("*.json")) if maps.is_dir() else []
@@ -1288,6 +1386,15 @@ class TFDDataset:
         if path not in self._maps:
             self._maps[path] = read_hdmap(path)
         return self._maps[path]
+
+
+def bad_scene_record(split: str, scene_id: str, exc: Exception) -> dict:
+    """JSON-ready description of a scene whose files do not read: split, scene, file, line,
+    field (from a ``DataFormatError``; None where unknown), kind (the error class) and message."""
+    path = getattr(exc, "path", None)
+    return {"split": split, "scene": scene_id, "file": None if path is None else str(path),
+            "line": getattr(exc, "row", None), "field": getattr(exc, "field", None),
+            "kind": type(exc).__name__, "message": str(exc)}
 
 
 # ----------------------------------------------------------------------------- writing

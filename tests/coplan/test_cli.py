@@ -35,7 +35,7 @@ def test_inspect_text_names_corrupt_scenes(tmp_path, capsys):
     assert "corrupt scenes: 1" in out and "10004: no_av" in out
 
 
-def test_bad_csv_exits_2_naming_file_line_and_field(tmp_path, capsys):
+def test_bad_csv_is_counted_and_strict_exits_2_naming_file_line_and_field(tmp_path, capsys):
     root = tmp_path / "tfd"
     shutil.copytree(FIXTURE, root)
     csv = root / "cooperative-vehicle-infrastructure/vehicle-trajectories/train/data/10002.csv"
@@ -44,7 +44,11 @@ def test_bad_csv_exits_2_naming_file_line_and_field(tmp_path, capsys):
     cells[6] = "nan"  # the x column
     lines[5] = ",".join(cells)
     csv.write_text("\n".join(lines) + "\n")
-    assert main(["data", "inspect", str(root), "--split", "train"]) == 2
+    assert main(["data", "inspect", str(root), "--split", "train", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "3 scenes (2 read, 1 bad), 40 samples" in out
+    assert "bad scene 10002: DataFormatError:" in out and "10002.csv, line 6, field 'x'" in out
+    assert main(["data", "inspect", str(root), "--split", "train", "--strict", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "10002.csv" in err and "line 6" in err and "'x'" in err
 
@@ -67,7 +71,7 @@ def test_console_script_runs_as_a_module():
     proc = subprocess.run([sys.executable, "-m", "coplan", "data", "inspect", str(FIXTURE), "--split", "val"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert "[val] 1 scenes, 20 samples" in proc.stdout
+    assert "[val] 1 scenes (1 read, 0 bad), 20 samples" in proc.stdout
 
 
 def test_demo_with_constant_velocity_prints_the_table_and_writes_the_png(tmp_path, capsys):

@@ -253,6 +253,27 @@ def test_point_segment_distance_single_point_polylines_and_empty_inputs():
         point_segment_distance(pts, np.zeros((4, 2)))
 
 
+def test_point_segment_distance_origin_makes_subsets_bit_identical():
+    # With the whole set's origin, the distances to any subset of polylines (in any order)
+    # equal those columns of the whole computation bit for bit: what a spatial prefilter needs.
+    rng = np.random.default_rng(11)
+    polylines = UTM + rng.uniform(-300, 300, (1, 1, 2)) + np.cumsum(rng.normal(0, 4, (500, 21, 2)), axis=1)
+    polylines += rng.uniform(-400, 400, (500, 1, 2))
+    points = UTM + rng.uniform(-400, 400, (20, 2))
+    whole = point_segment_distance(points, polylines)
+    np.testing.assert_array_equal(point_segment_distance(points, polylines, origin=polylines[0, 0]), whole)
+    for size in (1, 2, 7, 250):
+        subset = np.sort(rng.choice(500, size, replace=False))[::-1]
+        got = point_segment_distance(points, polylines[subset], origin=polylines[0, 0])
+        np.testing.assert_array_equal(got, whole[:, subset])
+        np.testing.assert_array_equal(point_segment_distance(points[:1], polylines[subset], origin=polylines[0, 0]),
+                                      whole[:1, subset])
+    # Another origin gives the same distances up to rounding.
+    np.testing.assert_allclose(point_segment_distance(points, polylines, origin=UTM), whole, rtol=0, atol=1e-8)
+    with pytest.raises(ShapeError, match=r"origin must be one point \[2\]"):
+        point_segment_distance(points, polylines, origin=np.zeros(3))
+
+
 def test_points_in_polygon_square_and_concave():
     square = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]]) + UTM
     pts = np.array([[2.0, 2.0], [5.0, 2.0], [-0.1, 3.0], [3.9, 0.1]]) + UTM

@@ -5,6 +5,7 @@ import copy
 import dataclasses
 import json
 import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -359,3 +360,112 @@ def test_large_map_parses(tmp_path):
     m = read_hdmap(_write(tmp_path, {"LANE": lanes}))
     assert m.num_lanes == 300 and m.dangling_references == 1
     assert all(lane.centerline.shape == (50, 2) for lane in m.lanes.values())
+
+
+# ------------------------------------------------------------- fast path, real-size maps
+def _synthetic_map_module():
+    import importlib.util
+    import sys
+
+    name = "coplan_bench_synthetic_map"
+    if name not in sys.modules:
+        path = Path(__file__).resolve().parents[2] / "bench" / "synthetic_map.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module  # its dataclasses look their module up
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+def test_fast_path_values_equal_python_float(tmp_path, monkeypatch):
+    # Canonical points in every float syntax the released files and write_hdmap use; they
+    # must all take the vectorised path.
+    import coplan.data.hdmap as hdmap_module
+
+    def no_slow_path(*args):
+        raise AssertionError("the per-point path was taken for canonical points")
+
+    monkeypatch.setattr(hdmap_module, "_parse_polyline_slow", no_slow_path)
+    rng = np.random.default_rng(3)
+    xs = np.concatenate([rng.uniform(-1e6, 5e6, 200), rng.normal(0, 1e-3, 50), [0.0, -0.0, 1e-300, 5e15]]).tolist()
+    texts = [f"({x!r}, {y:.15g})" for x, y in zip(xs, xs[::-1])]
+    texts += [f"({x:.6e}, {y:+.3E})" for x, y in zip(xs[:40], xs[40:80])]
+    texts += ["(5., .5)", "(00012, 1e0001)", "(-7, +8)"]
+    m = read_hdmap(_write(tmp_path, {"LANE": {"a": _lane(centerline=texts)}}))
+    expected = [tuple(float(v) for v in t.strip("()").split(", ")) for t in texts]
+    assert m.lanes["a"].centerline.tolist() == [list(e) for e in expected]
+
+
+def test_fast_path_with_z_drops_it(tmp_path):
+    pts = [f"({X0 + i!r}, {Y0!r}, {0.5 * i!r})" for i in range(5)]
+    m = read_hdmap(_write(tmp_path, {"LANE": {"a": _lane(centerline=pts, left_boundary=pts, right_boundary=pts)}}))
+    np.testing.assert_array_equal(m.lanes["a"].centerline, [[X0 + i, Y0] for i in range(5)])
+
+
+@pytest.mark.parametrize("bad", [
+    "(1 2, 3)", "(1, 2 3)", "(, 1)", "(1, )", "1(2, 3)", "(2, 3)4", "(1,, 2)", "(1e5e5, 2)", "(1-2, 3)",
+    "(1.2.3, 4)", "(+, 1)", "(e, 1)", "(1, 2)\n(3, 4)", "(1, 2", "1, 2)", "(1,2 3)", "(1, 2, )",
+    # pairs whose number counts make up for each other, so that only the shape checks catch them
+    ("(,1 2)",), ("(, 1)", "(1,2 3)"), ("1(2, 3)", "(, 4)"), ("(2, 3)4", "(, 5)"), ("(1, )", "(2,3 4)"),
+    ("(1, 2 3)", "(4, )"),
+])
+def test_malformed_point_among_canonical_ones_names_its_field(tmp_path, bad):
+    # The whole-text checks of the fast path must not let any of these through: the
+    # per-point path then rejects the first, naming the point.
+    pts = _pts(50)
+    for i, text in enumerate((bad,) if isinstance(bad, str) else bad):
+        pts[17 + i] = text
+    with pytest.raises(MapError, match=r"LANE/a/centerline\[17\].*bad point"):
+        read_hdmap(_write(tmp_path, {"LANE": {"a": _lane(centerline=pts)}}))
+
+
+def test_points_are_parsed_in_batches_with_the_same_result(tmp_path, monkeypatch):
+    import coplan.data.hdmap as hdmap_module
+
+    mod = _synthetic_map_module()
+    path = mod.write_synthetic_map(tmp_path / "m.json", lanes=200, junctions=4, crosswalks=5).path
+    whole = read_hdmap(path)
+    monkeypatch.setattr(hdmap_module, "_FAST_BATCH_POINTS", 97)  # many batches, cut inside lanes' lists
+    assert read_hdmap(path).equals(whole)
+    # One non-canonical batch takes the per-point path alone and gives the same values.
+    doc = json.loads(path.read_text())
+    lane = next(iter(doc["LANE"].values()))
+    lane["centerline"] = [p.replace(", ", " , ") for p in lane["centerline"]]
+    assert read_hdmap(_write(tmp_path, doc, "variant.json")).equals(whole)
+
+
+def test_synthetic_map_reads_with_the_counts_asked_for(tmp_path):
+    mod = _synthetic_map_module()
+    info = mod.write_synthetic_map(tmp_path / "m.json", lanes=500, crosswalks=12, junctions=9, points_per_lane=7,
+                                   seed=5)
+    m = read_hdmap(info.path)
+    assert (m.num_lanes, len(m.crosswalks), len(m.junctions)) == (500, 12, 9) == (info.lanes, info.crosswalks,
+                                                                                    info.junctions)
+    assert len(m.stop_lines) == info.stop_lines > 0
+    assert all(lane.centerline.shape == lane.left_boundary.shape == (7, 2) for lane in m.lanes.values())
+    # Topology references itself: no dangling ids, relations are mutual, successors start where lanes end.
+    assert m.dangling_references == 0
+    for lane in m.lanes.values():
+        assert all(lane.id in m.lanes[s].predecessors for s in lane.successors)
+        assert all(lane.id in m.lanes[p].successors for p in lane.predecessors)
+        if lane.l_neighbor_id is not None:
+            assert m.lanes[lane.l_neighbor_id].r_neighbor_id == lane.id
+        for s in lane.successors:
+            assert np.linalg.norm(lane.centerline[-1] - m.lanes[s].centerline[0]) < 0.05
+    turns = {lane.turn_direction for lane in m.lanes.values() if lane.is_intersection}
+    assert {TurnDirection.NONE, TurnDirection.LEFT, TurnDirection.RIGHT} <= turns
+    xmin, ymin, xmax, ymax = m.bounds()
+    assert 4.1e5 < xmin < xmax < 4.3e5 and 4.7e6 < ymin < ymax < 4.8e6
+    text = info.path.read_text()
+    assert re.search(r'"\(4\d{5}\.\d{7,}, 47\d{5}\.\d{6,}\)"', text)  # many decimals, like the real files
+
+
+def test_synthetic_map_is_deterministic_for_a_seed(tmp_path):
+    mod = _synthetic_map_module()
+    kw = dict(lanes=300, crosswalks=6, junctions=6)
+    a = mod.write_synthetic_map(tmp_path / "a.json", seed=1, **kw).path.read_bytes()
+    b = mod.write_synthetic_map(tmp_path / "b.json", seed=1, **kw).path.read_bytes()
+    c = mod.write_synthetic_map(tmp_path / "c.json", seed=2, **kw).path.read_bytes()
+    assert a == b and a != c
+    with pytest.raises(ValueError, match="too few"):
+        mod.build_synthetic_map(lanes=10, junctions=9)

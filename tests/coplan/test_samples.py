@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from coplan.config import MapConfig, SampleConfig
@@ -211,3 +212,47 @@ def test_test_obs_split_has_no_future(dataset, map_data, tmp_path):
     result = build_samples(frag, map_data)
     assert len(result.samples) == 20
     assert all(s.scene.future is None and s.ego_plan is None for s in result.samples)
+
+
+# ------------------------------------------------------------------------ jumps
+def _track_table(xy: np.ndarray, agent_type: int = 2, track_id: str = "p") -> pd.DataFrame:
+    n = len(xy)
+    return pd.DataFrame({"id": [track_id] * n, "type": np.full(n, agent_type, np.int8), "x": xy[:, 0], "y": xy[:, 1]})
+
+
+def _walk(n: int = 40, speed: float = 1.5) -> np.ndarray:
+    """A pedestrian walking along x at ``speed`` m/s, one row per 0.1 s frame."""
+    return np.stack([speed * 0.1 * np.arange(n), np.zeros(n)], axis=1)
+
+
+def test_plausible_rows_drop_a_one_frame_spike_only():
+    from coplan.config import JumpConfig
+    from coplan.data.samples import plausible_rows
+
+    xy = _walk()
+    xy[17] += [0.0, 6.0]  # 60 m/s for a pedestrian
+    keep = plausible_rows(_track_table(xy), np.arange(40), 0.1, JumpConfig())
+    assert np.flatnonzero(~keep).tolist() == [17]
+
+
+def test_plausible_rows_cost_a_small_persistent_offset_one_row():
+    from coplan.config import JumpConfig
+    from coplan.data.samples import plausible_rows
+
+    xy = _walk()
+    xy[30:] += [0.0, 1.4]  # a 1.4 m sideways step: beyond 8 m/s x 0.1 s + 0.5 m, within it after 0.2 s
+    keep = plausible_rows(_track_table(xy), np.arange(40), 0.1, JumpConfig())
+    assert np.flatnonzero(~keep).tolist() == [30]  # the first row after the step, of the shorter piece
+
+
+def test_plausible_rows_keep_the_longer_side_of_an_identity_switch():
+    from coplan.config import JumpConfig
+    from coplan.data.samples import plausible_rows
+
+    xy = _walk()
+    xy[:12] += [40.0, 25.0]  # the first 12 rows were another pedestrian, far away
+    keep = plausible_rows(_track_table(xy), np.arange(40), 0.1, JumpConfig())
+    assert np.flatnonzero(~keep).tolist() == list(range(12))
+    assert plausible_rows(_track_table(xy), np.arange(40), 0.1, JumpConfig(enabled=False)).all()
+    # A vehicle's limit (40 m/s) makes the same 0.1 s steps of a walking pace plausible.
+    assert plausible_rows(_track_table(_walk(), agent_type=0), np.arange(40), 0.1, JumpConfig()).all()

@@ -9,8 +9,9 @@
 
 Data: simulated (SUMO through coplan's sensor and V2X models, ``coplan simulate``); the
 held-out roots are other seeds than the training roots, every split of them is used.
-CKPT defaults to the shipped checkpoint. Protocols: ``devkit`` (the TARGET_AGENT, 5 s) and
-``comtp-paper`` (every predicted agent, 1-5 s, averaged over types) from ``predictors.metrics``.
+CKPT defaults to the shipped checkpoint. Protocols: ``devkit-windows`` (the devkit's metric on the
+TARGET_AGENT, coplan's sliding 5 Hz windows, 5 s) and ``comtp-paper`` (every predicted agent, 1-5 s,
+averaged over types) from ``predictors.metrics``; not the V2X-Seq benchmark's split (``v2x-seq``).
 Figures are printed (and written as JSON with ``--json``), never asserted.
 """
 from __future__ import annotations
@@ -34,7 +35,7 @@ from predictors.data import SampleSet
 from predictors.metrics import evaluate_predictor
 
 HELDOUT_SPLITS = ("train", "val")
-PROTOCOLS = ("devkit", "comtp-paper")
+PROTOCOLS = ("devkit-windows", "comtp-paper")
 
 
 def _short(r: dict) -> str:
@@ -91,17 +92,17 @@ def accuracy(args) -> dict:
               f"{100 * gain:.1f} % lower (target >= 40 %)")
         out[f"gain_{p}"] = gain
     # Input ablation of the one model (trained with input dropout): the same weights with inputs
-    # withheld. devkit only: under comtp-paper every agent is scored, so no intention is an input.
+    # withheld. devkit-windows only: under comtp-paper every agent is scored, so no intention is an input.
     rows = {"history only (no plan, no intentions)": dict(plans=False, others="none"),
             "+ ego plan": dict(plans=True, others="none"),
             "+ intentions": dict(plans=False, others="intentions_only")}
     out["inputs"] = {}
-    print("input ablation of the shipped model (same weights, inputs withheld), devkit protocol:")
+    print("input ablation of the shipped model (same weights, inputs withheld), devkit-windows protocol:")
     for name, kw in rows.items():
-        r = evaluate_model(predictor, data, protocols=("devkit",), progress=False, **kw)["devkit"]
+        r = evaluate_model(predictor, data, protocols=("devkit-windows",), progress=False, **kw)["devkit-windows"]
         out["inputs"][name] = r
         print(f"  {name:<40} {_short(r)}")
-    print(f"  {'+ both (full)':<40} {_short(out['comtp']['devkit'])}")
+    print(f"  {'+ both (full)':<40} {_short(out['comtp']['devkit-windows'])}")
     return out
 
 
@@ -120,8 +121,8 @@ def robustness(args) -> dict:
         c = evaluate_model(predictor, reference, protocols=PROTOCOLS, plans=True, progress=False)
         out[name] = {"perturbed": r, "clean": c, "samples": len(data), "matched": len(reference)}
         print(f"  {name}: {len(data)} samples present both perturbed and clean")
-        print(f"    clean      devkit {_short(c['devkit'])} | comtp-paper {_short(c['comtp-paper'])}")
-        print(f"    perturbed  devkit {_short(r['devkit'])} | comtp-paper {_short(r['comtp-paper'])}")
+        print(f"    clean      devkit-windows {_short(c['devkit-windows'])} | comtp-paper {_short(c['comtp-paper'])}")
+        print(f"    perturbed  devkit-windows {_short(r['devkit-windows'])} | comtp-paper {_short(r['comtp-paper'])}")
         for p in PROTOCOLS:
             cost = r[p]["minADE"] / c[p]["minADE"] - 1
             out[name][f"minADE_cost_{p}"] = cost
@@ -168,9 +169,10 @@ def conditioning(args) -> dict:
           f"{len(idx)} samples")
     out = {}
     for name, plans in (("no plan", False), ("true ego plan", True)):
-        r = evaluate_model(predictor, sub, protocols=("devkit",), plans=plans, progress=False)["devkit"]
+        r = evaluate_model(predictor, sub, protocols=("devkit-windows",), plans=plans,
+                           progress=False)["devkit-windows"]
         out[name] = r
-        print(f"  {name:<14} devkit (TARGET_AGENT) {_short(r)}")
+        print(f"  {name:<14} devkit-windows (TARGET_AGENT) {_short(r)}")
     print(f"  conditioning on the true plan changes minFDE by "
           f"{out['true ego plan']['minFDE'] - out['no plan']['minFDE']:+.3f} m")
     # Yield vs go: the same scene, two candidates in one call; how far the target's prediction moves.
@@ -224,16 +226,16 @@ def ablation(args) -> dict:
         seconds = time.perf_counter() - t0
         r = evaluate_model(model, data, protocols=PROTOCOLS, progress=False)
         out[name] = {"all": r, "train_seconds": seconds}
-        print(f"  {name:<18} devkit {_short(r['devkit'])} | comtp-paper {_short(r['comtp-paper'])} "
+        print(f"  {name:<18} devkit-windows {_short(r['devkit-windows'])} | comtp-paper {_short(r['comtp-paper'])} "
               f"[{seconds / 60:.1f} min]", flush=True)
         if cfg.agent_view.value != "fused":  # agents its view never saw are predicted from the fused pose
             r_obs = evaluate_model(model, data, protocols=PROTOCOLS, progress=False, observed_only=True)
             out[name]["observed"] = r_obs
-            print(f"  {'  (seen agents only)':<18} devkit {_short(r_obs['devkit'])} | comtp-paper "
+            print(f"  {'  (seen agents only)':<18} devkit-windows {_short(r_obs['devkit-windows'])} | comtp-paper "
                   f"{_short(r_obs['comtp-paper'])}", flush=True)
     for name, base in (("cv", ConstantVelocity(6)), ("cv_lane", ConstantVelocityLane(6))):
         out[name] = {"all": {p: evaluate_predictor(base, data, p) for p in PROTOCOLS}}
-        print(f"  {name:<18} devkit {_short(out[name]['all']['devkit'])} | comtp-paper "
+        print(f"  {name:<18} devkit-windows {_short(out[name]['all']['devkit-windows'])} | comtp-paper "
               f"{_short(out[name]['all']['comtp-paper'])}")
     out["setup"] = {"train_samples": len(subset), "heldout_samples": len(data), "seed": args.seed,
                     "config": {n: CoMTPConfig.variant(n).to_dict() for n in names}}
@@ -242,16 +244,19 @@ def ablation(args) -> dict:
 
 
 def ablation_table(result: dict) -> str:
-    """The ablation result (``ablation`` / its ``--json``) as the Markdown table of the docs."""
-    rows = ["| variant | devkit minADE | devkit minFDE | devkit MR | comtp-paper minADE | comtp-paper minFDE "
-            "| comtp-paper MR | train [min] |", "|---|---|---|---|---|---|---|---|"]
+    """The ablation result (``ablation`` / its ``--json``) as the Markdown table of the docs.
+
+    A JSON written before the rename keys the devkit-windows figures ``"devkit"``; they are read as such.
+    """
+    rows = ["| variant | devkit-windows minADE | devkit-windows minFDE | devkit-windows MR | comtp-paper minADE "
+            "| comtp-paper minFDE | comtp-paper MR | train [min] |", "|---|---|---|---|---|---|---|---|"]
     for name, r in result.items():
         if name == "setup":
             continue
         minutes = f"{r['train_seconds'] / 60:.1f}" if "train_seconds" in r else "-"
         for label, key in ((name, "all"), (f"{name} (agents its view saw)", "observed")):
             if key in r:
-                d, c = r[key]["devkit"], r[key]["comtp-paper"]
+                d, c = r[key].get("devkit-windows", r[key].get("devkit")), r[key]["comtp-paper"]
                 rows.append(f"| {label} | {d['minADE']:.3f} | {d['minFDE']:.3f} | {d['MR']:.3f} | {c['minADE']:.3f} "
                             f"| {c['minFDE']:.3f} | {c['MR']:.3f} | {minutes if key == 'all' else ''} |")
     return "\n".join(rows)

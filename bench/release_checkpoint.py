@@ -7,8 +7,9 @@
 
 Writes the weights and config without the optimiser state (so it stays small), plus ``meta``:
 the training config and history, the training data roots with their simulation seeds
-(``simulation.json``), and the held-out evaluation (both protocols, Co-MTP and constant
-velocity; data: simulated, every split of the held-out roots). The same report goes to a
+(``simulation.json``), and the held-out evaluation (protocols devkit-windows and comtp-paper,
+Co-MTP and constant velocity; data: simulated, every split of the held-out roots).
+Checkpoints released before the rename key the devkit-windows figures ``"devkit"``. The same report goes to a
 JSON file next to the checkpoint.
 """
 from __future__ import annotations
@@ -23,7 +24,7 @@ from predictors.comtp.training import evaluate_model, format_report
 from predictors.data import SampleSet
 from predictors.metrics import evaluate_predictor
 
-PROTOCOLS = ("devkit", "comtp-paper")
+PROTOCOLS = ("devkit-windows", "comtp-paper")
 
 
 def _seeds(root: str) -> dict:

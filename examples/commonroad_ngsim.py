@@ -10,8 +10,8 @@ the ego's sensor model makes the vehicle view, both are fused):
 (a) prediction: minADE / minFDE / MR of the chosen predictor and of constant velocity (6 modes
     each) over scenes every 0.2 s of the recording, every recorded vehicle a target (``--targets
     full_future``: those with a full 5 s future; ``observed``: every one, scored on the future
-    steps that were recorded), under both protocols of ``predictors.metrics`` (devkit and
-    comtp-paper); the pooled row covers all scenarios;
+    steps that were recorded), under two protocols of ``predictors.metrics`` (devkit-windows
+    and comtp-paper); the pooled row covers all scenarios;
 (b) planning: ``coplan.plan`` from the planning problem (towards its goal region; when the goal
     cannot be reached along lane successors, e.g. it needs a lane change, the plan keeps its
     lane and the table says so), checked in open loop against the recorded traffic (log
@@ -47,7 +47,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data" / "commonroad"
 FIXTURES = ROOT / "tests" / "fixtures" / "commonroad"
 LABEL = "recorded (NGSIM via CommonRoad)"
-PROTOCOLS = ("devkit", "comtp-paper")
+PROTOCOLS = ("devkit-windows", "comtp-paper")
 LATTICES = {"full": LatticeConfig, "standard": LatticeConfig.standard, "compact": LatticeConfig.compact}
 FAR = 1.0e6  # [m] where a recorded vehicle absent at a step is put for the collision check (it cannot touch)
 
@@ -103,17 +103,17 @@ def print_prediction(rows: list[tuple[str, dict]], targets: str) -> None:
         "every recorded vehicle observed now (scored on its recorded future steps)"
     print(f"\nPrediction, {LABEL}: scenes every 0.2 s, targets: {what}, K=6 modes")
     head = (f"{'scenario':<22} {'predictor':<9} {'scenes':>6} {'agents':>6} | "
-            f"{'devkit':<8} {'minADE':>6} {'minFDE':>6} {'MR':>5} | {'comtp-paper':<11} {'minADE':>6} "
+            f"{'devkit-windows':<14} {'minADE':>6} {'minFDE':>6} {'MR':>5} | {'comtp-paper':<11} {'minADE':>6} "
             f"{'minFDE':>6} {'MR':>5}")
     print(head)
     print("-" * len(head))
     for scenario, row in rows:
-        dev, pap = row["devkit"], row["comtp-paper"]
+        dev, pap = row["devkit-windows"], row["comtp-paper"]
         if dev is None:
             print(f"{scenario:<22} {row['predictor']:<9} {0:>6} {0:>6} | no scene with a target (the recording "
                   f"is too short for this --targets)")
             continue
-        print(f"{scenario:<22} {row['predictor']:<9} {row['scenes']:>6} {dev['count']:>6} | {'':<8} "
+        print(f"{scenario:<22} {row['predictor']:<9} {row['scenes']:>6} {dev['count']:>6} | {'':<14} "
               f"{dev['minADE']:>6.2f} {dev['minFDE']:>6.2f} {dev['MR']:>5.2f} | {'':<11} {pap['minADE']:>6.2f} "
               f"{pap['minFDE']:>6.2f} {pap['MR']:>5.2f}")
 

@@ -17,6 +17,12 @@ delay ``d`` the sample at frame ``f`` receives the intentions made at ``f - d / 
 (stale content, stamped as current); samples whose delayed intentions predate the stored
 ones (the first ``d`` seconds of current frames) are left out, and ``SampleSet.dropped``
 counts them. Real V2X-Seq roots have no intentions: ``infra_prediction`` stays None.
+
+The V2X-Seq benchmark (``predictors.metrics``, protocol ``"v2x-seq"``) takes one sample per
+fragment, at raw frame 49, with its TARGET_AGENT's 10 Hz ground truth:
+
+    bench = SampleSet(roots, ("train", "val")).v2x_seq_samples()    # V2XSeqSamples
+    bench.not_scored                       # [(scene, reason)]: fragments without that sample
 """
 from __future__ import annotations
 
@@ -32,12 +38,14 @@ import numpy as np
 from coplan.config import SampleConfig
 from coplan.data import TFDDataset, build_samples, segment_map
 from coplan.data.cache import load_samples, preprocess
-from coplan.data.samples import FragmentSamples, Sample
-from coplan.errors import ConfigError
+from coplan.data.samples import FragmentSamples, Sample, Skipped, SkipReason
+from coplan.data.tfd import bad_scene_record
+from coplan.errors import ConfigError, DataFormatError, LayoutError
 from coplan.sim.dataset import read_intentions
 from coplan.sim.intentions import attach_intentions
 from coplan.sim.v2x import V2XLinkConfig, apply_link, apply_link_to_prediction
-from coplan.types import Prediction
+from coplan.types import Prediction, Tag
+from predictors.metrics import V2XSeqSample, V2XSeqSamples, v2x_seq_current_frame
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +81,9 @@ class SampleSet:
         intentions: attach stored intentions when the root has them.
         limit:     at most this many fragments per root (quick looks).
         config:    sample building (time base, fusion, crop).
+
+    A scene whose files do not read is left out and recorded in ``bad_scenes`` (file, line,
+    field, message; ``coplan.data.tfd.bad_scene_record``) with a warning.
     """
 
     def __init__(self, roots: Sequence[str | Path] | str | Path, split: str | Sequence[str], *, cache_dir: str | Path | None = None,
@@ -85,26 +96,39 @@ class SampleSet:
         self.split, self.link, self.seed, self.config = split, link, int(seed), config
         self.dropped = 0  # samples left out because their delayed intentions are not stored
         self._fragments: list[_Fragment] = []
+        self._corrupt: list[tuple[str, list[Skipped]]] = []  # (scene, why) of fragments with no usable sample
+        self.bad_scenes: list[dict] = []  # scenes whose files do not read (``bad_scene_record``), left out
+        self._maps: dict[tuple[str, str], object] = {}  # (root, intersect id) -> segmented map (perturbed runs)
         self._intentions: dict[tuple[int, str], dict] = {}
         self._use_intentions = intentions
         splits = [split] if isinstance(split, str) else list(split)
         for r, root in enumerate(self.roots):
-            ds = TFDDataset(root)
+            ds = TFDDataset(root, reader=config.reader)
             for sp in splits:
                 if sp not in ds.splits:
                     log.info("%s has no %s split", root, sp)
                     continue
-                ids = ds.scene_ids(sp)[:limit]
+                ids = ds.scene_ids(sp, require_infrastructure=False)[:limit]
                 if link is None:
                     cache = _cache_for(Path(root), cache_dir)
-                    preprocess(root, sp, cache_dir=cache, config=config, workers=workers, progress=progress,
-                               limit=limit)
-                    frags = [(sid, load_samples(cache, sp, sid)) for sid in ids]
+                    report = preprocess(root, sp, cache_dir=cache, config=config, workers=workers,
+                                        progress=progress, limit=limit)
+                    self.bad_scenes += report.bad_scenes
+                    bad = {b["scene"] for b in report.bad_scenes}
+                    frags = [(sid, load_samples(cache, sp, sid)) for sid in ids if sid not in bad]
                 else:
-                    frags = [(sid, self._perturbed(ds, sid, sp, k)) for k, sid in enumerate(ids)]
+                    frags = []
+                    for k, sid in enumerate(ids):
+                        try:
+                            frags.append((sid, self._perturbed(ds, sid, sp, k)))
+                        except (DataFormatError, LayoutError) as exc:
+                            log.warning("bad scene %s/%s: %s", sp, sid, exc)
+                            self.bad_scenes.append(bad_scene_record(sp, sid, exc))
                 for sid, fs in frags:
                     if not fs.corrupt:
                         self._fragments.append(_Fragment(r, sp, sid, fs))
+                    else:
+                        self._corrupt.append((f"{root}:{sp}/{sid}", list(fs.skipped)))
         self._index = self._build_index()
 
     # ------------------------------------------------------------------ building
@@ -113,7 +137,10 @@ class SampleSet:
         rng = np.random.default_rng([self.seed, k, len(split)])
         infra = apply_link(fragment.infrastructure, self.link, rng)
         fragment = dataclasses.replace(fragment, infrastructure=infra)
-        return build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id)), self.config)
+        key = (str(ds.root), fragment.intersect_id)
+        if key not in self._maps:  # segmented once per map, not once per scene
+            self._maps[key] = segment_map(ds.hdmap(fragment.intersect_id), self.config.map)
+        return build_samples(fragment, self._maps[key], self.config)
 
     def _delay_frames(self) -> int:
         if self.link is None:
@@ -185,6 +212,62 @@ class SampleSet:
 
     def __iter__(self):
         return (self[i] for i in range(len(self)))
+
+    # ------------------------------------------------------------ the benchmark
+    def v2x_seq_samples(self) -> V2XSeqSamples:
+        """The V2X-Seq benchmark's samples (protocol ``"v2x-seq"``): at most one per fragment.
+
+        Each is the sample whose current frame is raw frame 49 (``observed_frames - 1``), as
+        ``self[i]`` gives it (intentions and V2X link included), with its TARGET_AGENT's ground
+        truth at raw frames 50..99, 10 Hz, from the vehicle file as it is
+        (``FragmentSamples.raw_future(k, include_jumps=True)``; the jump check is not applied).
+        Fragments without that sample (the TARGET_AGENT not observed at frame 49, a corrupt
+        fragment, delayed intentions not stored) are in ``not_scored`` with the builder's reason.
+
+        Raises:
+            ConfigError: the time config cannot give the benchmark's split (``v2x_seq_current_frame``).
+        """
+        frame = v2x_seq_current_frame(self.config.time)
+        position = {pair: i for i, pair in enumerate(self._index)}
+        picks: list[tuple[int, int, int, int, str]] = []  # (sample index, fragment, spec, target row, scene)
+        not_scored: list[tuple[str, str]] = []
+        for f, frag in enumerate(self._fragments):
+            label = f"{self.roots[frag.root]}:{frag.split}/{frag.scene_id}"
+            k = next((k for k, spec in enumerate(frag.samples.specs) if spec.frame == frame), None)
+            if k is None:
+                not_scored.append((label, _skip_reason(frag.samples.skipped, frame)))
+                continue
+            if (f, k) not in position:
+                not_scored.append((label, "delayed_intentions_not_stored"))
+                continue
+            # The scene's TARGET_AGENT row, as ``Sample.scene.target_indices[0]`` (tagged rows come first).
+            agents = frag.samples.specs[k].agents
+            fused = frag.samples.arrays.fused
+            tags = fused.tags[agents]
+            tagged = np.flatnonzero((tags >= Tag.TARGET_AGENT) & (tags <= Tag.AGENT_5) & fused.valid[agents, frame])
+            if not tagged.size or tags[tagged[0]] != Tag.TARGET_AGENT:
+                not_scored.append((label, SkipReason.TARGET_NOT_AT_CURRENT))
+                continue
+            picks.append((position[(f, k)], f, k, int(tagged[0]), label))
+        not_scored += [(label, _skip_reason(skipped, frame)) for label, skipped in self._corrupt]
+
+        def get(j: int) -> V2XSeqSample:
+            i, f, k, row, label = picks[j]
+            frag = self._fragments[f]
+            xy, valid = frag.samples.raw_future(k, include_jumps=True)  # [n,50,2], [n,50]
+            return V2XSeqSample(self[i], row, xy[row], valid[row], frag.samples.arrays.raw_dt, label)
+
+        if not_scored:
+            log.info("v2x-seq: %d of %d fragments have no sample at raw frame %d", len(not_scored),
+                     len(picks) + len(not_scored), frame)
+        return V2XSeqSamples(len(picks), get, not_scored)
+
+
+def _skip_reason(skipped: list[Skipped], frame: int) -> str:
+    """Why a fragment has no sample at raw ``frame``: the builder's reason for that frame, else for the fragment."""
+    at_frame = [s.reason for s in skipped if s.frame == frame]
+    whole = [s.reason for s in skipped if s.frame is None]
+    return (at_frame or whole or [f"no_sample_at_frame_{frame}"])[0]
 
 
 __all__ = ["SampleSet"]

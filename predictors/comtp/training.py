@@ -6,7 +6,8 @@
 
     result = train(CoMTPConfig.small(), SampleSet(roots, "train"), SampleSet(roots, "val"),
                    TrainConfig(epochs=8), out_dir="runs/small")
-    report = evaluate_model(result.model, SampleSet(heldout, "val"))   # {"devkit": {...}, "comtp-paper": {...}}
+    report = evaluate_model(result.model, SampleSet(heldout, "val"))   # {"devkit-windows": {...}, "comtp-paper": {...}}
+    bench = evaluate_model(result.model, SampleSet(heldout, ("train", "val")), protocols=("v2x-seq",))
 
 The CLI (``coplan train`` / ``coplan evaluate``) is a thin layer over these. Several
 processes or GPUs: ``torchrun --nproc_per_node N -m coplan train ...``; each rank takes every
@@ -26,7 +27,7 @@ gradient clipping at 10 (paper / reference code). Everything random is seeded fr
 
 Outputs in ``out_dir``: ``last.pt`` (weights + optimiser/scheduler/RNG state, written at the
 end of each epoch and when ``max_minutes`` stops the run, so ``resume`` continues exactly),
-``best.pt`` (lowest validation minFDE, devkit protocol), ``metrics.jsonl`` (one line per
+``best.pt`` (lowest validation minFDE, devkit-windows protocol), ``metrics.jsonl`` (one line per
 epoch: train loss, lr, samples/s, validation minADE/minFDE/MR).
 """
 from __future__ import annotations
@@ -45,7 +46,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from coplan.errors import ConfigError
+from coplan.errors import ConfigError, ShapeError
 from predictors.base import predicted_agents
 from predictors.comtp.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from predictors.comtp.config import CoMTPConfig
@@ -53,7 +54,8 @@ from predictors.comtp.graph import FutureSource, OthersFuture, build_graph, buil
 from predictors.comtp.loss import comtp_loss
 from predictors.comtp.model import CoMTPModel
 from predictors.comtp.predictor import output_to_global
-from predictors.metrics import PredictionMetrics
+from predictors.metrics import (NO_FUTURE, PredictionMetrics, V2XSeqSamples, check_protocol, score_v2x_seq_sample,
+                                v2x_seq_report, v2x_seq_samples_of)
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +119,7 @@ def batch_inputs(samples: Sequence, config: CoMTPConfig, *, rng: np.random.Gener
              or a source ``Scene -> OthersFuture | None`` (e.g. ``InfraModelSource``: an
              infrastructure model's predictions, which keep the targets' own futures).
     targets: "tagged" (``scene.target_indices``: what training supervises), "target_agent"
-             (the TARGET_AGENT only: the devkit protocol) or "all" (every predicted agent). The
+             (the TARGET_AGENT only: the devkit-windows and v2x-seq protocols) or "all" (every predicted agent). The
              others' future of every target is withheld (``FutureSource.leaks_targets``).
     plans:   give each sample its ego plan (``Sample.ego_plan``).
     """
@@ -306,7 +308,8 @@ def train(model_config: CoMTPConfig, train_data, val_data=None, tc: TrainConfig 
                "seconds": seconds, "samples_per_s": len(todo) * tc.batch_size * world / max(seconds, 1e-9)}
         if rank == 0 and val_data is not None and len(val_data):
             subset = _spaced(val_data, tc.val_samples)
-            report = evaluate_model(model, subset, protocols=("devkit",), progress=False, device=device)["devkit"]
+            report = evaluate_model(model, subset, protocols=("devkit-windows",), progress=False,
+                                    device=device)["devkit-windows"]
             row.update(val_minADE=float(report["minADE"]), val_minFDE=float(report["minFDE"]),
                        val_MR=float(report["MR"]), val_samples=len(subset), val_count=int(report["count"]))
         history.append(row)
@@ -347,17 +350,22 @@ def _spaced(data, n: int | None):
 
 
 # ------------------------------------------------------------------ evaluation
-def evaluate_model(model, samples, *, protocols: Sequence[str] = ("devkit", "comtp-paper"), batch_size: int = 32,
-                   others: str = "scene", plans: bool = False, refine: bool = True, observed_only: bool = False,
-                   progress: bool = True, device: str | torch.device = "cpu", rows_filter=None) -> dict:
+def evaluate_model(model, samples, *, protocols: Sequence[str] = ("devkit-windows", "comtp-paper"),
+                   batch_size: int = 32, others: str = "scene", plans: bool = False, refine: bool = True,
+                   observed_only: bool = False, progress: bool = True, device: str | torch.device = "cpu",
+                   rows_filter=None) -> dict:
     """minADE / minFDE / MR of ``model`` (a CoMTPModel or CoMTPPredictor) on ``samples``, batched.
 
-    One forward pass per batch and protocol: the devkit protocol predicts and scores the
+    One forward pass per batch and protocol: devkit-windows and v2x-seq predict and score the
     TARGET_AGENT, comtp-paper every predicted agent (``predictors.metrics``). The scored agents'
     own futures are never inputs (the simulator's intentions are noised ground truth, so an
     agent's own intention would give its answer away): under comtp-paper, where every agent
-    is scored, the others'-future input is therefore empty, under devkit it holds everyone
+    is scored, the others'-future input is therefore empty, under the others it holds everyone
     but the TARGET_AGENT.
+    samples: the sliding-window samples (``SampleSet``, or anything with ``len`` and ``[i]``);
+        v2x-seq takes the benchmark's one sample per scene from them (``SampleSet.v2x_seq_samples``,
+        which must exist), or ``samples`` may be ``V2XSeqSamples`` when v2x-seq is the only protocol.
+        The 25 predicted 5 Hz steps are interpolated to the benchmark's 50 raw frames.
     others: the others'-future input (``batch_inputs``): "scene" (stored intentions, else
         ground truth + 0.2 m), "intentions_only", "ground_truth", "none", or a source such as
         ``InfraModelSource`` (a model's predictions are no leak: they stay inputs for scored agents).
@@ -365,47 +373,79 @@ def evaluate_model(model, samples, *, protocols: Sequence[str] = ("devkit", "com
     observed_only: score only agents the model's view observed (``GraphBatch.observed_agent``;
         matters for the vehicle-only / infrastructure-only variants).
     rows_filter: optional ``(sample) -> set of fused rows`` restricting the scored agents.
-    Returns {protocol: PredictionMetrics.compute() + "samples"}.
+    Returns {protocol: PredictionMetrics.compute() + "samples"}; v2x-seq adds how many scenes
+    were scored and why the others were not (``predictors.metrics.v2x_seq_report``).
     """
     from tqdm import tqdm
 
+    for p in protocols:
+        check_protocol(p)
+    windows = [p for p in protocols if p != "v2x-seq"]
+    if windows and isinstance(samples, V2XSeqSamples):
+        raise ConfigError(f"{', '.join(windows)} score coplan's sliding windows (about 20 samples per scene); got "
+                          "the V2X-Seq benchmark's one sample per scene: pass the SampleSet")
+    bench = v2x_seq_samples_of(samples) if "v2x-seq" in protocols else None
     model = getattr(model, "model", model)
     model = getattr(model, "module", model)
     cfg = model.config
     was_training = model.training
     model.eval()
-    metrics = {p: PredictionMetrics(p, future_steps=cfg.future_steps, dt=cfg.dt) for p in protocols}
+    metrics = {p: PredictionMetrics(p, future_steps=cfg.future_steps, dt=cfg.dt) for p in windows}
     rng = np.random.default_rng(12345)
-    n = len(samples)
+
+    def predict(batch, targets):
+        """(traj [N_t,K,F,2], prob [N_t,K], scene of each target [N_t], its fused row [N_t], observed [N_t])."""
+        graph, _ = batch_inputs(batch, cfg, rng=rng, others=others, plans=plans, targets=targets)
+        graph = graph.to(device)
+        out = model.decode_conditioned(model.encode_shared(graph), graph.plan, refine)
+        traj, prob = output_to_global(out, graph)
+        return (traj[0], prob[0],  # one candidate (the true plan) or none
+                graph.target_scene.cpu().numpy(), graph.row_agent[graph.target_agent].cpu().numpy(),
+                graph.observed_agent[graph.target_agent].cpu().numpy())
+
+    def picked(sample, rows, seen) -> np.ndarray:
+        pick = np.ones(rows.shape, bool)
+        if observed_only:
+            pick &= seen
+        if rows_filter is not None:
+            pick &= np.isin(rows, list(rows_filter(sample)))
+        return pick
+
+    n = len(samples) if windows else 0
+    report = {}
     with torch.inference_mode():
         for start in tqdm(range(0, n, batch_size), disable=not progress, desc="evaluate", unit="batch"):
             batch = [samples[i] for i in range(start, min(n, start + batch_size))]
             for p, metric in metrics.items():
-                graph, _ = batch_inputs(batch, cfg, rng=rng, others=others, plans=plans,
-                                        targets="target_agent" if p == "devkit" else "all")
-                graph = graph.to(device)
-                out = model.decode_conditioned(model.encode_shared(graph), graph.plan, refine)
-                traj, prob = output_to_global(out, graph)
-                traj, prob = traj[0], prob[0]  # one candidate (the true plan) or none
-                scene_of = graph.target_scene.cpu().numpy()
-                row_of = graph.row_agent[graph.target_agent].cpu().numpy()
-                seen = graph.observed_agent[graph.target_agent].cpu().numpy()
+                traj, prob, scene_of, row_of, seen = predict(batch, "all" if p == "comtp-paper" else "target_agent")
                 for b, sample in enumerate(batch):
                     scene = sample.scene
                     mine = np.flatnonzero(scene_of == b)
-                    rows = row_of[mine]
-                    pick = np.ones(rows.shape, bool)
-                    if observed_only:
-                        pick &= seen[mine]
-                    if rows_filter is not None:
-                        pick &= np.isin(rows, list(rows_filter(sample)))
+                    pick = picked(sample, row_of[mine], seen[mine])
                     if not pick.any():
                         continue
-                    r = rows[pick]
+                    r = row_of[mine[pick]]
                     metric.update(traj[mine[pick]], scene.future[r], prob[mine[pick]], scene.future_valid[r],
                                   scene.fused.types[r])
+        if bench is not None:
+            metric, missed = PredictionMetrics("v2x-seq"), []
+            for start in tqdm(range(0, len(bench), batch_size), disable=not progress, desc="evaluate v2x-seq",
+                              unit="batch"):
+                batch = [bench[i] for i in range(start, min(len(bench), start + batch_size))]
+                traj, prob, scene_of, row_of, seen = predict(batch, "target_agent")
+                for b, item in enumerate(batch):
+                    mine = np.flatnonzero((scene_of == b) & (row_of == item.target_row))
+                    if not mine.size:
+                        raise ShapeError(f"{item.source}: the model predicted no row for the TARGET_AGENT "
+                                          f"(fused row {item.target_row})")
+                    if not picked(item, row_of[mine], seen[mine])[0]:
+                        missed.append((item.source, "left_out_by_observed_only_or_rows_filter"))
+                    elif not score_v2x_seq_sample(metric, item, traj[mine[0]], prob[mine[0]], cfg.dt):
+                        missed.append((item.source, NO_FUTURE))
+            report["v2x-seq"] = dict(v2x_seq_report(metric.compute(), bench, missed), samples=len(bench))
     model.train(was_training)
-    return {p: dict(m.compute(), samples=n) for p, m in metrics.items()}
+    report.update({p: dict(m.compute(), samples=n) for p, m in metrics.items()})
+    return {p: report[p] for p in protocols}
 
 
 def format_report(report: dict, title: str = "") -> str:
@@ -414,6 +454,10 @@ def format_report(report: dict, title: str = "") -> str:
     for protocol, r in report.items():
         lines.append(f"[{protocol}] samples {r.get('samples', '?')}, agents scored {r['count']}: "
                      f"minADE {r['minADE']:.3f} m, minFDE {r['minFDE']:.3f} m, MR {r['MR']:.3f}")
+        if "scenes" in r:  # v2x-seq: one sample per scene, and why a scene was not scored
+            missed = ", ".join(f"{why}: {k}" for why, k in sorted(r.get("not_scored", {}).items()))
+            lines.append(f"    scenes {r['scenes']}: scored {r['scenes_scored']}, not scored "
+                         f"{r['scenes'] - r['scenes_scored']}" + (f" ({missed})" if missed else ""))
         for name, t in sorted(r.get("by_type", {}).items()):
             lines.append(f"    {name:<12} n={t['count']:<6} minADE {t['minADE']:.3f}  minFDE {t['minFDE']:.3f}  "
                          f"MR {t['MR']:.3f}")

@@ -1,4 +1,6 @@
 """SampleSet: cached samples of several roots, stored intentions attached, V2X perturbation."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -83,3 +85,18 @@ def test_noise_perturbs_only_what_the_infrastructure_shares_and_is_seeded(sim_da
 def test_no_roots_is_an_error():
     with pytest.raises(ConfigError, match="at least one data root"):
         SampleSet([], "train")
+
+
+def test_a_scene_that_does_not_read_is_left_out_and_recorded(tmp_path):
+    import shutil
+
+    real = Path(__file__).resolve().parents[1] / "fixtures" / "v2x_seq_example"
+    root = tmp_path / "real"
+    shutil.copytree(real, root)
+    path = root / "cooperative-vehicle-infrastructure/vehicle-trajectories/train/data/10002.csv"
+    path.write_text(path.read_text().replace(",PEDESTRIAN,", ",DRAGON,", 1))
+    for link in (None, V2XLinkConfig(position_noise=0.1)):
+        data = SampleSet(root, ("train", "val"), cache_dir=tmp_path / "cache", link=link)
+        assert data.num_fragments == 1 and len(data) == 20
+        assert [(b["scene"], b["field"]) for b in data.bad_scenes] == [("10002", "type")]
+        assert "DRAGON" in data.bad_scenes[0]["message"]

@@ -50,7 +50,7 @@ def test_devkit_best_mode_is_by_endpoint():
     np.testing.assert_allclose(ade, [[1.0, (24 * 3 + 0.5) / 25]])
     np.testing.assert_allclose(fde, [[1.0, 0.5]])
 
-    dev = min_ade_fde_mr(pred, target, protocol="devkit")
+    dev = min_ade_fde_mr(pred, target, protocol="devkit-windows")
     assert dev.best_mode[0] == 1  # endpoint-best, although its ADE is worse
     assert dev.min_ade[0] == pytest.approx(2.9) and dev.min_fde[0] == pytest.approx(0.5) and dev.miss[0] == 0.0
 
@@ -60,7 +60,7 @@ def test_devkit_best_mode_is_by_endpoint():
     np.testing.assert_allclose(paper.min_ade[0], [1, 1, 1, 1, 1])
     np.testing.assert_allclose(paper.min_fde[0], [1, 1, 1, 1, 0.5])
 
-    for protocol, want in (("devkit", (2.9, 0.5, 0.0)), ("comtp-paper", (1.0, 0.9, 0.0))):
+    for protocol, want in (("devkit-windows", (2.9, 0.5, 0.0)), ("comtp-paper", (1.0, 0.9, 0.0))):
         metric = PredictionMetrics(protocol)
         metric.update(pred, target, valid=None, types=np.array([AgentType.VEHICLE]))
         out = metric.compute()
@@ -93,8 +93,8 @@ def test_comtp_paper_uses_1hz_points_and_skips_empty_types():
     assert out["by_horizon"]["1s"]["minFDE"] == pytest.approx(1.25)
     assert out["by_horizon"]["5s"]["minFDE"] == pytest.approx(((5 + 3) / 2 + 0.5) / 2)
     assert list(out["by_horizon"]) == ["1s", "2s", "3s", "4s", "5s"]
-    # devkit on the same data uses every 5 Hz step: the 10 m off-grid errors dominate the ADE
-    dev = PredictionMetrics("devkit")
+    # devkit-windows on the same data uses every 5 Hz step: the 10 m off-grid errors dominate the ADE
+    dev = PredictionMetrics("devkit-windows")
     dev.update(pred, target, types=types)
     d = dev.compute()
     assert d["minFDE"] == pytest.approx((5 + 3 + 0.5) / 3)  # agent mean, last step = 5 s point
@@ -104,12 +104,12 @@ def test_comtp_paper_uses_1hz_points_and_skips_empty_types():
 def test_mr_threshold_2m():
     target = np.zeros((4, F, 2))
     pred = np.stack([offsets(np.full(F, e))[None] for e in (1.99, 2.0, 2.01, 3.0)])
-    errs = min_ade_fde_mr(pred, target, protocol="devkit")
+    errs = min_ade_fde_mr(pred, target, protocol="devkit-windows")
     np.testing.assert_array_equal(errs.miss, [0.0, 0.0, 1.0, 1.0])  # a miss is minFDE > 2 m, strictly
-    metric = PredictionMetrics("devkit", agent_types=False)
+    metric = PredictionMetrics("devkit-windows", agent_types=False)
     metric.update(pred, target)
     assert metric.compute()["MR"] == pytest.approx(0.5)
-    loose = PredictionMetrics("devkit", miss_threshold=2.5)
+    loose = PredictionMetrics("devkit-windows", miss_threshold=2.5)
     loose.update(pred, target)
     assert loose.compute()["MR"] == pytest.approx(0.25)
     paper = PredictionMetrics("comtp-paper")
@@ -140,7 +140,7 @@ def test_masked_steps_ignored():
     np.testing.assert_allclose(paper.min_fde[1], [np.nan, 1, np.nan, np.nan, np.nan])
     np.testing.assert_allclose(paper.min_ade[1], [np.nan, 1, 1, 1, 1])
 
-    for protocol in ("devkit", "comtp-paper"):
+    for protocol in ("devkit-windows", "comtp-paper"):
         metric = PredictionMetrics(protocol)
         metric.update(pred, target_bad, valid=valid, types=np.zeros(3, int))
         out = metric.compute()
@@ -154,7 +154,7 @@ def test_masked_steps_ignored():
 
 def test_metrics_accumulate_like_one_batch():
     pred, target, prob, valid, types = random_batch(n=13)
-    for protocol in ("devkit", "comtp-paper"):
+    for protocol in ("devkit-windows", "comtp-paper"):
         split = PredictionMetrics(protocol)
         split.update(pred[:5], target[:5], prob[:5], valid[:5], types[:5])
         split.update(pred[5:], target[5:], prob[5:], valid[5:], types[5:])
@@ -180,7 +180,7 @@ def _flat(d, prefix=""):
 
 def test_metrics_accept_torch_and_numpy():
     pred, target, prob, valid, types = random_batch(n=9, seed=1)
-    for protocol in ("devkit", "comtp-paper"):
+    for protocol in ("devkit-windows", "comtp-paper"):
         ref = PredictionMetrics(protocol)
         ref.update(pred, target, prob, valid, types)
         t64 = PredictionMetrics(protocol)
@@ -196,17 +196,17 @@ def test_metrics_accept_torch_and_numpy():
 def test_brier_min_fde_adds_the_best_modes_probability_gap():
     target = np.zeros((1, F, 2))
     pred = np.stack([offsets(np.ones(F)), offsets(np.full(F, 3.0))])[None]
-    metric = PredictionMetrics("devkit")
+    metric = PredictionMetrics("devkit-windows")
     metric.update(pred, target, prob=np.array([[0.25, 0.75]]), types=np.array([0]))
     assert metric.compute()["brier_minFDE"] == pytest.approx(1.0 + 0.75 ** 2)
-    no_prob = PredictionMetrics("devkit")
+    no_prob = PredictionMetrics("devkit-windows")
     no_prob.update(pred, target)
     assert "brier_minFDE" not in no_prob.compute()
 
 
 def test_metrics_reject_bad_shapes():
     pred, target, prob, valid, types = random_batch(n=4)
-    metric = PredictionMetrics("devkit")
+    metric = PredictionMetrics("devkit-windows")
     with pytest.raises(ShapeError, match="target must be"):
         metric.update(pred, target[:, :-1], prob, valid, types)
     with pytest.raises(ShapeError, match="prob must be"):
@@ -239,7 +239,7 @@ def _reduce_worker(rank, world, init_file, queue):
         pred, target, prob, valid, types = random_batch(n=10)
         part = slice(0, 4) if rank == 0 else slice(4, 10)
         out = {}
-        for protocol in ("devkit", "comtp-paper"):
+        for protocol in ("devkit-windows", "comtp-paper"):
             metric = PredictionMetrics(protocol)
             metric.update(pred[part], target[part], prob[part], valid[part], types[part])
             metric.reduce_across_processes()
@@ -263,7 +263,7 @@ def test_reduce_across_processes_sums_two_ranks(tmp_path):
         p.join(timeout=60)
         assert p.exitcode == 0
     pred, target, prob, valid, types = random_batch(n=10)
-    for protocol in ("devkit", "comtp-paper"):
+    for protocol in ("devkit-windows", "comtp-paper"):
         whole = PredictionMetrics(protocol)
         whole.update(pred, target, prob, valid, types)
         for rank in range(2):
@@ -274,7 +274,7 @@ def test_reduce_across_processes_sums_two_ranks(tmp_path):
 def test_evaluate_predictor_on_fixture(fixture_samples):
     assert len(fixture_samples) == 80
     cv = ConstantVelocity(num_modes=6)
-    dev = evaluate_predictor(cv, fixture_samples, "devkit")
+    dev = evaluate_predictor(cv, fixture_samples, "devkit-windows")
     assert dev["targets"] == "target_agent" and dev["samples"] == 80
     assert dev["count"] == 80 and dev["skipped"] == 0 and dev["num_modes"] == 6
     assert set(dev["by_type"]) == {"VEHICLE"}
@@ -282,7 +282,7 @@ def test_evaluate_predictor_on_fixture(fixture_samples):
         assert math.isfinite(dev[key])
     assert 0.0 <= dev["MR"] <= 1.0 and dev["minADE"] > 0.0
 
-    everyone = evaluate_predictor(cv, fixture_samples, "devkit", targets="all")
+    everyone = evaluate_predictor(cv, fixture_samples, "devkit-windows", targets="all")
     total = sum(len(predicted_agents(s.scene)) for s in fixture_samples)
     no_future = sum(int((~s.scene.future_valid[predicted_agents(s.scene)].any(axis=1)).sum())
                     for s in fixture_samples)
@@ -294,8 +294,8 @@ def test_evaluate_predictor_on_fixture(fixture_samples):
     assert paper["targets"] == "all" and math.isfinite(paper["minFDE"]) and paper["skipped"] >= no_future
     assert paper["minFDE"] == pytest.approx(np.mean([v["minFDE"] for v in paper["by_type"].values()]))
 
-    tagged = evaluate_predictor(ConstantVelocityLane(num_modes=2), fixture_samples[:10], "devkit",
+    tagged = evaluate_predictor(ConstantVelocityLane(num_modes=2), fixture_samples[:10], "devkit-windows",
                                 targets="tagged", condition_on_ego_plan=True)
     assert tagged["samples"] == 10 and tagged["count"] + tagged["skipped"] == 30  # TARGET_AGENT, AGENT_2, AGENT_3
     with pytest.raises(ConfigError, match="targets"):
-        evaluate_predictor(cv, fixture_samples[:1], "devkit", targets="everyone")
+        evaluate_predictor(cv, fixture_samples[:1], "devkit-windows", targets="everyone")

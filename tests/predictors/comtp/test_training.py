@@ -93,10 +93,39 @@ def test_batched_evaluation_matches_the_per_scene_predictor(fixture_samples):
     predictor = CoMTPPredictor.from_config(TINY, others_future=lambda scene: None)
     samples = _List(fixture_samples[::8])
     batched = evaluate_model(predictor, samples, others="none", batch_size=4, progress=False)
-    for protocol in ("devkit", "comtp-paper"):
+    for protocol in ("devkit-windows", "comtp-paper"):
         one = evaluate_predictor(predictor, samples, protocol)
         for name in ("minADE", "minFDE", "MR", "count"):
             assert batched[protocol][name] == pytest.approx(one[name], rel=1e-4, abs=1e-5), (protocol, name)
+
+
+def test_batched_v2x_seq_evaluation_matches_the_per_scene_predictor(tmp_path):
+    """The V2X-Seq benchmark on the two real example scenes: evaluate_model's batched pass (one sample
+    per scene, 5 Hz interpolated to 10 Hz) gives what evaluate_predictor gives, scene by scene."""
+    from predictors.data import SampleSet
+    from predictors.metrics import V2XSeqSamples
+
+    torch.manual_seed(0)
+    predictor = CoMTPPredictor.from_config(TINY, others_future=lambda scene: None)
+    data = SampleSet("tests/fixtures/v2x_seq_example", ("train", "val"), cache_dir=tmp_path)
+    batched = evaluate_model(predictor, data, protocols=("v2x-seq", "devkit-windows"), others="none", batch_size=4,
+                             progress=False)
+    assert list(batched) == ["v2x-seq", "devkit-windows"]
+    bench = batched["v2x-seq"]
+    assert bench["samples"] == bench["scenes"] == bench["scenes_scored"] == bench["count"] == 2
+    assert batched["devkit-windows"]["samples"] == 40
+    one = evaluate_predictor(predictor, data, "v2x-seq")
+    for name in ("minADE", "minFDE", "MR", "count", "scenes"):
+        assert bench[name] == pytest.approx(one[name], rel=1e-4, abs=1e-5), name
+    only = evaluate_model(predictor, data.v2x_seq_samples(), protocols=("v2x-seq",), others="none", progress=False)
+    assert only["v2x-seq"]["minFDE"] == pytest.approx(bench["minFDE"], rel=1e-6)
+    with pytest.raises(ConfigError, match="sliding windows"):
+        evaluate_model(predictor, data.v2x_seq_samples(), protocols=("devkit-windows",), progress=False)
+    with pytest.raises(ConfigError, match="pass a predictors.data.SampleSet"):
+        evaluate_model(predictor, _List([data[0]]), protocols=("v2x-seq",), progress=False)
+    with pytest.raises(ConfigError, match="renamed 'devkit-windows'"):
+        evaluate_model(predictor, data, protocols=("devkit",), progress=False)
+    assert isinstance(data.v2x_seq_samples(), V2XSeqSamples)
 
 
 def test_batch_inputs_take_an_others_future_source(fixture_samples):

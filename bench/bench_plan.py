@@ -89,13 +89,13 @@ def comtp_predictor():
 def run_config(scene, predictor, config, calls: int, cold: bool = False) -> dict:
     """Timed plan() calls; ``cold``: forget the QP warm start before each call (as a new scene would)."""
     import coplan
-    from coplan.api import _refiner
+    from coplan.planning.stages import refiner_for
 
     coplan.plan(scene, predictor, config)  # warm-up: OSQP workspace, CasADi NLP, torch kernels
     wall, cpu, stages, iters, fallbacks, count = [], [], {k: [] for k in STAGES}, [], 0, 0
     for _ in range(calls):
         if cold:
-            _refiner(config).reset()
+            refiner_for(config).reset()
         w0, c0 = time.perf_counter(), time.process_time()
         result = coplan.plan(scene, predictor, config)
         wall.append(time.perf_counter() - w0)
@@ -113,7 +113,7 @@ def run_config(scene, predictor, config, calls: int, cold: bool = False) -> dict
 def differentiable_timing(scene, config, calls: int) -> dict:
     import torch
 
-    from coplan.api import plan_differentiable
+    from coplan.planning.differentiable import plan_differentiable
 
     g = torch.as_tensor(np.random.default_rng(0).normal(size=(25, 2)))
     plan_differentiable(scene, config=config)

@@ -211,7 +211,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from coplan.api import format_score_table, predictor_label, run_demo, scene_truth_metrics
+    from coplan.demo import run_demo
+    from coplan.planning.report import format_score_table, scene_truth_metrics
+    from predictors.named import predictor_label
     from coplan.resources import demo_manifest
     from coplan.types import Tag
     from coplan.viz import hidden_from_vehicle, plot_plan_panels, save_figure
@@ -268,7 +270,8 @@ def _cmd_benchmark_closed_loop(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from coplan.api import PlanConfig, run_closed_loop_benchmark
+    from coplan.benchmark import run_closed_loop_benchmark
+    from coplan.planning import PlanConfig
     from coplan.sim.closed_loop import ClosedLoopConfig
 
     rows = tuple(r.strip() for r in args.rows.split(",") if r.strip())

@@ -9,7 +9,7 @@
   sensor and V2X models and the data path (``coplan.sim.online.scene_from_truth``), with
   or without the infrastructure;
 * ``true_future``: the others' ground-truth futures at the planner's 5 Hz steps, to score a
-  plan against what really happened (``coplan.api.truth_metrics``);
+  plan against what really happened (``coplan.planning.report.truth_metrics``);
 * ``dataset_root`` / ``fragment_samples``: a simulated TFD dataset (``--data`` or a fresh one)
   and the samples of each of its fragments.
 
@@ -45,7 +45,7 @@ def example_parser(description: str) -> argparse.ArgumentParser:
 
 def predictor_from(args):
     """(predictor, label) of the parsed flags."""
-    from coplan.api import load_predictor, predictor_label
+    from predictors.named import load_predictor, predictor_label
 
     predictor = load_predictor(args.predictor, fresh_weights=args.fresh_weights)
     return predictor, predictor_label(predictor)
@@ -268,7 +268,7 @@ class Comparison:
     focus_status: str  # "hidden" / "seen" / "absent": the focus agent in the V2X scene now
     scenes: dict  # "V2X" / "vehicle-only" -> Scene
     results: dict  # -> PlanResult
-    metrics: dict  # -> coplan.api.truth_metrics dict
+    metrics: dict  # -> coplan.planning.report.truth_metrics dict
     focus_distance: dict  # -> [m] smallest true distance of the plan to the focus agent
 
 
@@ -277,7 +277,7 @@ def compare_v2x(run: Run, context, frames, predictor, config, goal_xy, focus: st
     """Plan each frame with V2X and vehicle-only (``coplan.sim.intentions.vehicle_only`` of the
     same sensed scene) and score both plans against the run's ground truth."""
     import coplan
-    from coplan.api import truth_metrics
+    from coplan.planning.report import truth_metrics
     from coplan.sim.intentions import vehicle_only
     from coplan.viz import hidden_from_vehicle
 

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 import coplan
-from coplan.api import plan_differentiable
+from coplan.planning.differentiable import plan_differentiable
 from coplan.candidates import LatticeConfig
 from coplan.errors import CoplanError
 from planners.refine_qp import CostWeight

@@ -1,10 +1,12 @@
-"""coplan.api's demo/example helpers: predictor by name, the score table, truth metrics, prediction shift."""
+"""The demo/example helpers: predictor by name (predictors.named), the score table, truth metrics and
+prediction shift (coplan.planning.report)."""
 import numpy as np
 import pytest
 
 import coplan
-from coplan.api import (format_score_table, load_predictor, prediction_shift, predictor_label, score_table_rows,
-                        scene_truth_metrics, truth_metrics)
+from coplan.planning.report import (format_score_table, prediction_shift, scene_truth_metrics, score_table_rows,
+                                    truth_metrics)
+from predictors.named import load_predictor, predictor_label
 from coplan.errors import ConfigError
 from coplan.types import PlanState, Prediction
 

@@ -1,4 +1,4 @@
-"""The closed-loop benchmark: row definitions (coplan.api) and a tiny run through the CLI."""
+"""The closed-loop benchmark: row definitions (coplan.benchmark) and a tiny run through the CLI."""
 from __future__ import annotations
 
 import json
@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coplan.api import CLOSED_LOOP_ROWS, Unconditioned, closed_loop_planner, run_closed_loop_benchmark
+from coplan.benchmark import CLOSED_LOOP_ROWS, Unconditioned, closed_loop_planner, run_closed_loop_benchmark
 from coplan.data import TFDDataset, build_samples, segment_map
 from coplan.errors import ConfigError
 from predictors.baselines import ConstantVelocity

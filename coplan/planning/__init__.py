@@ -1,0 +1,14 @@
+"""The predict-then-plan pipeline behind ``coplan.plan`` (``coplan.api`` is its public face).
+
+    config.py          PlanConfig
+    stages.py          the stages, numbered as they run: validate, route, candidates, prediction,
+                       scoring, refinement
+    plan.py            plan()
+    differentiable.py  plan_differentiable(), DifferentiablePlan, TorchPrediction (imports torch)
+    report.py          the score table as text, a plan against the ground truth, prediction shifts
+"""
+from coplan.planning.config import REFINERS, PlanConfig
+from coplan.planning.plan import plan
+from coplan.planning.stages import default_predictor, predict_conditioned
+
+__all__ = ["PlanConfig", "REFINERS", "default_predictor", "plan", "predict_conditioned"]

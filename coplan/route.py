@@ -69,7 +69,6 @@ Errors are ``coplan.errors.RouteError`` (ego off the map, no lane fits, goal unr
 """
 from __future__ import annotations
 
-import heapq
 import logging
 import weakref
 from dataclasses import dataclass, field
@@ -77,6 +76,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import dijkstra
 
 from coplan.errors import ConfigError, RouteError, ShapeError
 from coplan.geometry import FrenetFrame, points_in_polygon, polyline_lengths, relative_heading
@@ -366,9 +366,10 @@ def smooth_reference(points: np.ndarray, left: np.ndarray, right: np.ndarray, *,
 
 
 class _LaneGraph:
-    """Successor / predecessor lists of a MapData's lane segments."""
+    """Successor / predecessor lists of a MapData's lane segments, and the successor edges as a
+    sparse graph for ``scipy.sparse.csgraph`` (an edge a -> b weighs the length of b [m])."""
 
-    def __init__(self, map_data: MapData):
+    def __init__(self, map_data: MapData, lengths: np.ndarray):
         n = map_data.num_lanes
         self.succ: list[list[int]] = [[] for _ in range(n)]
         self.pred: list[list[int]] = [[] for _ in range(n)]
@@ -383,6 +384,10 @@ class _LaneGraph:
                     self.pred[a].append(b)
                 if a not in self.succ[b]:
                     self.succ[b].append(a)
+        rows = np.array([a for a in range(n) for _ in self.succ[a]], dtype=np.int64)
+        cols = np.array([b for a in range(n) for b in self.succ[a]], dtype=np.int64)
+        # csgraph reads a stored zero as "no edge": a degenerate segment still costs a hair
+        self.successor_graph = sp.csr_matrix((np.maximum(lengths[cols], 1e-9), (rows, cols)), shape=(n, n))
 
 
 # The lane graph and segment lengths of the last few maps: a planner calls ego_route on the same
@@ -397,7 +402,8 @@ def _lane_graph(map_data: MapData) -> tuple[_LaneGraph, np.ndarray]:
     hit = _GRAPH_CACHE.get(id(map_data))
     if hit is not None and hit[0]() is map_data:
         return hit[1], hit[2]
-    entry = (weakref.ref(map_data), _LaneGraph(map_data), _segment_lengths(map_data.lane_segments))
+    lengths = _segment_lengths(map_data.lane_segments)
+    entry = (weakref.ref(map_data), _LaneGraph(map_data, lengths), lengths)
     if len(_GRAPH_CACHE) >= _GRAPH_CACHE_SIZE:
         _GRAPH_CACHE.pop(next(iter(_GRAPH_CACHE)))
     _GRAPH_CACHE[id(map_data)] = entry
@@ -414,27 +420,23 @@ def _branch_key(map_data: MapData, current: int, nxt: int, forward: bool) -> tup
     return (int(map_data.turn_direction[nxt] != TurnDirection.NONE), abs(float(turn)))
 
 
-def _shortest_path(graph: _LaneGraph, lengths: np.ndarray, start: int, targets: set[int]) -> list[int] | None:
-    """Dijkstra over successor edges (cost: length of the segment entered); the segment path or None."""
-    dist = {start: 0.0}
-    prev: dict[int, int] = {}
-    heap = [(0.0, start)]
-    while heap:
-        d, node = heapq.heappop(heap)
-        if d > dist.get(node, np.inf):
+def _shortest_paths(graph: _LaneGraph, starts: np.ndarray, targets: set[int]) -> list[list[int] | None]:
+    """For each of ``starts``, the shortest successor path (cost: the lengths of the segments
+    entered) to the nearest of ``targets`` (ties: the lowest index), or None when none is reachable."""
+    dist, pred = dijkstra(graph.successor_graph, directed=True, indices=np.asarray(starts, dtype=np.int64),
+                          return_predecessors=True)
+    goal = np.array(sorted(targets), dtype=np.int64)
+    paths: list[list[int] | None] = []
+    for i, start in enumerate(np.asarray(starts).tolist()):
+        k = int(np.argmin(dist[i, goal]))
+        if not np.isfinite(dist[i, goal[k]]):
+            paths.append(None)
             continue
-        if node in targets:
-            path = [node]
-            while path[-1] != start:
-                path.append(prev[path[-1]])
-            return path[::-1]
-        for nxt in graph.succ[node]:
-            nd = d + float(lengths[nxt])
-            if nd < dist.get(nxt, np.inf):
-                dist[nxt] = nd
-                prev[nxt] = node
-                heapq.heappush(heap, (nd, nxt))
-    return None
+        path = [int(goal[k])]
+        while path[-1] != start:
+            path.append(int(pred[i, path[-1]]))
+        paths.append(path[::-1])
+    return paths
 
 
 def _signal_color(scene: Scene, lane_id: str) -> LightColor | None:
@@ -517,8 +519,8 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
             raise RouteError(f"scene {scene.scene_id}: no route: goal ({goal[0]:.2f}, {goal[1]:.2f}) is "
                              f"{float(goal_dist.min()):.1f} m from the nearest lane (limit {config.goal_radius} m)")
         best_path, best_key = None, np.inf
-        for start in order[: int(np.sum(cost <= cost[order[0]] + config.start_tie))]:
-            path = _shortest_path(graph, seg_len, int(start), targets)
+        starts = order[: int(np.sum(cost <= cost[order[0]] + config.start_tie))]
+        for start, path in zip(starts.tolist(), _shortest_paths(graph, starts, targets)):
             if path is None:
                 continue
             # the length still to drive: from the ego's foot on the start segment (not the whole start

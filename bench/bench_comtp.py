@@ -30,7 +30,7 @@ from coplan.types import PlanState
 from predictors.baselines import ConstantVelocity, ConstantVelocityLane
 from predictors.base import predicted_agents
 from predictors.comtp import CoMTPConfig, load_pretrained
-from predictors.comtp.training import TrainConfig, _spaced, batch_inputs, evaluate_model, format_report, train
+from predictors.comtp.training import TrainConfig, batch_inputs, evaluate_model, format_report, spaced_subset, train
 from predictors.data import SampleSet
 from predictors.metrics import evaluate_predictor
 
@@ -206,7 +206,7 @@ def ablation(args) -> dict:
     from predictors.comtp.config import VARIANTS
 
     train_all = SampleSet(args.train, "train", workers=args.workers)
-    subset = _spaced(train_all, args.samples)
+    subset = spaced_subset(train_all, args.samples)
     data = _heldout(args)
     print(f"ablation: every variant trained from scratch on the same {len(subset)} training samples "
           f"(1 epoch, batch 16, seed {args.seed}), evaluated on the held-out set")

@@ -307,7 +307,7 @@ def train(model_config: CoMTPConfig, train_data, val_data=None, tc: TrainConfig 
                "train_loss": float(mean[0]), "train_cls": float(mean[1]), "train_reg": float(mean[2]),
                "seconds": seconds, "samples_per_s": len(todo) * tc.batch_size * world / max(seconds, 1e-9)}
         if rank == 0 and val_data is not None and len(val_data):
-            subset = _spaced(val_data, tc.val_samples)
+            subset = spaced_subset(val_data, tc.val_samples)
             report = evaluate_model(model, subset, protocols=("devkit-windows",), progress=False,
                                     device=device)["devkit-windows"]
             row.update(val_minADE=float(report["minADE"]), val_minFDE=float(report["minFDE"]),
@@ -342,7 +342,7 @@ class _Subset:
         return self.data[self.idx[i]]
 
 
-def _spaced(data, n: int | None):
+def spaced_subset(data, n: int | None):
     """At most ``n`` evenly spaced items of ``data`` (all when n is None or larger)."""
     if n is None or n >= len(data):
         return data
@@ -465,4 +465,4 @@ def format_report(report: dict, title: str = "") -> str:
 
 
 __all__ = ["TrainConfig", "TrainResult", "batch_inputs", "epoch_batches", "lr_factor", "train", "evaluate_model",
-           "format_report"]
+           "format_report", "spaced_subset"]

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from coplan.sim.v2x import V2XLinkConfig
+from coplan.data.v2x import V2XLinkConfig
 from coplan.types import PlanState
 from predictors.baselines import ConstantVelocity, ConstantVelocityLane
 from predictors.base import predicted_agents

@@ -20,11 +20,11 @@ from multiprocessing import get_context
 import numpy as np
 from tqdm import tqdm
 
+from coplan.data.v2x import V2XLinkConfig
 from coplan.errors import ConfigError, ShapeError
 from coplan.planning import PlanConfig, default_predictor, plan
 from coplan.sim.closed_loop import (PRESETS, ClosedLoopConfig, EgoDriver, make_scenarios, network_files,
                                     online_context, run_episode)
-from coplan.sim.v2x import V2XLinkConfig
 from coplan.types import AgentState, Prediction, Scene, Trajectory
 from planners.closed_loop_metrics import SUMMARY_COLUMNS, EpisodeMetrics, ego_plan_states, episode_metrics, summarize
 from predictors.base import Predictor

@@ -59,8 +59,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
     import numpy as np
 
+    from coplan.data.v2x import V2XLinkConfig
     from coplan.sim.dataset import SimDatasetConfig, simulate_dataset
-    from coplan.sim.v2x import V2XLinkConfig
 
     config = SimDatasetConfig(net=args.net, link=V2XLinkConfig(delay=args.delay, position_noise=args.v2x_noise,
                                                                packet_loss=args.packet_loss))
@@ -158,8 +158,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from predictors.data import SampleSet
     from predictors.metrics import PROTOCOLS, check_protocol, evaluate_predictor
 
+    from coplan.data.v2x import V2XLinkConfig
     from coplan.errors import ConfigError
-    from coplan.sim.v2x import V2XLinkConfig
 
     # "both" keeps its old meaning (the two window protocols); "all" adds the V2X-Seq benchmark.
     protocols = {"both": ("devkit-windows", "comtp-paper"), "all": PROTOCOLS}.get(args.protocol, (args.protocol,))

@@ -134,7 +134,7 @@ class ReaderConfig:
     The released vehicle and cooperative files leave ``type``/``sub_type`` and the box size
     of the AV's rows (tag AV) empty; the reader fills them with these values, with one
     warning per file (``coplan.data.tfd``, "Empty fields"). The defaults are the
-    simulator's AV (``coplan.sim.cosim.EgoSpec``): a car of 4.6 x 1.85 x 1.5 m.
+    simulator's AV (``coplan.sim.traffic.EgoSpec``): a car of 4.6 x 1.85 x 1.5 m.
     """
 
     av_type: str = "VEHICLE"  # AgentType name

@@ -24,10 +24,10 @@ __all__ = [
     "wrap_angle", "rotation_matrix", "to_local", "to_global", "transform_headings", "relative_heading",
     "hold_last_valid", "polyline_lengths", "resample_at", "resample_polyline", "split_polyline",
     "resample_polygon", "point_segment_distance", "points_in_polygon", "polyline_heading",
-    "box_corners", "FrenetFrame",
+    "box_corners", "FrenetFrame", "EPS_LENGTH",
 ]
 
-_EPS_LENGTH = 1e-9  # [m] segments shorter than this count as zero-length
+EPS_LENGTH = 1e-9  # [m] segments shorter than this count as zero-length
 _CHUNK_ELEMENTS = 2_000_000  # bound on P x L x (W-1) temporaries in the distance kernels
 
 
@@ -244,7 +244,7 @@ def resample_polygon(points: np.ndarray, num: int) -> np.ndarray:
     p = _polyline("points", points)
     if int(num) != num or num < 1:
         raise ShapeError(f"num must be a positive integer, got {num!r}")
-    if p.shape[0] > 1 and not np.allclose(p[0], p[-1], rtol=0.0, atol=_EPS_LENGTH):
+    if p.shape[0] > 1 and not np.allclose(p[0], p[-1], rtol=0.0, atol=EPS_LENGTH):
         p = np.concatenate([p, p[:1]], axis=0)
     return resample_at(p, np.arange(int(num), dtype=np.float64) / int(num))
 
@@ -265,7 +265,7 @@ def polyline_heading(points: np.ndarray) -> np.ndarray:
     d[..., -1, :] = p[..., -1, :] - p[..., -2, :]
     if n > 2:
         d[..., 1:-1, :] = p[..., 2:, :] - p[..., :-2, :]
-    ok = np.hypot(d[..., 0], d[..., 1]) > _EPS_LENGTH
+    ok = np.hypot(d[..., 0], d[..., 1]) > EPS_LENGTH
     heading = np.arctan2(d[..., 1], d[..., 0])
     heading = hold_last_valid(heading, ok)
     heading = np.where(ok.any(axis=-1, keepdims=True), heading, 0.0)
@@ -394,7 +394,7 @@ class FrenetFrame:
         p = _polyline("polyline", polyline)
         if not np.all(np.isfinite(p)):
             raise ShapeError("polyline has non-finite coordinates")
-        keep = np.concatenate([[True], np.hypot(*np.diff(p, axis=0).T) > _EPS_LENGTH])
+        keep = np.concatenate([[True], np.hypot(*np.diff(p, axis=0).T) > EPS_LENGTH])
         p = p[keep]
         if p.shape[0] < 2:
             raise ShapeError(f"FrenetFrame needs a polyline with at least 2 distinct points, "
@@ -416,7 +416,7 @@ class FrenetFrame:
         kappa_v = np.zeros(p.shape[0])
         if p.shape[0] > 2:
             chord = np.hypot(*(q[2:] - q[:-2]).T)
-            kappa_v[1:-1] = 2.0 * np.sin(turn) / np.maximum(chord, _EPS_LENGTH)
+            kappa_v[1:-1] = 2.0 * np.sin(turn) / np.maximum(chord, EPS_LENGTH)
             kappa_v[0], kappa_v[-1] = kappa_v[1], kappa_v[-2]
         self._q = q  # vertices relative to the origin
         self._u = u

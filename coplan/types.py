@@ -11,7 +11,6 @@ boundaries (reader output, predictor output, planner entry).
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -159,6 +158,11 @@ def _check_enum(where: str, name: str, arr: np.ndarray, enum: type[IntEnum]) -> 
 class AgentTracks:
     """Tracks of A agents over T steps of one time grid, global frame.
 
+    The one type for a set of agent tracks: a scene's views on the 5 Hz history grid, the
+    sample builder's tracks on the raw 10 Hz frame grid (``coplan.data.samples.FragmentArrays``;
+    ``take`` cuts a history out of them), the simulator's ground truth (``coplan.sim.truth.GroundTruth``
+    is an ``AgentTracks`` whose ``valid`` says who is in the simulation).
+
     Fields (all numpy):
         ids        [A] str       object ids as written in the source (unique)
         types      [A] int8      ``AgentType`` codes
@@ -191,6 +195,11 @@ class AgentTracks:
         return int(self.timestamps.shape[0])
 
     @property
+    def num_frames(self) -> int:
+        """``num_steps``, by the name used for tracks on the raw frame grid (the simulator, the sample builder)."""
+        return self.num_steps
+
+    @property
     def xy(self) -> np.ndarray:
         """[A,T,2] positions [m]."""
         return self.states[..., AgentState.X:AgentState.Y + 1]
@@ -218,12 +227,31 @@ class AgentTracks:
         return int(hits[0])
 
     def select(self, index: np.ndarray) -> "AgentTracks":
-        """Subset of agents by integer index or boolean mask [A]."""
+        """Subset of agents by integer index or boolean mask [A], on the same grid.
+
+        Always a plain ``AgentTracks``: a subclass's extras (``coplan.sim.truth.GroundTruth``'s
+        ego id, routes, ...) describe the whole set and are not carried over.
+        """
         index = np.asarray(index)
-        return dataclasses.replace(
-            self, ids=self.ids[index], types=self.types[index], sub_types=self.sub_types[index],
-            tags=self.tags[index], sizes=self.sizes[index], states=self.states[index],
-            z=self.z[index], valid=self.valid[index])
+        return AgentTracks(
+            ids=self.ids[index], types=self.types[index], sub_types=self.sub_types[index], tags=self.tags[index],
+            sizes=self.sizes[index], states=self.states[index], z=self.z[index], valid=self.valid[index],
+            timestamps=self.timestamps)
+
+    def take(self, agents: np.ndarray, steps: np.ndarray, timestamps: np.ndarray) -> "AgentTracks":
+        """Rows ``agents`` [n] at steps ``steps`` [T'] of this grid, as tracks on the grid ``timestamps`` [T'].
+
+        A step outside ``0 .. T-1`` is invalid (zero states). This is how a scene's 5 Hz history
+        is cut from tracks on the raw 10 Hz frame grid (``steps`` = raw frames).
+        """
+        inside = (steps >= 0) & (steps < self.num_steps)
+        f = np.clip(steps, 0, self.num_steps - 1)
+        valid = self.valid[np.ix_(agents, f)] & inside[None, :]
+        return AgentTracks(
+            ids=self.ids[agents], types=self.types[agents], sub_types=self.sub_types[agents],
+            tags=self.tags[agents], sizes=self.sizes[agents],
+            states=np.where(valid[..., None], self.states[np.ix_(agents, f)], 0.0),
+            z=np.where(valid, self.z[np.ix_(agents, f)], 0.0), valid=valid, timestamps=timestamps)
 
     @classmethod
     def empty(cls, timestamps: np.ndarray) -> "AgentTracks":

@@ -125,7 +125,7 @@ def scripted_run(net, duration: float, ego, extras: tuple[Extra, ...] = (), *, s
     Args:
         net: ``NetworkFiles``.
         duration: [s] SUMO time to simulate (recorded from ``warmup`` on).
-        ego: ``coplan.sim.cosim.EgoSpec``.
+        ego: ``coplan.sim.traffic.EgoSpec``.
         extras: road users added at their departure through libsumo.
         demand: background traffic (``DemandConfig``; default none at all).
         hold_phase: SUMO signal-state letters ("g": permissive green, "G": protected; "Gg": either)
@@ -213,8 +213,8 @@ def scene_at(run: Run, context, frame: int, *, link=None, infrastructure: bool =
     ``infrastructure=False``: the vehicle's own view only (no infrastructure, no intentions).
     Each call draws the sensors afresh from ``seed``.
     """
+    from coplan.data.v2x import V2XLinkConfig
     from coplan.sim.online import OnlineConfig, scene_from_truth
-    from coplan.sim.v2x import V2XLinkConfig
 
     link = link or V2XLinkConfig()
     config = OnlineConfig(use_infrastructure=infrastructure, intentions=infrastructure and intentions)
@@ -274,11 +274,11 @@ class Comparison:
 
 def compare_v2x(run: Run, context, frames, predictor, config, goal_xy, focus: str, *, seed: int = 0,
                 link=None) -> list[Comparison]:
-    """Plan each frame with V2X and vehicle-only (``coplan.sim.intentions.vehicle_only`` of the
+    """Plan each frame with V2X and vehicle-only (``coplan.data.intentions.vehicle_only`` of the
     same sensed scene) and score both plans against the run's ground truth."""
     import coplan
     from coplan.planning.report import truth_metrics
-    from coplan.sim.intentions import vehicle_only
+    from coplan.data.intentions import vehicle_only
     from coplan.viz import hidden_from_vehicle
 
     truth = run.truth

@@ -34,9 +34,10 @@ import numpy as np
 
 import coplan
 from coplan.candidates import LatticeConfig
-from coplan.data.commonroad import load_recording, plan_result_to_commonroad, write_solution
+from coplan.data.commonroad import plan_result_to_commonroad, write_solution
 from coplan.errors import RouteError
 from coplan.route import ego_route
+from coplan.sim.commonroad import load_recording
 from coplan.types import PlanState, Prediction
 from coplan.viz import plot_plan, save_figure
 from planners.metrics import collision_probability, comfort, progress

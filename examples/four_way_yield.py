@@ -36,7 +36,7 @@ JUNCTION_HALF = 12.0  # [m] about half the junction's size: closer to the centre
 def main(argv=None) -> int:
     import coplan
     from coplan.candidates import LatticeConfig
-    from coplan.sim.cosim import EgoSpec
+    from coplan.sim.traffic import EgoSpec
 
     parser = example_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--seed", type=int, default=5)

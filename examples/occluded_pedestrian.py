@@ -40,7 +40,7 @@ E_IN_LENGTH = 42.5  # [m] length of the east arm's incoming edge in the preset
 def main(argv=None) -> int:
     import coplan
     from coplan.candidates import LatticeConfig
-    from coplan.sim.cosim import EgoSpec
+    from coplan.sim.traffic import EgoSpec
 
     parser = example_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--seed", type=int, default=3)

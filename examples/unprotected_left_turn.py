@@ -8,7 +8,7 @@ truck hides the oncoming car; the roadside sensor (6 m, at the junction) sees ov
 For a few planning instants on the approach the script builds the planner's scene twice from
 the same sensor draws (``examples/_common.scene_at``): with V2X (the vehicle's view fused
 with the infrastructure's tracks, plus the infrastructure's intentions) and vehicle-only
-(``coplan.sim.intentions.vehicle_only``: everything the infrastructure contributed removed),
+(``coplan.data.intentions.vehicle_only``: everything the infrastructure contributed removed),
 plans both, and scores each plan against what the others really did next (SUMO's ground
 truth: ``coplan.planning.report.truth_metrics``). It prints one row per instant and plan and draws the
 instant where the hidden car is nearest: (a) what each sensor sees, (b) the V2X plan,
@@ -42,7 +42,7 @@ FRAMES = (85, 90, 95, 100, 105)  # planning instants [raw frames at 10 Hz] on th
 def main(argv=None) -> int:
     import coplan
     from coplan.candidates import LatticeConfig
-    from coplan.sim.cosim import EgoSpec
+    from coplan.sim.traffic import EgoSpec
 
     parser = example_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--seed", type=int, default=3)

@@ -2,7 +2,7 @@
 
 A small simulated dataset (``coplan.sim.dataset.simulate_dataset``, fixed seed, cached under
 ``out/examples/.data``) gives a few intersection scenes. For every link setting, what the
-infrastructure shares goes through ``coplan.sim.v2x.apply_link`` before fusion (its tracks
+infrastructure shares goes through ``coplan.data.v2x.apply_link`` before fusion (its tracks
 arrive ``delay`` seconds late, stamped as current, with ``noise`` metres of position noise)
 and the infrastructure's intentions are the ones made ``delay`` seconds earlier, noised the
 same way (``predictors.data.SampleSet(link=...)``). The ego plans at the same instant of each
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     from coplan.planning.report import truth_metrics
     from coplan.candidates import LatticeConfig
     from coplan.data import TFDDataset
-    from coplan.sim.v2x import V2XLinkConfig
+    from coplan.data.v2x import V2XLinkConfig
     from coplan.viz import save_figure
     from predictors.data import SampleSet
 

@@ -7,7 +7,7 @@
 Without ``link`` the fragments come from the sample cache (``coplan.data.cache.preprocess``:
 built once, reused while config, source files and code are unchanged). With ``link``, what
 the infrastructure shares is perturbed before fusion, as a V2X link would
-(``coplan.sim.v2x.apply_link`` on each fragment's infrastructure table: delay, position
+(``coplan.data.v2x.apply_link`` on each fragment's infrastructure table: delay, position
 noise), so the samples are built on the fly, deterministically per ``seed``.
 
 Intentions: a simulated root holds ``intentions/<split>/<scene>.npz`` (the infrastructure's
@@ -38,12 +38,11 @@ import numpy as np
 from coplan.config import SampleConfig
 from coplan.data import TFDDataset, build_samples, segment_map
 from coplan.data.cache import load_samples, preprocess
+from coplan.data.intentions import attach_intentions, read_intentions
 from coplan.data.samples import FragmentSamples, Sample, Skipped, SkipReason
 from coplan.data.tfd import bad_scene_record
+from coplan.data.v2x import V2XLinkConfig, apply_link, apply_link_to_prediction
 from coplan.errors import ConfigError, DataFormatError, LayoutError
-from coplan.sim.dataset import read_intentions
-from coplan.sim.intentions import attach_intentions
-from coplan.sim.v2x import V2XLinkConfig, apply_link, apply_link_to_prediction
 from coplan.types import Prediction, Tag
 from predictors.metrics import V2XSeqSample, V2XSeqSamples, v2x_seq_current_frame
 

@@ -1,23 +1,24 @@
-"""CommonRoad scenarios in and out: recorded traffic -> cooperative ``Scene``; plans -> CommonRoad.
+"""CommonRoad scenarios in and out: recorded traffic, map and signals on the raw grid; plans -> CommonRoad.
 
 Needs the optional extra ``commonroad`` (``pip install "coplan[commonroad]"``: commonroad-io);
 the import of this module works without it, the functions say what to install.
 
 In::
 
-    from coplan.data.commonroad import load_recording, scenario_to_scene
-    rec = load_recording("USA_Lanker-1_1_T-1.xml")   # read, sensor model and fusion, once
-    scene = rec.scene()                               # at the planning problem's initial step
-    scenes = rec.scenes(targets="full_future")        # every 0.2 s, for prediction evaluation
-    scene = scenario_to_scene("USA_Lanker-1_1_T-1.xml")   # the same as rec.scene() in one call
+    from coplan.data.commonroad import recorded_scenario
+    rec = recorded_scenario("USA_Lanker-1_1_T-1.xml")  # tracks, map and lights on the raw grid
+    rec.truth, rec.infrastructure_table(), rec.map     # the road users and the ego; what the roadside saw
+
+The cooperative ``Scene`` (the ego's sensor model, then the fusion) is
+``coplan.sim.commonroad.load_recording(...).scene()``: the vehicle view is the simulator's
+sensor model.
 
 Out::
 
     traj = plan_result_to_commonroad(result, dt=rec.scenario.dt, initial_state=rec.ego_plan_state())
     write_solution(out_dir, rec.scenario, rec.planning_problem_id, traj)   # CommonRoadSolutionWriter
 
-How a scenario becomes a cooperative scene (every number below is a parameter or a constant
-of this module):
+How a scenario is read (every number below is a parameter or a constant of this module):
 
 * **Time.** CommonRoad states are at integer time steps of ``scenario.dt`` (0.1 s for the
   NGSIM scenarios). Scenario time ``tau = time_step * scenario.dt`` [s] is the time base of
@@ -39,27 +40,12 @@ of this module):
 * **Ego.** A planning problem has an initial state but no recorded trajectory. The ego's
   track is made by constant-velocity extrapolation of the initial state (position, heading,
   speed; the acceleration is not used), backwards over the history and forwards over the
-  rest of the recording. That track is synthetic: ``CommonRoadRecording.ego_synthetic``
+  rest of the recording. That track is synthetic: ``RecordedScenario.ego_synthetic``
   [NF] marks every raw frame where it was not given (all but the initial state's frame
-  unless ``ego_track`` supplies more), ``CommonRoadRecording.ego_synthetic_history(step)``
+  unless ``ego_track`` supplies more), ``RecordedScenario.ego_synthetic_history(step)``
   gives the mask on a scene's history grid. The ego's box is the CommonRoad vehicle type's
   (``EGO_VEHICLE``, the BMW 320i of the CommonRoad benchmarks: 4.508 m x 1.61 m), height
   ``EGO_HEIGHT``. The ego is not part of the infrastructure view (it was not recorded).
-* **Vehicle view.** ``coplan.sim.sensors.vehicle_view`` rides on the ego over the raw grid:
-  range, field of view, 2.5-D occlusion by the other road users' boxes (and by CommonRoad
-  buildings / pillars, when the scenario has any), misses, noise and the tracker, all from
-  ``VehicleSensorConfig``; ``seed`` seeds its random generator.
-* **Fusion.** ``coplan.data.fusion.fuse`` stitches the two views (the devkit's PP-VIC rule) over
-  the whole raw grid, as for a TFD fragment. Its AV self-detection is switched off
-  (``FusionConfig.ego_radius = 0``): the infrastructure view never holds the ego, so the
-  rule could only drop a real vehicle queued next to it.
-* **Ground truth, targets.** ``Scene.future`` is the *recorded* future of the road user each
-  fused track was made from (its rows' source: the infrastructure id, or the vehicle
-  sensor's ``truth_of``; the most frequent one over the track). Targets (``targets=``):
-  ``"full_future"`` every fused track valid at the current step whose recorded road user has
-  all F future steps; ``"observed"`` every one valid now with at least one future step;
-  ``"none"``. A road user with several fused tracks is a target once (the track with the
-  most valid history steps). Targets come first in ``Scene.fused``, the ego last.
 * **Map.** Lanelets become HD-map lanes (centre vertices, left/right bounds), then
   ``coplan.data.mapfeatures.segment_map`` cuts them into 21-point segments exactly as for
   V2X-Seq maps; predecessors and successors carry over, ``adjacentLeft/Right`` only when
@@ -72,7 +58,7 @@ of this module):
   along the lanelet (``TURN_ANGLE``). ``has_traffic_control``: the lanelet has a traffic
   light or a stop line, or follows a lanelet with a traffic light. Stop lines become
   stop-line polylines, each intersection one junction polygon (the convex hull of its
-  intersection lanes). The map is cropped around the ego with ``MapConfig.crop_radius``.
+  intersection lanes).
 * **Traffic lights.** V2X-Seq keys a signal to a lane; CommonRoad to the approach lanelet with
   a direction (left, straight-right, ...). Each light of an approach lanelet gives one row
   per successor lanelet whose turn direction it covers (``lane_ids`` = that successor; a
@@ -82,8 +68,8 @@ of this module):
   cycle element [s] (NaN without a cycle, or when UNKNOWN).
 * **Other obstacles.** Static road users (parked vehicles) stand over the whole grid in the
   infrastructure view; buildings and pillars (static or environment obstacles) are the
-  sensor model's buildings (they occlude); construction zones, road boundaries and median
-  strips are left out.
+  sensor model's buildings (``RecordedScenario.occluders``: they occlude); construction zones,
+  road boundaries and median strips are left out.
 
 Errors: a missing or unreadable file -> ``DataFormatError`` (``path``); no planning problem,
 or an unknown id -> ``DataFormatError`` (``field="planningProblem"``); malformed lanelets ->
@@ -95,39 +81,33 @@ import dataclasses
 import logging
 import math
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from coplan.config import MapConfig, SampleConfig, TimeConfig
-from coplan.data.fusion import fuse
+from coplan.data.checks import wrap_exact
 from coplan.data.hdmap import HDMap, Lane
-from coplan.data.mapfeatures import element_distances, map_subset, segment_map
-from coplan.data.samples import TrackArrays, track_arrays
+from coplan.data.mapfeatures import element_distances, segment_map
+from coplan.data.samples import index_in
 from coplan.data.tfd import as_trajectory_table
 from coplan.errors import ConfigError, DataFormatError, MapError, RouteError, ShapeError
 from coplan.geometry import wrap_angle
-from coplan.sim.sensors import VehicleSensorConfig, vehicle_view
-from coplan.sim.truth import GroundTruth
-from coplan.types import (AgentState, AgentType, LaneType, LightColor, MapData, PlanResult, PlanState, Provenance,
-                          Scene, SubType, Tag, TrafficLights, Trajectory, TurnDirection, V2XMeta)
-
-log = logging.getLogger(__name__)
+from coplan.types import (AgentState, AgentTracks, AgentType, LaneType, LightColor, MapData, PlanResult, PlanState,
+                          SubType, Tag, Trajectory, TurnDirection)
 
 __all__ = [
-    "OBSTACLE_TYPES", "EGO_ID", "EGO_VEHICLE", "EGO_HEIGHT", "TARGET_MODES",
-    "CommonRoadRecording", "read_scenario", "load_recording", "scenario_to_scene", "scenario_scenes",
-    "scenario_map", "goal_position", "ego_size",
+    "OBSTACLE_TYPES", "EGO_ID", "EGO_VEHICLE", "EGO_HEIGHT",
+    "RecordedScenario", "read_scenario", "recorded_scenario", "scenario_map", "goal_position", "ego_size",
     "plan_result_to_commonroad", "plan_result_to_prediction", "commonroad_to_plan", "write_solution",
 ]
 
 EGO_ID = "ego"  # id of the ego's track in every view
 EGO_VEHICLE = "BMW_320i"  # CommonRoad VehicleType of the ego (box and wheelbase)
 EGO_HEIGHT = 1.45  # [m] the CommonRoad vehicle parameters have no height
-TARGET_MODES = ("full_future", "observed", "none")
 TURN_ANGLE = math.radians(35.0)  # [rad] heading change above which an intersection lanelet turns
 _UTURN_ANGLE = math.radians(150.0)  # [rad] ... and above which it is a U-turn
 
@@ -258,12 +238,6 @@ def goal_position(planning_problem) -> np.ndarray | None:
     return None
 
 
-def _wrap(a) -> np.ndarray:
-    """``wrap_angle`` only where needed, so that headings already in (-pi, pi] stay bit-identical."""
-    a = np.asarray(a, dtype=np.float64)
-    return np.where((a > -np.pi) & (a <= np.pi), a, wrap_angle(a))
-
-
 def _error(message: str, where: str, field: str | None = None, cls: type[DataFormatError] = DataFormatError):
     """A ``DataFormatError`` (or subclass) naming the file, or the in-memory scenario, and the field."""
     if where.startswith("<"):
@@ -354,7 +328,7 @@ def _obstacle_states(obstacle, dt: float, where: str) -> tuple[np.ndarray, np.nd
         derived = np.where(np.hypot(grad[:, 0], grad[:, 1]) > 1e-3, np.arctan2(grad[:, 1], grad[:, 0]), np.nan)
         heading = pd.Series(np.where(has_heading, s[:, 2], derived)).ffill().bfill().fillna(0.0).to_numpy()
         s[:, 2] = heading
-    s[:, 2] = _wrap(s[:, 2])
+    s[:, 2] = wrap_exact(s[:, 2])
     return steps_arr, s
 
 
@@ -666,14 +640,9 @@ def _light_rows(scenario, hdmap: HDMap) -> list[tuple[str, Any, np.ndarray]]:
 
 
 # --------------------------------------------------------------------------- recording
-def _index_of(ids: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Position of each of ``values`` [N] in ``ids`` [A] (-1 when absent)."""
-    return pd.Index(np.asarray(ids, dtype=object), dtype=object).get_indexer(np.asarray(values, dtype=object))
-
-
 @dataclass(frozen=True, eq=False)
-class CommonRoadRecording:
-    """One CommonRoad scenario on the raw grid, after the sensor model and the fusion; slice scenes from it.
+class RecordedScenario:
+    """One CommonRoad scenario on the raw grid: the recorded road users and the ego, the map, the signals.
 
     Raw frames ``f = 0 .. NF-1`` are ``TimeConfig.raw_dt`` apart; frame ``pad`` is scenario time 0.
 
@@ -686,16 +655,13 @@ class CommonRoadRecording:
         pad                         raw frames before scenario time 0
         frame_steps                 [NF] float64 scenario time step of each raw frame
         timestamps                  [NF] float64 [s] scenario time of each raw frame
-        truth                       GroundTruth of the recorded road users plus the ego (last, id ``EGO_ID``)
+        truth                       AgentTracks [A+1] over the raw grid: the recorded road users (tag
+                                    OTHERS, ids the obstacle ids) plus the ego (last, id ``EGO_ID``, tag AV)
+        occluders                   list of [K,2] footprints [m] of buildings and pillars
         ego_synthetic               [NF] bool, the ego state was extrapolated (not given) at that frame
-        fused, vehicle, infrastructure  TrackArrays over the raw grid (as ``FragmentArrays``)
-        provenance                  [A,NF] int8; partner [A,NF] int32 infrastructure row, -1 if none
-        fused_truth                 [A] int64 row of ``truth`` each fused track was made from (-1: none)
-        ego_row                     index of the ego in ``fused``
         map                         MapData of the whole lanelet network (crop per scene)
         light_lane_ids [S] str, light_positions [S,2], light_colors [S,NF] int8, light_remaining [S,NF] [s]
         ego_length, ego_width, ego_wheelbase  [m]
-        fusion_stats                dict of the fusion's counters
     """
 
     scenario: Any
@@ -706,15 +672,9 @@ class CommonRoadRecording:
     pad: int
     frame_steps: np.ndarray
     timestamps: np.ndarray
-    truth: GroundTruth
+    truth: AgentTracks
+    occluders: list
     ego_synthetic: np.ndarray
-    fused: TrackArrays
-    vehicle: TrackArrays
-    infrastructure: TrackArrays
-    provenance: np.ndarray
-    partner: np.ndarray
-    fused_truth: np.ndarray
-    ego_row: int
     map: MapData
     light_lane_ids: np.ndarray
     light_positions: np.ndarray
@@ -723,7 +683,6 @@ class CommonRoadRecording:
     ego_length: float
     ego_width: float
     ego_wheelbase: float
-    fusion_stats: dict = field(default_factory=dict)
 
     # ------------------------------------------------------------------ time
     @property
@@ -733,6 +692,13 @@ class CommonRoadRecording:
     @property
     def scenario_id(self) -> str:
         return str(self.scenario.scenario_id)
+
+    @property
+    def city(self) -> str:
+        """``<country>_<map name>`` of the scenario id (``"commonroad"`` when both are empty)."""
+        sid = self.scenario.scenario_id
+        name = f"{getattr(sid, 'country_id', '')}_{getattr(sid, 'map_name', '')}".strip("_")
+        return name or "commonroad"
 
     @property
     def initial_time_step(self) -> int:
@@ -785,99 +751,24 @@ class CommonRoadRecording:
         f = self.pad + k * float(self.scenario.dt) / self.config.time.raw_dt
         return abs(f - round(f)) <= 1e-6 and self.pad <= round(f) < self.num_frames
 
-    # ---------------------------------------------------------------- scenes
-    def _futures(self, rows: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Recorded xy [n,F,2] and valid [n,F] of fused ``rows`` at raw ``frames`` [F] (the ego: given steps only)."""
-        nf = self.num_frames
-        inside = frames < nf
-        fc = np.minimum(frames, nf - 1)
-        t = self.fused_truth[rows]
-        tr = np.maximum(t, 0)
-        valid = self.truth.present[np.ix_(tr, fc)] & inside[None, :] & (t >= 0)[:, None]
-        ego = rows == self.ego_row
-        valid[ego] &= ~self.ego_synthetic[fc][None, :]
-        xy = np.where(valid[..., None], self.truth.states[np.ix_(tr, fc)][..., :2], 0.0)
-        return xy, valid
-
-    def scene(self, time_step: int | None = None, *, targets: str = "full_future") -> Scene:
-        """The cooperative ``Scene`` at a scenario time step (default: the planning problem's initial one).
-
-        ``targets``: ``"full_future"``, ``"observed"`` or ``"none"`` (module docstring).
-        """
-        if targets not in TARGET_MODES:
-            raise ConfigError(f"targets must be one of {TARGET_MODES}, got {targets!r}")
-        step = self.initial_time_step if time_step is None else int(time_step)
-        tc = self.config.time
-        hist = self.history_frames(step)
-        f = int(hist[-1])
-        stamps = self.timestamps[hist]
-        fused = self.fused
-        a = fused.ids.shape[0]
-        rows = np.arange(a)
-        others = fused.valid[:, hist].any(axis=1) & (rows != self.ego_row)
-        fut_xy, fut_valid = self._futures(rows, self.future_frames(step))
-        cand = others & fused.valid[:, f] & (self.fused_truth >= 0)
-        if targets == "full_future":
-            cand &= fut_valid.all(axis=1)
-        elif targets == "observed":
-            cand &= fut_valid.any(axis=1)
-        else:
-            cand[:] = False
-        # One target per recorded road user: its fused track with the most valid history steps.
-        picked = []
-        for truth_row in np.unique(self.fused_truth[cand]):
-            mine = np.flatnonzero(cand & (self.fused_truth == truth_row))
-            picked.append(int(mine[np.argmax(fused.valid[np.ix_(mine, hist)].sum(axis=1))]))
-        target_rows = np.array(sorted(picked), dtype=np.int64)
-        rest = np.flatnonzero(others & ~np.isin(rows, target_rows))
-        rest = rest[np.lexsort((rest, fused.tags[rest]))]
-        agents = np.concatenate([target_rows, rest, [self.ego_row]]).astype(np.int64)
-
-        window = fused.window(agents, hist, stamps)
-        provenance = np.where(window.valid, self.provenance[np.ix_(agents, hist)], Provenance.NONE).astype(np.int8)
-        infra_rows = np.flatnonzero(self.infrastructure.valid[:, hist].any(axis=1))
-        infra = self.infrastructure.window(infra_rows, hist, stamps)
-        part = self.partner[np.ix_(agents, hist)]
-        latest = np.where(part >= 0, np.arange(len(hist))[None, :], -1).max(axis=1)
-        partner_row = np.where(latest >= 0, part[np.arange(len(agents)), np.maximum(latest, 0)], -1)
-        local = np.full(self.infrastructure.ids.shape[0] + 1, -1, dtype=np.int32)
-        local[infra_rows] = np.arange(len(infra_rows))
-        partner = local[partner_row]  # -1 picks the trailing -1
-        veh_rows = np.flatnonzero(self.vehicle.valid[:, hist].any(axis=1))
-        ego_xy = fused.states[self.ego_row, f, :2]
-        lane_d, poly_d = element_distances(self.map, ego_xy[None])
-        radius = self.config.map.crop_radius
-        scene = Scene(
-            scene_id=f"{self.scenario_id}@{step}", city=_city(self.scenario),
-            vehicle=self.vehicle.window(veh_rows, hist, stamps), infrastructure=infra, fused=window,
-            provenance=provenance, infra_partner=partner.astype(np.int32), ego_index=len(agents) - 1,
-            map=map_subset(self.map, np.flatnonzero(lane_d[0] <= radius), np.flatnonzero(poly_d[0] <= radius)),
-            traffic_lights=TrafficLights(lane_ids=self.light_lane_ids, positions=self.light_positions,
-                                         colors=self.light_colors[:, hist], remaining=self.light_remaining[:, hist]),
-            target_indices=np.arange(len(target_rows), dtype=np.int32), future=fut_xy[agents],
-            future_valid=fut_valid[agents], v2x=V2XMeta(timestamp=float(stamps[-1]), delay=0.0), dt=tc.dt)
-        return scene.validate()
-
-    def scenes(self, time_steps: Iterable[int] | None = None, *, every: int | None = None,
-               targets: str = "full_future", min_targets: int = 1) -> list[Scene]:
-        """Scenes at many time steps (default ``time_steps(every)``), keeping those with at least
-        ``min_targets`` targets (all of them with ``min_targets=0``)."""
-        steps = self.time_steps(every) if time_steps is None else [int(k) for k in time_steps]
-        out = []
-        for k in steps:
-            scene = self.scene(k, targets=targets)
-            if scene.target_indices.size >= min_targets:
-                out.append(scene)
-        return out
-
-    def recorded_ids(self, scene: Scene) -> np.ndarray:
-        """[A] the CommonRoad obstacle id (``EGO_ID`` for the ego, "" when unknown) of each fused track of
-        a scene sliced from this recording."""
-        rows = _index_of(self.fused.ids, scene.fused.ids)
-        if np.any(rows < 0):
-            raise ShapeError(f"scene {scene.scene_id} has tracks that are not in this recording")
-        t = self.fused_truth[rows]
-        return np.where(t >= 0, self.truth.ids[np.maximum(t, 0)], "").astype(str)
+    # ------------------------------------------------------------ road users
+    def infrastructure_table(self) -> pd.DataFrame:
+        """Trajectory table of the recorded road users (everyone but the ego), exact, tag OTHERS: the
+        infrastructure view (module docstring); ``intersect_id`` is the scenario id."""
+        truth = self.truth
+        users = np.flatnonzero(truth.ids != EGO_ID)
+        ai, fi = np.nonzero(truth.valid[users])
+        ai = users[ai]
+        st = truth.states[ai, fi]
+        n = ai.size
+        frame = pd.DataFrame({
+            "city": np.full(n, self.city, dtype=object), "timestamp": truth.timestamps[fi],
+            "id": truth.ids[ai].astype(object), "type": truth.types[ai], "sub_type": truth.sub_types[ai],
+            "tag": np.full(n, int(Tag.OTHERS), np.int8), "x": st[:, 0], "y": st[:, 1], "z": truth.z[ai, fi],
+            "length": truth.sizes[ai, 0], "width": truth.sizes[ai, 1], "height": truth.sizes[ai, 2],
+            "theta": st[:, 2], "v_x": st[:, 3], "v_y": st[:, 4],
+            "intersect_id": np.full(n, self.scenario_id, dtype=object)})
+        return as_trajectory_table(frame, cooperative=False)
 
     def recorded_traffic(self, time_step: int | None = None, steps: int | None = None,
                          dt: float | None = None) -> dict[str, np.ndarray]:
@@ -900,12 +791,12 @@ class CommonRoadRecording:
         fc = np.minimum(frames, self.num_frames - 1)
         users = np.flatnonzero(self.truth.ids != EGO_ID)
         st = self.truth.states[np.ix_(users, fc)]
-        valid = self.truth.present[np.ix_(users, fc)] & inside[None, :]
+        valid = self.truth.valid[np.ix_(users, fc)] & inside[None, :]
         return dict(ids=self.truth.ids[users], types=self.truth.types[users], sizes=self.truth.sizes[users, :2],
                     xy=st[..., :2], heading=st[..., AgentState.HEADING], velocity=st[..., AgentState.VX:],
                     valid=valid, now_xy=self.truth.states[users, f0, :2],
                     now_heading=self.truth.states[users, f0, AgentState.HEADING],
-                    now_valid=self.truth.present[users, f0])
+                    now_valid=self.truth.valid[users, f0])
 
     def ego_plan_state(self, time_step: int | None = None) -> np.ndarray:
         """[6] the ego's state at ``time_step`` in ``PlanState`` columns (acceleration from the
@@ -925,24 +816,15 @@ class CommonRoadRecording:
         return None if self.planning_problem is None else goal_position(self.planning_problem)
 
 
-def _city(scenario) -> str:
-    sid = scenario.scenario_id
-    name = f"{getattr(sid, 'country_id', '')}_{getattr(sid, 'map_name', '')}".strip("_")
-    return name or "commonroad"
-
-
-def load_recording(source, planning_problem_id: int | None = None, *,
-                   sensor: VehicleSensorConfig = VehicleSensorConfig(), seed: int = 0,
-                   config: SampleConfig = SampleConfig(), ego_track: np.ndarray | None = None,
-                   vehicle_type: str = EGO_VEHICLE) -> CommonRoadRecording:
-    """Read a CommonRoad scenario, run the ego's sensor model and the fusion once: ``CommonRoadRecording``.
+def recorded_scenario(source, planning_problem_id: int | None = None, *, config: SampleConfig = SampleConfig(),
+                      ego_track: np.ndarray | None = None, vehicle_type: str = EGO_VEHICLE) -> RecordedScenario:
+    """Read a CommonRoad scenario onto the raw grid: ``RecordedScenario`` (module docstring).
 
     Args:
         source: a CommonRoad file path, a ``Scenario``, or a (Scenario, PlanningProblemSet) pair.
         planning_problem_id: the ego's planning problem (default: the lowest id).
-        sensor: the ego's sensor model (``coplan.sim.sensors``); ``seed`` seeds its generator.
-        config: time base (the raw grid step and the 5 Hz history/future), fusion (its
-            ``ego_radius`` is set to 0, see the module docstring) and map crop.
+        config: time base (the raw grid step and the 5 Hz history/future) and map crop; its
+            ``time`` is replaced by one spanning the whole grid.
         ego_track: optional [N,6] rows (time_step, x, y, heading [rad], vx, vy [m/s]) of the ego
             at consecutive integer scenario time steps, e.g. a driven plan; it replaces the
             constant-velocity track where it has rows (constant velocity continues it before
@@ -978,7 +860,7 @@ def load_recording(source, planning_problem_id: int | None = None, *,
         ts = init.time_step
         if isinstance(ts, bool) or not isinstance(ts, (int, np.integer)):
             raise _error(f"time_step must be an exact integer, got {ts!r}", where, f"{fld}/time")
-        keys[int(ts)] = np.array([x, y, float(_wrap(h)), v * math.cos(h), v * math.sin(h)])
+        keys[int(ts)] = np.array([x, y, float(wrap_exact(h)), v * math.cos(h), v * math.sin(h)])
     if ego_track is not None:
         track = np.asarray(ego_track, dtype=np.float64)
         if track.ndim != 2 or track.shape[1] != 6 or track.shape[0] < 1 or not np.isfinite(track).all():
@@ -987,7 +869,7 @@ def load_recording(source, planning_problem_id: int | None = None, *,
         if np.any(np.abs(ks - np.rint(ks)) > 1e-9) or np.any(np.diff(ks) != 1):
             raise ShapeError("ego_track time steps must be consecutive integers")
         for row in track:
-            keys[int(round(row[0]))] = np.array([row[1], row[2], float(_wrap(row[3])), row[4], row[5]])
+            keys[int(round(row[0]))] = np.array([row[1], row[2], float(wrap_exact(row[3])), row[4], row[5]])
     key_steps = np.array(sorted(keys), dtype=np.int64)
     key_states = np.stack([keys[k] for k in key_steps])
 
@@ -1009,11 +891,12 @@ def load_recording(source, planning_problem_id: int | None = None, *,
     length, width, wheelbase = ego_size(vehicle_type)
     sizes = np.concatenate([users.sizes, [[length, width, EGO_HEIGHT]]])
     present = np.concatenate([users.present, np.ones((1, nf), bool)])
-    truth = GroundTruth(
+    tags = np.append(np.full(users.ids.size, int(Tag.OTHERS)), int(Tag.AV)).astype(np.int8)
+    truth = AgentTracks(
         ids=np.append(users.ids, EGO_ID).astype(str), types=np.append(users.types, AgentType.VEHICLE).astype(np.int8),
-        sub_types=np.append(users.sub_types, SubType.CAR).astype(np.int8), sizes=sizes, timestamps=timestamps,
-        states=np.concatenate([users.states, ego_states[None]]),
-        z=np.where(present, 0.5 * sizes[:, 2:3], 0.0), present=present, ego_id=EGO_ID, dt=tc.raw_dt).validate()
+        sub_types=np.append(users.sub_types, SubType.CAR).astype(np.int8), tags=tags, sizes=sizes,
+        states=np.concatenate([users.states, ego_states[None]]), z=np.where(present, 0.5 * sizes[:, 2:3], 0.0),
+        valid=present, timestamps=timestamps).validate(f"{where}: recorded tracks")
 
     # The map, and the ego on it.
     hdmap = _scenario_hdmap(scenario, where)
@@ -1022,66 +905,21 @@ def load_recording(source, planning_problem_id: int | None = None, *,
         _check_on_map(scenario, map_data, key_states[key_steps == int(problem.initial_state.time_step)][0, :2],
                       where, planning_problem_id)
 
-    # Views and fusion.
-    city, intersect = _city(scenario), str(scenario.scenario_id)
-    det = vehicle_view(truth, truth.num_agents - 1, sensor, np.random.default_rng(seed), users.occluders)
-    veh_table = det.to_table(truth, None, city, intersect)
-    infra_table = _infrastructure_table(truth, city, intersect)
     full_tc = dataclasses.replace(tc, first_current_frame=pad, last_current_frame=max(pad, nf - 1),
                                   observed_frames=nf)
-    fusion_cfg = dataclasses.replace(config.fusion, ego_radius=0.0)
-    fusion = fuse(veh_table, infra_table, config=fusion_cfg, time=full_tc, t0=float(timestamps[0]))
-    ft = fusion.table
-    fused, _, kept = track_arrays(ft, ft["frame"].to_numpy(), nf)
-    codes = _index_of(fused.ids, ft["id"].to_numpy())
-    fr = ft["frame"].to_numpy()
-    provenance = np.zeros(fused.valid.shape, np.int8)
-    provenance[codes[kept], fr[kept]] = ft["provenance"].to_numpy()[kept]
-    it = fusion.infrastructure
-    infra, _, _ = track_arrays(it, it["frame"].to_numpy(), nf)
-    partner = np.full(fused.valid.shape, -1, np.int32)
-    partner_rows = _index_of(infra.ids, ft["infra_id"].to_numpy())
-    partner[codes[kept], fr[kept]] = partner_rows[kept]
-    veh_frames = np.rint((veh_table["timestamp"].to_numpy() - timestamps[0]) / tc.raw_dt).astype(np.int64)
-    veh, _, _ = track_arrays(veh_table, veh_frames, nf)
-
-    # Which recorded road user each fused track is: the source of its rows, by majority.
-    row_truth = np.where(ft["provenance"].to_numpy() == Provenance.INFRASTRUCTURE, ft["infra_id"].to_numpy(),
-                         pd.Series(ft["vehicle_id"].to_numpy(), dtype=object).map(det.truth_of).fillna("").to_numpy())
-    fused_truth = np.full(fused.ids.shape[0], -1, dtype=np.int64)
-    truth_rows = _index_of(truth.ids, row_truth)
-    for a, counts in _majority(codes[kept], truth_rows[kept]).items():
-        fused_truth[a] = counts
-    ego_row = int(np.flatnonzero(fused.tags == Tag.AV)[0])
-    fused_truth[ego_row] = truth.num_agents - 1
-
     lights = _light_rows(scenario, hdmap)
     s = len(lights)
     colors = np.zeros((s, nf), np.int8)
     remaining = np.full((s, nf), np.nan)
     for i, (_, tl, _) in enumerate(lights):
         colors[i], remaining[i] = _light_cycle(tl, grid_steps, dt_cr)
-    log.debug("%s: %d road users, %d fused tracks, %d signal rows, fusion %s", where, users.ids.size,
-              fused.ids.shape[0], s, dict(fusion.stats))
-    return CommonRoadRecording(
+    return RecordedScenario(
         scenario=scenario, planning_problem=problem, planning_problem_id=planning_problem_id, source=where,
-        config=dataclasses.replace(config, time=full_tc, fusion=fusion_cfg), pad=pad, frame_steps=grid_steps,
-        timestamps=timestamps, truth=truth, ego_synthetic=ego_synthetic, fused=fused, vehicle=veh,
-        infrastructure=infra, provenance=provenance, partner=partner, fused_truth=fused_truth, ego_row=ego_row,
-        map=map_data, light_lane_ids=np.asarray([r[0] for r in lights], dtype=str) if s else np.zeros(0, "<U1"),
+        config=dataclasses.replace(config, time=full_tc), pad=pad, frame_steps=grid_steps, timestamps=timestamps,
+        truth=truth, occluders=users.occluders, ego_synthetic=ego_synthetic, map=map_data,
+        light_lane_ids=np.asarray([r[0] for r in lights], dtype=str) if s else np.zeros(0, "<U1"),
         light_positions=np.asarray([r[2] for r in lights], dtype=np.float64).reshape(s, 2), light_colors=colors,
-        light_remaining=remaining, ego_length=length, ego_width=width, ego_wheelbase=wheelbase,
-        fusion_stats=dict(fusion.stats))
-
-
-def _majority(groups: np.ndarray, values: np.ndarray) -> dict[int, int]:
-    """For each group code, its most frequent value >= 0 (ties: the smallest value)."""
-    out: dict[int, int] = {}
-    ok = values >= 0
-    for g in np.unique(groups[ok]):
-        vals, counts = np.unique(values[ok & (groups == g)], return_counts=True)
-        out[int(g)] = int(vals[np.argmax(counts)])
-    return out
+        light_remaining=remaining, ego_length=length, ego_width=width, ego_wheelbase=wheelbase)
 
 
 def _check_on_map(scenario, map_data: MapData, xy: np.ndarray, where: str, pp_id: int) -> None:
@@ -1099,50 +937,6 @@ def _check_on_map(scenario, map_data: MapData, xy: np.ndarray, where: str, pp_id
         raise RouteError(f"{where}: field planningProblem {pp_id}/initialState/position ({xy[0]:.2f}, {xy[1]:.2f}) "
                          f"is off every lanelet: {nearest:.1f} m from the nearest lane centreline "
                          f"(more than {limit:g} m)")
-
-
-def _infrastructure_table(truth: GroundTruth, city: str, intersect: str) -> pd.DataFrame:
-    """Trajectory table of the recorded road users (everyone but the ego), exact, tag OTHERS."""
-    users = np.flatnonzero(truth.ids != EGO_ID)
-    ai, fi = np.nonzero(truth.present[users])
-    ai = users[ai]
-    st = truth.states[ai, fi]
-    n = ai.size
-    frame = pd.DataFrame({
-        "city": np.full(n, city, dtype=object), "timestamp": truth.timestamps[fi],
-        "id": truth.ids[ai].astype(object), "type": truth.types[ai], "sub_type": truth.sub_types[ai],
-        "tag": np.full(n, int(Tag.OTHERS), np.int8), "x": st[:, 0], "y": st[:, 1], "z": truth.z[ai, fi],
-        "length": truth.sizes[ai, 0], "width": truth.sizes[ai, 1], "height": truth.sizes[ai, 2],
-        "theta": st[:, 2], "v_x": st[:, 3], "v_y": st[:, 4], "intersect_id": np.full(n, intersect, dtype=object)})
-    return as_trajectory_table(frame, cooperative=False)
-
-
-def scenario_to_scene(source, planning_problem_id: int | None = None, *, time_step: int | None = None,
-                      sensor: VehicleSensorConfig = VehicleSensorConfig(), seed: int = 0,
-                      targets: str = "full_future", config: SampleConfig = SampleConfig(),
-                      ego_track: np.ndarray | None = None) -> Scene:
-    """One cooperative ``Scene`` of a CommonRoad scenario (``load_recording(...).scene(time_step)``).
-
-    The scene is at ``time_step`` (default: the planning problem's initial time step), in the
-    scenario's coordinates, on the 5 Hz grid: history [A,16], future [A,25,2]; timestamps are
-    scenario seconds (``time_step * scenario.dt``). See the module docstring for how the views,
-    the ego, the map and the lights are made, and ``load_recording`` for the arguments/errors.
-    """
-    return load_recording(source, planning_problem_id, sensor=sensor, seed=seed, config=config,
-                          ego_track=ego_track).scene(time_step, targets=targets)
-
-
-def scenario_scenes(source, planning_problem_id: int | None = None, *, time_steps: Iterable[int] | None = None,
-                    every: int | None = None, targets: str = "full_future", min_targets: int = 1,
-                    sensor: VehicleSensorConfig = VehicleSensorConfig(), seed: int = 0,
-                    config: SampleConfig = SampleConfig(), ego_track: np.ndarray | None = None) -> list[Scene]:
-    """Scenes at many time steps of a scenario, for prediction evaluation over the recording.
-
-    Default time steps: every model step (0.2 s) from time step 0 to the end; scenes with
-    fewer than ``min_targets`` targets are left out. One sensor run and one fusion serve all.
-    """
-    rec = load_recording(source, planning_problem_id, sensor=sensor, seed=seed, config=config, ego_track=ego_track)
-    return rec.scenes(time_steps, every=every, targets=targets, min_targets=min_targets)
 
 
 # ------------------------------------------------------------------------ plans -> CommonRoad
@@ -1166,7 +960,7 @@ def plan_result_to_commonroad(result, *, dt: float = 0.1, initial_state: np.ndar
         result: ``PlanResult`` (its ``trajectory``) or a ``Trajectory`` [F,6] (``PlanState``),
             step i at ``t0 + (i+1)*plan.dt``.
         dt: [s] the scenario's time step (``scenario.dt``); the plan is resampled onto it.
-        initial_state: [6] ``PlanState`` row at ``t0`` (``CommonRoadRecording.ego_plan_state()``).
+        initial_state: [6] ``PlanState`` row at ``t0`` (``RecordedScenario.ego_plan_state()``).
             Given, the trajectory starts with it at ``time_step`` (a CommonRoad solution starts
             with the planning problem's initial state); otherwise at the first plan step.
         time_step: CommonRoad time step of ``t0``; default ``round(t0 / dt)`` (scenes of this
@@ -1266,7 +1060,7 @@ def commonroad_to_plan(trajectory, *, dt: float = 0.1, plan_dt: float = TimeConf
     if abs(k0 - round(k0)) > 1e-6:
         raise ConfigError(f"t0={t0} is not on the trajectory's {dt} s grid")
     wanted = int(round(k0)) + int(round(ratio)) * np.arange(1, (steps[-1] - int(round(k0))) // int(round(ratio)) + 1)
-    pos = _index_of(steps, wanted)
+    pos = index_in(steps, wanted)
     if wanted.size == 0 or np.any(pos < 0):
         raise ShapeError(f"the trajectory has no state at time steps {wanted[pos < 0].tolist()}")
     rows = []

@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 from coplan.config import MapConfig
 from coplan.data.hdmap import HDMap
 from coplan.errors import ConfigError
-from coplan.geometry import (_EPS_LENGTH, point_segment_distance, polyline_heading, polyline_lengths, resample_at,
+from coplan.geometry import (EPS_LENGTH, point_segment_distance, polyline_heading, polyline_lengths, resample_at,
                              resample_polygon, resample_polyline, split_polyline)
 from coplan.types import LaneRelation, MapData, PolygonType
 
@@ -247,7 +247,7 @@ def _with_polygons(base: MapData, hdmap: HDMap, cfg: MapConfig) -> MapData:
             if multi.any():
                 heads = np.stack([p[0] for p, m in zip(pts, multi) if m])
                 tails = np.stack([p[-1] for p, m in zip(pts, multi) if m])
-                ends_meet[multi] = np.isclose(heads, tails, rtol=0.0, atol=_EPS_LENGTH).all(axis=1)
+                ends_meet[multi] = np.isclose(heads, tails, rtol=0.0, atol=EPS_LENGTH).all(axis=1)
             pts = [np.concatenate([p, p[:1]], axis=0) if m and not e else p
                    for p, m, e in zip(pts, multi, ends_meet)]
         outlines += pts

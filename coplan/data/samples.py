@@ -34,7 +34,7 @@ import pandas as pd
 from coplan.candidates import fit_quintic_plans
 from coplan.config import JumpConfig, SampleConfig
 from coplan.errors import ShapeError
-from coplan.data.fusion import frame_index, fuse
+from coplan.data.fusion import FusionResult, frame_index, fuse
 from coplan.data.mapfeatures import element_distances, map_subset
 from coplan.data.tfd import Fragment
 from coplan.geometry import wrap_angle
@@ -78,39 +78,6 @@ class Skipped:
 
 
 # ----------------------------------------------------------------------- dense tracks
-@dataclass(frozen=True)
-class TrackArrays:
-    """Tracks of one view on the raw frame grid (NF frames).
-
-    ids [A] str; types, sub_types, tags [A] int8; sizes [A,3] [m] (per-track median);
-    states [A,NF,5] (``AgentState``, zero where invalid); z [A,NF] [m]; valid [A,NF] bool.
-    """
-
-    ids: np.ndarray
-    types: np.ndarray
-    sub_types: np.ndarray
-    tags: np.ndarray
-    sizes: np.ndarray
-    states: np.ndarray
-    z: np.ndarray
-    valid: np.ndarray
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.valid.shape[1])
-
-    def window(self, agents: np.ndarray, frames: np.ndarray, timestamps: np.ndarray) -> AgentTracks:
-        """``AgentTracks`` of rows ``agents`` [n] at raw frames ``frames`` [T] (outside the grid: invalid)."""
-        inside = (frames >= 0) & (frames < self.num_frames)
-        f = np.clip(frames, 0, self.num_frames - 1)
-        valid = self.valid[np.ix_(agents, f)] & inside[None, :]
-        return AgentTracks(
-            ids=self.ids[agents], types=self.types[agents], sub_types=self.sub_types[agents],
-            tags=self.tags[agents], sizes=self.sizes[agents],
-            states=np.where(valid[..., None], self.states[np.ix_(agents, f)], 0.0),
-            z=np.where(valid, self.z[np.ix_(agents, f)], 0.0), valid=valid, timestamps=timestamps)
-
-
 def _group_lower_median(codes: np.ndarray, values: np.ndarray, groups: int) -> np.ndarray:
     """Per-group lower median of non-negative ``values`` [N,k] grouped by ``codes`` [N] -> [groups,k]."""
     out = np.zeros((groups, values.shape[1]))
@@ -127,28 +94,31 @@ def _group_lower_median(codes: np.ndarray, values: np.ndarray, groups: int) -> n
     return out
 
 
-def _index_of(ids: np.ndarray, values: np.ndarray) -> np.ndarray:
+def index_in(ids: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Position of each of ``values`` [N] in ``ids`` [A] (-1 when absent); object-dtype index, no arrow strings."""
     return pd.Index(np.asarray(ids, dtype=object), dtype=object).get_indexer(np.asarray(values, dtype=object))
 
 
-def track_arrays(table: pd.DataFrame, frames: np.ndarray, num_frames: int,
-                 ids: np.ndarray | None = None) -> tuple[TrackArrays, np.ndarray, np.ndarray]:
-    """Scatter a trajectory table onto ``[A, num_frames]`` arrays.
+def tracks_from_table(table: pd.DataFrame, frames: np.ndarray, timestamps: np.ndarray,
+                      ids: np.ndarray | None = None) -> tuple[AgentTracks, np.ndarray, np.ndarray]:
+    """Scatter a trajectory table onto ``AgentTracks`` on the raw frame grid ``timestamps`` [NF].
 
     Args:
         table: trajectory table (``schema``); ``frames`` [N] its rows' raw frames.
+        timestamps: [NF] [s] time of each raw frame (frame f at ``timestamps[f]``).
         ids: the track ids, one row each, in order; default: order of first appearance.
     Returns:
-        (arrays, codes [N] row of each table row (-1 when its id is not in ``ids`` or its
-        frame is outside the grid), kept [N] bool).
-    Rows outside ``0 .. num_frames-1`` are left out (they belong to another part).
+        (tracks [A] over NF frames: sizes the per-track lower median, the most specific tag any
+        row has; codes [N] row of each table row (-1 when its id is not in ``ids`` or its frame
+        is outside the grid); kept [N] bool).
+    Rows outside ``0 .. NF-1`` are left out (they belong to another part).
     """
+    num_frames = len(timestamps)
     if ids is None:
         codes, uniq = pd.factorize(table["id"].to_numpy(), sort=False)
         ids = np.asarray(uniq, dtype=str)
     else:
-        codes = _index_of(ids, table["id"].to_numpy())
+        codes = index_in(ids, table["id"].to_numpy())
     kept = (codes >= 0) & (frames >= 0) & (frames < num_frames)
     everything = bool(kept.all())
     c, fr = (codes, frames) if everything else (codes[kept], frames[kept])
@@ -169,9 +139,61 @@ def track_arrays(table: pd.DataFrame, frames: np.ndarray, num_frames: int,
     np.minimum.at(tags, c, col("tag").astype(np.int64))
     types = np.where(present, col("type")[first] if len(c) else 0, 0).astype(np.int8)
     sub_types = np.where(present, col("sub_type")[first] if len(c) else 0, 0).astype(np.int8)
-    arrays = TrackArrays(ids=np.asarray(ids, dtype=str), types=types, sub_types=sub_types, tags=tags.astype(np.int8),
-                         sizes=sizes, states=states, z=z, valid=valid)
-    return arrays, np.where(kept, codes, -1), kept
+    tracks = AgentTracks(ids=np.asarray(ids, dtype=str), types=types, sub_types=sub_types, tags=tags.astype(np.int8),
+                         sizes=sizes, states=states, z=z, valid=valid, timestamps=np.asarray(timestamps, np.float64))
+    return tracks, np.where(kept, codes, -1), kept
+
+
+@dataclass(frozen=True)
+class FusedTracks:
+    """A fusion result (``coplan.data.fusion.fuse``) on the raw frame grid.
+
+    fused           AgentTracks [A] of the fused tracks
+    infrastructure  AgentTracks of the infrastructure's tracks (without the AV's own track)
+    provenance      [A,NF] int8 ``Provenance`` of each fused step
+    partner         [A,NF] int32 infrastructure row seen with the fused track at that step, -1 if none
+    rows            [N] fused row of each row of the fusion table (-1: outside the grid)
+    kept            [N] bool, the fusion table's row lies on the grid
+    """
+
+    fused: AgentTracks
+    infrastructure: AgentTracks
+    provenance: np.ndarray
+    partner: np.ndarray
+    rows: np.ndarray
+    kept: np.ndarray
+
+
+def window_partners(partner: np.ndarray, agents: np.ndarray, steps: np.ndarray, infra_agents: np.ndarray,
+                    num_infra: int) -> np.ndarray:
+    """A scene's ``infra_partner`` [n] int32 from the raw-grid partners ``partner`` [A,NF] (``FusedTracks``).
+
+    For each fused row of ``agents`` [n], the latest infrastructure row (of ``num_infra``) seen
+    with it over the raw frames ``steps`` [T], as an index into the scene's infrastructure
+    tracks (the rows ``infra_agents`` [m], in that order); -1 if none.
+    """
+    rows = partner[np.ix_(agents, steps)]
+    latest = np.where(rows >= 0, np.arange(len(steps))[None, :], -1).max(axis=1)
+    partner_row = np.where(latest >= 0, rows[np.arange(len(rows)), np.maximum(latest, 0)], -1)
+    local = np.full(num_infra + 1, -1, dtype=np.int32)
+    local[infra_agents] = np.arange(len(infra_agents))
+    return local[partner_row]  # partner_row -1 picks the trailing -1
+
+
+def fused_tracks(fusion: FusionResult, timestamps: np.ndarray) -> FusedTracks:
+    """The fused and infrastructure tracks of ``fusion`` on the raw frame grid ``timestamps`` [NF]."""
+    ft = fusion.table
+    frames = ft["frame"].to_numpy()
+    fused, _, kept = tracks_from_table(ft, frames, timestamps)
+    rows = index_in(fused.ids, ft["id"].to_numpy())
+    provenance = np.zeros(fused.valid.shape, np.int8)
+    provenance[rows[kept], frames[kept]] = ft["provenance"].to_numpy()[kept]
+    it = fusion.infrastructure
+    infra, _, _ = tracks_from_table(it, it["frame"].to_numpy(), timestamps)
+    partner = np.full(fused.valid.shape, -1, np.int32)
+    partner[rows[kept], frames[kept]] = index_in(infra.ids, ft["infra_id"].to_numpy())[kept]
+    return FusedTracks(fused=fused, infrastructure=infra, provenance=provenance, partner=partner, rows=rows,
+                       kept=kept)
 
 
 # ---------------------------------------------------------------------------- jumps
@@ -284,7 +306,8 @@ def _dense_lights(table: pd.DataFrame | None, t0: float, raw_dt: float, num_fram
 class FragmentArrays:
     """One fragment as dense raw-rate arrays over the observed frames ``0 .. NF-1``.
 
-    fused, vehicle, infrastructure: ``TrackArrays`` (the infrastructure without the AV's own track)
+    fused, vehicle, infrastructure: ``AgentTracks`` on the raw grid, frame f at ``t0 + f * raw_dt``
+                   (the infrastructure without the AV's own track)
     provenance     [A,NF] int8 ``Provenance`` of each fused step
     partner        [A,NF] int32 infrastructure row seen with the fused track at that step, -1 if none
     future_xy      [A,NA,2] ground-truth positions of the fused tracks over all NA frames of the
@@ -299,11 +322,11 @@ class FragmentArrays:
     city: str
     t0: float
     raw_dt: float
-    fused: TrackArrays
+    fused: AgentTracks
     provenance: np.ndarray
     partner: np.ndarray
-    vehicle: TrackArrays
-    infrastructure: TrackArrays
+    vehicle: AgentTracks
+    infrastructure: AgentTracks
     future_xy: np.ndarray | None
     future_valid: np.ndarray | None
     light_lane_ids: np.ndarray
@@ -392,16 +415,10 @@ class FragmentSamples:
         t = spec.frame
         hist = t + tc.stride * np.arange(-(tc.history_steps - 1), 1)
         stamps = arr.t0 + hist * arr.raw_dt
-        fused = arr.fused.window(spec.agents, hist, stamps)
-        infra = arr.infrastructure.window(spec.infra_agents, hist, stamps)
+        fused = arr.fused.take(spec.agents, hist, stamps)
+        infra = arr.infrastructure.take(spec.infra_agents, hist, stamps)
         provenance = np.where(fused.valid, arr.provenance[np.ix_(spec.agents, hist)], Provenance.NONE)
-        # Partner: the latest infrastructure row seen with the track, as an index into ``infra``.
-        rows = arr.partner[np.ix_(spec.agents, hist)]
-        latest = np.where(rows >= 0, np.arange(len(hist))[None, :], -1).max(axis=1)
-        partner_row = np.where(latest >= 0, rows[np.arange(len(rows)), np.maximum(latest, 0)], -1)
-        local = np.full(arr.infrastructure.ids.shape[0] + 1, -1, dtype=np.int32)
-        local[spec.infra_agents] = np.arange(len(spec.infra_agents))
-        partner = local[partner_row]  # partner_row -1 picks the trailing -1
+        partner = window_partners(arr.partner, spec.agents, hist, spec.infra_agents, arr.infrastructure.num_agents)
         future = future_valid = None
         if arr.future_xy is not None:
             f = t + tc.stride * np.arange(1, tc.future_steps + 1)
@@ -412,7 +429,7 @@ class FragmentSamples:
         tagged = (fused.tags >= Tag.TARGET_AGENT) & (fused.tags <= Tag.AGENT_5) & fused.valid[:, -1]
         scene = Scene(
             scene_id=f"{self.fragment}@{t}", city=arr.city,
-            vehicle=arr.vehicle.window(spec.vehicle_agents, hist, stamps), infrastructure=infra, fused=fused,
+            vehicle=arr.vehicle.take(spec.vehicle_agents, hist, stamps), infrastructure=infra, fused=fused,
             provenance=provenance.astype(np.int8), infra_partner=partner.astype(np.int32),
             ego_index=len(spec.agents) - 1, map=map_subset(arr.map, spec.lanes, spec.polygons),
             traffic_lights=TrafficLights(lane_ids=arr.light_lane_ids, positions=arr.light_positions,
@@ -474,18 +491,11 @@ def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = 
     fusion = fuse(vehicle, infrastructure, config=config.fusion, time=tc, t0=t0)
     num_obs = tc.observed_frames
 
-    ft = fusion.table
-    fused, _, kept = track_arrays(ft, ft["frame"].to_numpy(), num_obs)
-    codes = _index_of(fused.ids, ft["id"].to_numpy())
-    provenance = np.zeros(fused.valid.shape, np.int8)
-    provenance[codes[kept], ft["frame"].to_numpy()[kept]] = ft["provenance"].to_numpy()[kept]
-    it = fusion.infrastructure
-    infra, _, _ = track_arrays(it, it["frame"].to_numpy(), num_obs)
-    partner = np.full(fused.valid.shape, -1, np.int32)
-    partner_rows = _index_of(infra.ids, ft["infra_id"].to_numpy())
-    partner[codes[kept], ft["frame"].to_numpy()[kept]] = partner_rows[kept]
+    grid = t0 + np.arange(num_obs) * tc.raw_dt
+    views = fused_tracks(fusion, grid)
+    fused, infra = views.fused, views.infrastructure
     veh_frames = frame_index(vehicle["timestamp"].to_numpy(), t0, tc.raw_dt)
-    veh, _, _ = track_arrays(vehicle, veh_frames, num_obs)
+    veh, _, _ = tracks_from_table(vehicle, veh_frames, grid)
 
     # Ground truth from the vehicle file over all its frames, on the fused rows; jumps masked.
     num_all = int(veh_frames_all.max()) + 1
@@ -494,7 +504,8 @@ def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = 
         codes_v, uniq_v = pd.factorize(raw_vehicle["id"].to_numpy())
         unified = np.array([fusion.vehicle_id_map.get(u, "") for u in uniq_v], dtype=object)[codes_v]
         gt_table = raw_vehicle.assign(id=pd.Series(unified, index=raw_vehicle.index, dtype=object))
-        gt, gt_rows, _ = track_arrays(gt_table, veh_frames_all, num_all, ids=fused.ids)
+        gt, gt_rows, _ = tracks_from_table(gt_table, veh_frames_all, t0 + np.arange(num_all) * tc.raw_dt,
+                                           ids=fused.ids)
         future_jump = np.zeros(gt.valid.shape, dtype=bool)
         bad = ~keep_v & (gt_rows >= 0)
         future_jump[gt_rows[bad], veh_frames_all[bad]] = True
@@ -559,8 +570,8 @@ def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = 
     specs = [dataclasses.replace(s, lanes=np.searchsorted(lanes_used, s.lanes).astype(np.int32),
                                  polygons=np.searchsorted(polys_used, s.polygons).astype(np.int32)) for s in specs]
     arrays = FragmentArrays(
-        fragment=sid, city=fragment.city, t0=t0, raw_dt=tc.raw_dt, fused=fused, provenance=provenance,
-        partner=partner, vehicle=veh, infrastructure=infra, future_xy=future_xy, future_valid=future_valid,
+        fragment=sid, city=fragment.city, t0=t0, raw_dt=tc.raw_dt, fused=fused, provenance=views.provenance,
+        partner=views.partner, vehicle=veh, infrastructure=infra, future_xy=future_xy, future_valid=future_valid,
         light_lane_ids=lane_ids, light_positions=light_pos, light_colors=light_color, light_remaining=light_remain,
         map=map_subset(map_data, lanes_used, polys_used), future_jump=future_jump)
     for s in skipped:

@@ -45,13 +45,12 @@ def demo_sample(*, intentions: bool = True):
     """The demo ``Sample`` (``coplan.data.samples.Sample``) at the manifest's current frame.
 
     ``intentions``: fill ``scene.infra_prediction`` from the bundled intentions (infrastructure
-    ids mapped to fused track ids, ``coplan.sim.intentions.attach_intentions``).
+    ids mapped to fused track ids, ``coplan.data.intentions.attach_intentions``).
     """
     import dataclasses
 
     from coplan.data import TFDDataset, build_samples, segment_map
-    from coplan.sim.dataset import read_intentions
-    from coplan.sim.intentions import attach_intentions
+    from coplan.data.intentions import attach_intentions, read_intentions
 
     m = demo_manifest()
     root = demo_root()

@@ -24,6 +24,7 @@ import pandas as pd
 
 from coplan.data import TFDDataset, write_fragment
 from coplan.data.fusion import frame_index
+from coplan.data.intentions import read_intentions, write_intentions
 from coplan.types import Tag
 
 __all__ = ["trim_fragment", "build_demo"]
@@ -109,15 +110,11 @@ def build_demo(source: str | Path, scene: str, frame: int, out: str | Path = DEF
     out.mkdir(parents=True)
     write_fragment(trimmed, out)
     shutil.copytree(source / "maps", out / "maps")  # the simulator writes one map, sumo_hdmap1.json
-    blobs = {}
-    with np.load(source / "intentions" / split / f"{scene}.npz") as blob:
-        frames = sorted({int(k.split("_")[0]) for k in blob.files})
-        for f in frames:
-            ids, xy = blob[f"{f}_ids"].astype(str), blob[f"{f}_xy"]
-            keep = np.isin(ids, list(keep_i))
-            blobs[f"{f}_ids"], blobs[f"{f}_xy"] = ids[keep], xy[keep]
-    (out / "intentions" / split).mkdir(parents=True)
-    np.savez_compressed(out / "intentions" / split / f"{scene}.npz", **blobs)
+    kept = {}
+    for f, (ids, xy) in read_intentions(source, split, scene).items():
+        keep = np.isin(ids.astype(str), list(keep_i))
+        kept[f] = (ids[keep], xy[keep])
+    write_intentions(out, split, scene, kept)
     sim_meta = {}
     if (source / "simulation.json").is_file():
         meta = json.loads((source / "simulation.json").read_text())

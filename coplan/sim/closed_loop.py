@@ -75,14 +75,14 @@ from pathlib import Path
 
 import numpy as np
 
+from coplan.data.v2x import V2XLinkConfig
 from coplan.errors import ConfigError, CoplanError
 from coplan.geometry import FrenetFrame, wrap_angle
-from coplan.sim.cosim import CoSimulation, EgoSpec, PlanError
+from coplan.sim.cosim import CoSimulation, PlanError
 from coplan.sim.networks import NETWORKS, NetworkFiles, build_network
 from coplan.sim.online import OnlineConfig, OnlineContext, scene_from_observation
-from coplan.sim.traffic import DemandConfig, DriverConfig, SumoConfig, net_info
+from coplan.sim.traffic import DemandConfig, DriverConfig, EgoSpec, SumoConfig, net_info
 from coplan.sim.truth import GroundTruth
-from coplan.sim.v2x import V2XLinkConfig
 from coplan.types import AgentState, PlanState, Scene, Trajectory
 
 log = logging.getLogger(__name__)

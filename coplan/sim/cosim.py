@@ -1,7 +1,7 @@
 """The ego in SUMO: dataset mode, closed-loop co-simulation, and the reactivity measurement.
 
-**Dataset mode.** ``run_traffic(net, ..., ego=EgoSpec(...))`` adds the ego as an ordinary
-SUMO vehicle (id ``EgoSpec.id``) that SUMO drives like everyone else.
+**Dataset mode.** ``run_traffic(net, ..., ego=EgoSpec(...))`` (both in ``coplan.sim.traffic``)
+adds the ego as an ordinary SUMO vehicle (id ``EgoSpec.id``) that SUMO drives like everyone else.
 
 **Closed loop.** ``CoSimulation`` hands the ego to a callback. Each 0.1 s step the
 callback gets an ``Observation`` (SUMO time, the last ``history_frames`` frames of ground
@@ -75,18 +75,19 @@ from pathlib import Path
 
 import numpy as np
 
+from coplan.data.checks import check_seed, check_time, is_finite_number
 from coplan.errors import ConfigError, CoplanError
 from coplan.geometry import wrap_angle
 from coplan.sim.networks import NetworkFiles
-from coplan.sim.traffic import (ConflictConfig, DemandConfig, DriverConfig, NetInfo, SumoConfig, SumoSession,
-                                _check_seed, _check_time, _finite, find_conflicts, net_info, prepare_run)
+from coplan.sim.traffic import (ConflictConfig, DemandConfig, DriverConfig, EgoSpec, NetInfo, SumoConfig, SumoSession,
+                                find_conflicts, net_info, prepare_run)
 from coplan.sim.truth import GroundTruth
 from coplan.types import AgentState, PlanState
 
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "EgoSpec", "PlanError", "PlanShapeError", "NonFinitePlanError", "PlanJumpError", "PlanPlacementError",
+    "PlanError", "PlanShapeError", "NonFinitePlanError", "PlanJumpError", "PlanPlacementError",
     "Observation", "EpisodeResult", "CoSimulation", "ReactivityConfig", "ReactivityScene",
     "ReactivityReport", "measure_reactivity",
 ]
@@ -111,74 +112,6 @@ class PlanJumpError(PlanError):
 
 class PlanPlacementError(PlanError):
     """SUMO could not place the ego where the plan asks (``moveToXY`` / ``setSpeed`` raised)."""
-
-
-# --------------------------------------------------------------------------- ego
-@dataclass(frozen=True)
-class EgoSpec:
-    """The ego vehicle: route, departure and vehicle type.
-
-    ``route`` is a tuple of SUMO edge ids (checked against the net when a run starts;
-    ConfigError names the bad edge) or None for a random route between two arms, drawn
-    from the run's seed. ``depart`` is SUMO time [s]. The car-following values apply when
-    SUMO drives the ego (dataset mode, and the reactivity branches).
-    """
-
-    route: tuple[str, ...] | None = None
-    depart: float = 0.0  # [s]
-    id: str = "ego"
-    vclass: str = "passenger"
-    length: float = 4.6  # [m]
-    width: float = 1.85  # [m]
-    height: float = 1.5  # [m]
-    max_speed: float = 25.0  # [m/s]
-    accel: float = 2.6  # [m/s^2]
-    decel: float = 4.5  # [m/s^2]
-    tau: float = 1.0  # [s]
-    min_gap: float = 2.5  # [m]
-    speed_factor: float = 1.0  # [-]
-    depart_speed: str = "max"  # SUMO departSpeed ("max", "desired", "0", or a number in m/s)
-
-    def __post_init__(self):
-        if self.route is not None:
-            if isinstance(self.route, str) or not all(isinstance(e, str) and e for e in self.route):
-                raise ConfigError(f"EgoSpec.route: expected None or a tuple of edge ids, got {self.route!r}")
-            object.__setattr__(self, "route", tuple(self.route))
-            if not self.route:
-                raise ConfigError("EgoSpec.route: expected at least one edge, got an empty route")
-        if not _finite(self.depart) or self.depart < 0:
-            raise ConfigError(f"EgoSpec.depart: expected a time >= 0 s, got {self.depart!r}")
-        if not isinstance(self.id, str) or not self.id or any(c in self.id for c in " <>&\"'"):
-            raise ConfigError(f"EgoSpec.id: expected a plain non-empty string, got {self.id!r}")
-        for name in ("length", "width", "height", "max_speed", "accel", "decel", "tau", "speed_factor"):
-            v = getattr(self, name)
-            if not _finite(v) or v <= 0:
-                raise ConfigError(f"EgoSpec.{name}: expected a number > 0, got {v!r}")
-        if not _finite(self.min_gap) or self.min_gap < 0:
-            raise ConfigError(f"EgoSpec.min_gap: expected >= 0 m, got {self.min_gap!r}")
-        ds = str(self.depart_speed)
-        if ds not in ("max", "desired", "random", "avg", "last", "speedLimit"):
-            try:
-                if float(ds) < 0:
-                    raise ValueError
-            except ValueError:
-                raise ConfigError(f"EgoSpec.depart_speed: expected 'max', 'desired' or a speed >= 0 m/s, "
-                                  f"got {self.depart_speed!r}") from None
-
-    def vtype_attributes(self) -> dict[str, str]:
-        """SUMO vType attributes of the ego."""
-        return {"vClass": self.vclass, "length": f"{self.length:g}", "width": f"{self.width:g}",
-                "height": f"{self.height:g}", "maxSpeed": f"{self.max_speed:g}", "carFollowModel": "IDM",
-                "accel": f"{self.accel:g}", "decel": f"{self.decel:g}", "emergencyDecel": f"{max(9.0, self.decel):g}",
-                "tau": f"{self.tau:g}", "minGap": f"{self.min_gap:g}", "speedFactor": f"{self.speed_factor:g}",
-                "speedDev": "0", "color": "1,0,0", "guiShape": "passenger"}
-
-    def resolve_route(self, info: NetInfo, rng: np.random.Generator) -> tuple[str, ...]:
-        """The given route checked against the net, or a random arm-to-arm route."""
-        if self.route is not None:
-            return info.check_route(self.route, "EgoSpec.route")
-        routes = [r for arm in sorted(info.vehicle_routes) for r, _turn in info.vehicle_routes[arm]]
-        return routes[int(rng.integers(len(routes)))]
 
 
 # --------------------------------------------------------------------- observation
@@ -281,16 +214,16 @@ class CoSimulation:
         if mode not in _MODES:
             raise ConfigError(f"mode: expected one of {_MODES}, got {mode!r}")
         self.mode = mode
-        if not _finite(plan_dt) or plan_dt <= 0:
+        if not is_finite_number(plan_dt) or plan_dt <= 0:
             raise ConfigError(f"plan_dt: expected a step > 0 s, got {plan_dt!r}")
         self.plan_dt = float(plan_dt)
         if not isinstance(history_frames, int) or history_frames < 1:
             raise ConfigError(f"history_frames: expected an int >= 1, got {history_frames!r}")
         self.history_frames = history_frames
-        if not _finite(max_step_displacement) or max_step_displacement <= 0:
+        if not is_finite_number(max_step_displacement) or max_step_displacement <= 0:
             raise ConfigError(f"max_step_displacement: expected > 0 m, got {max_step_displacement!r}")
         self.max_step_displacement = float(max_step_displacement)
-        self.max_duration = _check_time("max_duration", max_duration, allow_zero=False)
+        self.max_duration = check_time("max_duration", max_duration, allow_zero=False)
         if keep_route not in (0, 1, 2, 3, 4, 5, 6, 7):
             raise ConfigError(f"keep_route: expected moveToXY keepRoute bits 0..7, got {keep_route!r}")
         self.keep_route = keep_route
@@ -344,8 +277,8 @@ class CoSimulation:
         self.close()
         if not isinstance(ego, EgoSpec):
             raise ConfigError(f"ego: expected an EgoSpec, got {type(ego).__name__}")
-        seed = _check_seed(seed)
-        warmup = _check_time("warmup", warmup, allow_zero=True)
+        seed = check_seed(seed)
+        warmup = check_time("warmup", warmup, allow_zero=True)
         self._folder = Path(tempfile.mkdtemp(prefix="coplan-cosim-"))
         routes, kinds, sizes, _ = prepare_run(self.net, max(warmup, ego.depart) + self.max_duration,
                                               demand=self.demand, drivers=self.drivers, seed=seed, warmup=0.0,
@@ -494,7 +427,7 @@ class CoSimulation:
         A rejected plan (``PlanError``) ends the episode as failed; so does an exception
         raised by the callback itself when ``catch_callback_errors`` (it is logged).
         """
-        duration = _check_time("duration", duration, allow_zero=False)
+        duration = check_time("duration", duration, allow_zero=False)
         if duration > self.max_duration + 1e-9:
             raise ConfigError(f"duration: expected <= max_duration={self.max_duration} s, got {duration}")
         n = int(round(duration / self.sumo.step_length))
@@ -554,17 +487,17 @@ class ReactivityConfig:
     def __post_init__(self):
         for name in ("horizon", "threshold", "yield_decel", "max_decel", "max_search", "min_speed"):
             v = getattr(self, name)
-            if not _finite(v) or v <= 0:
+            if not is_finite_number(v) or v <= 0:
                 raise ConfigError(f"ReactivityConfig.{name}: expected > 0, got {v!r}")
         for name in ("lookahead", "warmup", "stop_margin", "depart_spread", "foe_distance"):
             v = getattr(self, name)
-            if not _finite(v) or v < 0:
+            if not is_finite_number(v) or v < 0:
                 raise ConfigError(f"ReactivityConfig.{name}: expected >= 0, got {v!r}")
         if self.branching not in ("auto", "state", "replay"):
             raise ConfigError(f"ReactivityConfig.branching: expected 'auto', 'state' or 'replay', "
                               f"got {self.branching!r}")
         lo, hi = self.approach
-        if not (_finite(lo) and _finite(hi) and self.stop_margin < lo < hi):
+        if not (is_finite_number(lo) and is_finite_number(hi) and self.stop_margin < lo < hi):
             raise ConfigError(f"ReactivityConfig.approach: expected stop_margin < min < max [m], got {self.approach!r}")
 
 
@@ -764,7 +697,7 @@ def measure_reactivity(net: NetworkFiles | str | Path, seeds: Iterable[int], *,
     info = net_info(net)
     scenes = []
     for seed in seeds:
-        seed = _check_seed(seed)
+        seed = check_seed(seed)
         spec = None
         if ego is not None:
             u = float(np.random.default_rng(np.random.SeedSequence([seed, 0xE90])).uniform())

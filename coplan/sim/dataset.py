@@ -21,7 +21,8 @@ the real dataset:
   agent id, ``from_side`` 1 (vehicle) / 2 (infrastructure only) and both sides' ids.
 * **intentions**: for each current frame 30..49, the infrastructure's view of the
   others' futures: their ground-truth futures at 5 Hz, noised (``intentions_from_truth``),
-  named by infrastructure sensor ids, never including the TARGET_AGENT or the AV.
+  named by infrastructure sensor ids, never including the TARGET_AGENT or the AV
+  (stored and read back by ``coplan.data.intentions``).
 
 Runs are split by run, so validation scenes come from other seeds than training scenes.
 Everything is deterministic per ``seed``.
@@ -39,12 +40,14 @@ import numpy as np
 import pandas as pd
 
 from coplan.config import TimeConfig
+from coplan.data.intentions import write_intentions
 from coplan.data.schema import TRAFFIC_LIGHT_COLUMNS
 from coplan.data.tfd import Fragment, as_traffic_light_table, as_trajectory_table, write_fragment
+from coplan.data.v2x import V2XLinkConfig, apply_link
 from coplan.errors import ConfigError
+from coplan.sim.intentions import intentions_from_truth
 from coplan.sim.sensors import InfrastructureSensorConfig, VehicleSensorConfig, infrastructure_view, vehicle_view
 from coplan.sim.traffic import DemandConfig, DriverConfig, cut_scenes, net_info, record_traffic
-from coplan.sim.v2x import V2XLinkConfig, apply_link, intentions_from_truth
 from coplan.types import LightColor, Tag
 
 log = logging.getLogger(__name__)
@@ -108,8 +111,12 @@ def _split_of(run: int, runs: int, val_fraction: float) -> str:
     return "val" if run % k == k - 1 else "train"
 
 
-def _lights_table(record_lights, start: int, stop: int, lane_end: dict[str, tuple[float, float, str]]) -> pd.DataFrame:
-    """TFD traffic-light rows (one per controlled incoming lane and frame) for frames start..stop-1."""
+def traffic_light_table(record_lights, start: int, stop: int,
+                        lane_end: dict[str, tuple[float, float, str]]) -> pd.DataFrame:
+    """TFD traffic-light rows (one per controlled incoming lane and frame) for frames start..stop-1.
+
+    ``record_lights``: the run's ``LightStates``; ``lane_end``: the signal heads (``lane_ends``).
+    """
     lights = record_lights.window(start, stop)
     lanes = lights.lanes
     keep = np.array([lane in lane_end for lane in lanes], dtype=bool)
@@ -167,7 +174,7 @@ def _cooperative_table(truth, vdet, rdet, tags: dict[str, Tag]) -> pd.DataFrame:
     return as_trajectory_table(frame, cooperative=True)  # in the schema's column order
 
 
-def _lane_ends(hdmap) -> dict[str, tuple[float, float, str]]:
+def lane_ends(hdmap) -> dict[str, tuple[float, float, str]]:
     """Incoming-lane id -> (x, y of its end, compass direction of travel)."""
     out = {}
     for lane in hdmap.lanes.values():
@@ -204,19 +211,16 @@ def _run_worker(args: tuple) -> dict:
         infrastructure = rdet.to_table(w, None, CITY, INTERSECT_ID, t_offset=INFRA_CLOCK_OFFSET)
         fragment = Fragment(scene_id=scene_id, split=split, vehicle=vehicle, infrastructure=infrastructure,
                             cooperative=_cooperative_table(w, vdet, rdet, cut.tags),
-                            traffic_lights=_lights_table(record.lights, cut.start, cut.start + n, lane_end))
+                            traffic_lights=traffic_light_table(record.lights, cut.start, cut.start + n, lane_end))
         write_fragment(fragment, out)
         # The infrastructure's intentions of the others at each current frame (never the target or the AV).
         exclude = {cut.ego_id} | {i for i, tag in cut.tags.items() if tag == Tag.TARGET_AGENT}
-        blobs = {}
+        intentions = {}
         for f in tc.current_frames:
             pred = intentions_from_truth(w, f, tc.future_steps, tc.stride, config.intention_noise, rng,
                                          exclude=exclude, detections=rdet)
-            blobs[f"{f}_ids"] = pred.agent_ids.astype(str)
-            blobs[f"{f}_xy"] = pred.trajectories[:, 0].astype(np.float32)
-        path = Path(out) / "intentions" / split / f"{scene_id}.npz"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(path, **blobs)
+            intentions[f] = (pred.agent_ids, pred.trajectories[:, 0])
+        write_intentions(out, split, scene_id, intentions)
         speed = np.linalg.norm(w.states[..., 3:5], axis=-1)
         ok = w.present
         facts["speeds"] += speed[ok][:: max(1, ok.sum() // 200)].tolist()
@@ -226,14 +230,6 @@ def _run_worker(args: tuple) -> dict:
         facts["scenes"].append({"id": scene_id, "ego": cut.ego_id, "target": cut.target_id,
                                 "agents": int(w.num_agents), **{k2: v for k2, v in cut.info.items()}})
     return facts
-
-
-def read_intentions(root: str | Path, split: str, scene_id: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """The stored intentions of one scene: current raw frame -> (infrastructure ids [A], xy [A,25,2])."""
-    path = Path(root) / "intentions" / split / f"{scene_id}.npz"
-    with np.load(path) as blob:
-        frames = sorted({int(k.split("_")[0]) for k in blob.files})
-        return {f: (blob[f"{f}_ids"], blob[f"{f}_xy"].astype(np.float64)) for f in frames}
 
 
 def simulate_dataset(out: str | Path, scenes: int, *, seed: int = 0, config: SimDatasetConfig = SimDatasetConfig(),
@@ -266,7 +262,7 @@ def simulate_dataset(out: str | Path, scenes: int, *, seed: int = 0, config: Sim
     junctions = net_info(files.net_path).junctions
     centre = np.mean([poly.mean(axis=0) for poly in junctions.values()], axis=0) if junctions \
         else np.mean(np.concatenate([lane.centerline for lane in hdmap.lanes.values()]), axis=0)
-    lane_end = _lane_ends(hdmap)
+    lane_end = lane_ends(hdmap)
     runs = math.ceil(scenes / config.scenes_per_run)
     seeds = np.random.SeedSequence(seed).generate_state(runs, dtype=np.uint32)
     jobs = [(r, int(seeds[r]), _split_of(r, runs, config.val_fraction), str(out), config, str(files.net_path),

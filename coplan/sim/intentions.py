@@ -1,127 +1,93 @@
-"""What the infrastructure shares, attached to a scene (``attach_intentions``) or taken out of it
-(``vehicle_only``).
+"""The infrastructure's intentions of the others, made from the simulator's ground truth.
 
-The simulator stores, next to each TFD fragment, the infrastructure's intentions of the
-others at every current frame (``coplan.sim.dataset.read_intentions``): future positions
-named by the *infrastructure sensor's* track ids. The predictor's graph builder reads
-``scene.infra_prediction`` by *fused* track id, so the ids go through the scene's fusion:
-infrastructure id -> row of ``scene.infrastructure`` -> the fused track whose
-``scene.infra_partner`` is that row (an infrastructure-only fused track may also carry the
-infrastructure id itself)::
+``intentions_from_truth`` is the infrastructure's view of the others' futures "at first"
+(issue 3, item 7): each agent's ground-truth future with noise, as a one-mode
+``Prediction``; the infrastructure-only Co-MTP later replaces it through the same
+``Scene.infra_prediction`` field. ``coplan.data.v2x.apply_link_to_prediction`` puts it
+through the V2X link, ``coplan.data.intentions`` stores it and attaches it to a scene::
 
-    from coplan.sim.dataset import read_intentions
-    from coplan.sim.intentions import attach_intentions
-    ids, xy = read_intentions(root, split, fragment_id)[sample.frame]
-    scene = attach_intentions(sample.scene, ids, xy)          # scene.infra_prediction: [A',1,25,2]
-    alone = vehicle_only(scene)                                # what the vehicle knows without V2X
+    n = round(link.delay / truth.dt)                      # prediction made at t - delay
+    pred = intentions_from_truth(truth, frame - n, 25, 2, 1.0, rng, exclude={target_id})
+    received = apply_link_to_prediction(pred, link, rng)  # stamped t, positions noised
 """
 from __future__ import annotations
 
-import dataclasses
-import logging
+import math
+from typing import Iterable
 
 import numpy as np
 
-from coplan.errors import ShapeError
-from coplan.types import AgentTracks, Prediction, Provenance, Scene
+from coplan.data.checks import check_number, check_rng
+from coplan.errors import ConfigError, ShapeError
+from coplan.geometry import hold_last_valid
+from coplan.sim.sensors import Detections
+from coplan.sim.truth import GroundTruth
+from coplan.types import AgentState, Prediction
 
-log = logging.getLogger(__name__)
-
-__all__ = ["attach_intentions", "fused_rows_of_infra_ids", "vehicle_only"]
-
-
-def fused_rows_of_infra_ids(scene: Scene, infra_ids: np.ndarray) -> np.ndarray:
-    """[A'] int64 row of ``scene.fused`` for each infrastructure sensor id (-1 when none).
-
-    A fused track is found through ``scene.infra_partner`` (fused row -> infrastructure row);
-    failing that, a fused track carrying the infrastructure id itself. The ego's row is never
-    returned (-1), and each fused row is used at most once (the first id wins).
-    """
-    infra_ids = np.asarray(infra_ids).astype(str)
-    infra_row = {str(i): r for r, i in enumerate(scene.infrastructure.ids.tolist())}
-    fused_of_infra: dict[int, int] = {}
-    for a, r in enumerate(scene.infra_partner.tolist()):
-        if r >= 0 and r not in fused_of_infra:
-            fused_of_infra[r] = a
-    fused_row = {str(i): a for a, i in enumerate(scene.fused.ids.tolist())}
-    out = np.full(len(infra_ids), -1, np.int64)
-    used: set[int] = set()
-    for k, rid in enumerate(infra_ids.tolist()):
-        a = fused_of_infra.get(infra_row.get(rid, -1), fused_row.get(rid, -1))
-        if a < 0 or a == scene.ego_index or a in used:
-            continue
-        out[k] = a
-        used.add(a)
-    return out
+__all__ = ["intentions_from_truth"]
 
 
-def attach_intentions(scene: Scene, infra_ids: np.ndarray, xy: np.ndarray, dt: float = 0.2,
-                      t0: float | None = None) -> Scene:
-    """``scene`` with ``infra_prediction`` filled from the infrastructure's intentions.
+def intentions_from_truth(truth: GroundTruth, frame: int, horizon_steps: int, step: int, noise: float,
+                          rng: np.random.Generator, exclude: Iterable[str] = (), *,
+                          detections: Detections | None = None) -> Prediction:
+    """The infrastructure's intentions of the others: their ground-truth futures, noised.
 
     Args:
-        scene:     the scene (``scene.infrastructure``, ``scene.infra_partner`` give the fusion).
-        infra_ids: [A'] infrastructure sensor track ids of the intentions.
-        xy:        [A',F,2] (or [A',K,F,2] with equal-probability modes) future positions [m],
-                   global frame, step ``dt`` after ``t0``.
-        dt:        [s] step of the intentions.
-        t0:        [s] the time the intentions start from; default the scene's current time.
+        truth:         the run.
+        frame:         the current frame (the prediction's ``t0 = truth.timestamps[frame]``).
+        horizon_steps: future points F (25 for 5 s at 5 Hz).
+        step:          raw frames per point (2 at 10 Hz -> 5 Hz): point i is frame ``frame + step*(i+1)``.
+        noise:         [m] std (per axis) of the error at the last point. The error is a random
+                       walk along the horizon (independent Gaussian increments of std
+                       ``noise / sqrt(F)``), so its std grows like ``noise * sqrt((i+1)/F)`` and the
+                       predicted path stays smooth rather than jittering.
+        rng:           draws one [A,F,2] block of increments.
+        exclude:       true ids left out: the target agents (their future must never leak into
+                       an input), and the ego when its own future is the plan being evaluated.
+        detections:    when given (the infrastructure's ``Detections``), only agents it has a row
+                       for captured at ``frame`` are predicted, named by their sensor id there;
+                       otherwise every agent present at ``frame``, named by its true id.
     Returns:
-        A new ``Scene`` whose ``infra_prediction`` is a ``Prediction`` [A'',K,F,2] over the fused
-        tracks the ids map to (ids with no fused track, and the ego, are left out; logged at
-        debug level), ``agent_ids`` = fused ids. No intention maps: ``infra_prediction`` is None.
-    Raises:
-        ShapeError: ``xy`` is not [A',F,2] / [A',K,F,2] matching ``infra_ids``, or not finite.
+        ``Prediction`` with trajectories [A,1,F,2], probabilities 1, dt = ``step * truth.dt``.
+        Where an agent's future leaves the truth (it left the simulation, or the run ends),
+        the points continue at constant velocity from its last known state.
     """
-    infra_ids = np.asarray(infra_ids).astype(str)
-    xy = np.asarray(xy, dtype=np.float64)
-    if xy.ndim == 3:
-        xy = xy[:, None]
-    if xy.ndim != 4 or xy.shape[-1] != 2 or xy.shape[0] != len(infra_ids):
-        raise ShapeError(f"attach_intentions: xy must be [A',F,2] or [A',K,F,2] with A'={len(infra_ids)}, "
-                         f"got shape {xy.shape}")
-    if not np.all(np.isfinite(xy)):
-        raise ShapeError(f"attach_intentions: xy of scene {scene.scene_id} holds non-finite values")
-    rows = fused_rows_of_infra_ids(scene, infra_ids)
-    keep = rows >= 0
-    if (~keep).any():
-        log.debug("scene %s: %d of %d intentions have no fused track, left out", scene.scene_id,
-                  int((~keep).sum()), len(rows))
-    if not keep.any():
-        return dataclasses.replace(scene, infra_prediction=None)
-    k = xy.shape[1]
-    pred = Prediction(trajectories=xy[keep], probabilities=np.full((int(keep.sum()), k), 1.0 / k),
-                      agent_ids=scene.fused.ids[rows[keep]], dt=float(dt),
-                      t0=scene.timestamp if t0 is None else float(t0))
-    return dataclasses.replace(scene, infra_prediction=pred.validate(f"Scene {scene.scene_id}.infra_prediction"))
-
-
-def vehicle_only(scene: Scene) -> Scene:
-    """``scene`` as the vehicle alone knows it: no V2X.
-
-    Fused tracks keep only the steps the vehicle observed (provenance VEHICLE or BOTH, which
-    become VEHICLE); tracks the vehicle never observed in the history are dropped, as are the
-    infrastructure tracks, the infrastructure partners and ``infra_prediction``. Targets the
-    vehicle never saw are dropped from ``target_indices``; ``future`` keeps the kept rows (the
-    ground truth is not a sensor view). Shapes as in ``Scene`` with A' <= A agents.
-    """
-    prov = scene.provenance
-    seen = (prov == Provenance.VEHICLE) | (prov == Provenance.BOTH)  # [A,T]
-    keep = seen.any(axis=1)
-    keep[scene.ego_index] = True
-    rows = np.flatnonzero(keep)
-    new_index = np.full(scene.fused.num_agents, -1, np.int64)
-    new_index[rows] = np.arange(len(rows))
-    fused = scene.fused.select(rows)
-    valid = seen[rows] | (rows == scene.ego_index)[:, None] & fused.valid
-    fused = dataclasses.replace(fused, valid=valid, states=np.where(valid[..., None], fused.states, 0.0),
-                                z=np.where(valid, fused.z, 0.0))
-    provenance = np.where(valid, Provenance.VEHICLE, Provenance.NONE).astype(np.int8)
-    targets = new_index[scene.target_indices]
-    return dataclasses.replace(
-        scene, fused=fused, provenance=provenance, infra_partner=np.full(len(rows), -1, np.int32),
-        infrastructure=AgentTracks.empty(scene.fused.timestamps), ego_index=int(new_index[scene.ego_index]),
-        target_indices=targets[targets >= 0].astype(np.int32),
-        future=None if scene.future is None else scene.future[rows],
-        future_valid=None if scene.future_valid is None else scene.future_valid[rows],
-        infra_prediction=None).validate()
+    rng = check_rng(rng)
+    t = truth.num_frames
+    if isinstance(frame, bool) or not isinstance(frame, (int, np.integer)) or not 0 <= frame < t:
+        raise ConfigError(f"frame must be an integer in [0, {t}), got {frame!r}")
+    check_number("intentions_from_truth", "horizon_steps", horizon_steps, 1, math.inf, integer=True, hi_open=True)
+    check_number("intentions_from_truth", "step", step, 1, math.inf, integer=True, hi_open=True)
+    check_number("intentions_from_truth", "noise", noise, 0.0, math.inf, hi_open=True)
+    if isinstance(exclude, str):
+        raise ConfigError(f"exclude must be a collection of ids, got the string {exclude!r}")
+    excluded = set(exclude)
+    frame, h, step = int(frame), int(horizon_steps), int(step)
+    present = truth.present[:, frame] & ~np.isin(truth.ids, list(excluded))
+    names: dict[int, str] = {}
+    if detections is not None:
+        if detections.num_agents != truth.num_agents or detections.num_frames != t:
+            raise ShapeError(f"detections cover {detections.num_agents} agents x {detections.num_frames} frames, "
+                             f"the truth {truth.num_agents} x {t}")
+        rows = np.flatnonzero(detections.capture_frame == frame)
+        names = {int(a): str(s) for a, s in zip(detections.agent[rows], detections.sensor_id[rows])}
+        tracked = np.zeros(truth.num_agents, dtype=bool)
+        tracked[list(names)] = True
+        present &= tracked
+    agents = np.flatnonzero(present)
+    a = agents.size
+    frames = frame + step * np.arange(0, h + 1)  # [H+1] current frame first
+    inside = frames < t
+    clipped = np.minimum(frames, t - 1)
+    known = truth.present[agents][:, clipped] & inside[None, :]  # [A,H+1]; the current frame is known
+    src = hold_last_valid(np.broadcast_to(frames, known.shape), known).astype(np.int64)  # last known frame
+    s = truth.states[agents[:, None], src]  # [A,H+1,5]
+    gap = ((frames[None, :] - src) * truth.dt)[..., None]  # [s] since the last known frame
+    xy = s[..., AgentState.X:AgentState.Y + 1] + gap * s[..., AgentState.VX:AgentState.VY + 1]
+    walk = np.cumsum(rng.standard_normal((a, h, 2)) * (float(noise) / math.sqrt(h)), axis=1)
+    traj = (xy[:, 1:] + walk)[:, None]  # [A,1,F,2]
+    ids = [names[i] if detections is not None else str(truth.ids[i]) for i in agents.tolist()]
+    return Prediction(trajectories=traj, probabilities=np.ones((a, 1)),
+                      agent_ids=np.array(ids, dtype=str) if ids else np.zeros(0, dtype="<U1"),
+                      dt=step * float(truth.dt), t0=float(truth.timestamps[frame])).validate(
+                          "intentions_from_truth")

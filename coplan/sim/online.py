@@ -24,7 +24,7 @@ same truth, config and seed give the same scene):
    occlusion; its own rows exact, tag AV).
 3. **Fragment**: both views as TFD trajectory tables (``Detections.to_table``; the
    roadside clock offset ``INFRA_CLOCK_OFFSET``) and the signal heads' table
-   (``coplan.sim.dataset._lights_table``), the same writer code as the dataset.
+   (``coplan.sim.dataset.traffic_light_table``), the same writer code as the dataset.
 4. **Sample**: ``coplan.data.samples.build_samples`` on that fragment with a time base
    whose only current frame is the last window frame (``OnlineConfig.time_config``: the
    16 x 0.2 s history, the fusion run on the window only, the map crop around the ego);
@@ -36,7 +36,7 @@ same truth, config and seed give the same scene):
    ``now - delay`` for the agents whose infrastructure row captured then has arrived, put
    through the link (``apply_link_to_prediction``: stamped with the arrival time, position
    noise; a lost message, probability ``packet_loss``, gives no intentions) and renamed to
-   the scene's FUSED track ids (``coplan.sim.intentions.attach_intentions``: the fused track
+   the scene's FUSED track ids (``coplan.data.intentions.attach_intentions``: the fused track
    stitched with the infrastructure track; unmatched ones are left out, as is the ego).
    The future comes from a ``GroundTruth`` that extends past now (``future_truth``; the
    closed loop gets it from a SUMO look-ahead, ``coplan.sim.closed_loop``).
@@ -61,17 +61,19 @@ import numpy as np
 import pandas as pd
 
 from coplan.config import MapConfig, SampleConfig, TimeConfig
+from coplan.data.checks import check_rng
+from coplan.data.intentions import attach_intentions
 from coplan.data.samples import build_samples
 from coplan.data.schema import TRAJECTORY_COLUMNS
 from coplan.data.tfd import Fragment, as_trajectory_table
+from coplan.data.v2x import V2XLinkConfig, apply_link, apply_link_to_prediction
 from coplan.errors import ConfigError, CoplanError, ShapeError
-from coplan.sim.dataset import CITY, INFRA_CLOCK_OFFSET, INTERSECT_ID, _lane_ends, _lights_table
-from coplan.sim.intentions import attach_intentions
-from coplan.sim.sensors import (Detections, InfrastructureSensorConfig, VehicleSensorConfig, _check_rng,
+from coplan.sim.dataset import CITY, INFRA_CLOCK_OFFSET, INTERSECT_ID, lane_ends, traffic_light_table
+from coplan.sim.intentions import intentions_from_truth
+from coplan.sim.sensors import (Detections, InfrastructureSensorConfig, VehicleSensorConfig,
                                 infrastructure_view, vehicle_view)
 from coplan.sim.traffic import LightStates
 from coplan.sim.truth import GroundTruth
-from coplan.sim.v2x import V2XLinkConfig, apply_link, apply_link_to_prediction, intentions_from_truth
 from coplan.types import MapData, Scene, V2XMeta
 
 log = logging.getLogger(__name__)
@@ -175,7 +177,7 @@ class OnlineContext:
         else:
             centre = np.mean(np.concatenate([lane.centerline for lane in hdmap.lanes.values()]), axis=0)
         return cls(map=segment_map(hdmap, map_config), buildings=buildings,
-                   infra_position=np.asarray(centre, dtype=np.float64), lane_end=_lane_ends(hdmap))
+                   infra_position=np.asarray(centre, dtype=np.float64), lane_end=lane_ends(hdmap))
 
 
 def _empty_trajectory_table() -> pd.DataFrame:
@@ -235,7 +237,7 @@ def scene_from_truth(history: GroundTruth, lights: LightStates, context: OnlineC
         ShapeError: lights not on the truth's frames, a ``future_truth`` without the capture frame.
         CoplanError: the ego is not in ``history`` at its last frame.
     """
-    rng = _check_rng(rng)
+    rng = check_rng(rng)
     if not isinstance(history, GroundTruth):
         raise ShapeError(f"history: expected a GroundTruth, got {type(history).__name__}")
     if not isinstance(link, V2XLinkConfig):
@@ -273,7 +275,7 @@ def scene_from_truth(history: GroundTruth, lights: LightStates, context: OnlineC
     sid = scene_id or f"online@{now:.1f}"
     fragment = Fragment(scene_id=sid, split="online", vehicle=vdet.to_table(window, tags, CITY, INTERSECT_ID),
                         infrastructure=infra_table,
-                        traffic_lights=_lights_table(lights, start, t, context.lane_end))
+                        traffic_lights=traffic_light_table(lights, start, t, context.lane_end))
     # 4. the data path's sample at the window's last frame
     samples = build_samples(fragment, context.map, dataclasses.replace(config.sample, time=tc),
                             require_target=False, require_agents=False, t0=float(window.timestamps[0]))

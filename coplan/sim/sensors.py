@@ -3,7 +3,9 @@
 Pure numpy, independent of SUMO: the input is a ``coplan.sim.truth.GroundTruth`` (what
 really happened) and a list of building footprints; the output is ``Detections``, one row
 per detected object per frame, which ``Detections.to_table`` turns into a V2X-Seq TFD
-trajectory table (``coplan.data.schema``).
+trajectory table (``coplan.data.schema``). What the infrastructure shares goes through the
+V2X link as ``Detections`` (``coplan.data.v2x.apply_link``, which calls
+``Detections.through_link``) or as a table.
 
 Two sensors::
 
@@ -67,6 +69,8 @@ from typing import ClassVar, Sequence
 import numpy as np
 import pandas as pd
 
+from coplan.data.checks import check_number, check_rng, wrap_exact
+from coplan.data.v2x import V2XLinkConfig
 from coplan.errors import ConfigError, ShapeError
 from coplan.geometry import box_corners, wrap_angle
 from coplan.sim.truth import GroundTruth
@@ -96,18 +100,6 @@ class DetectionStatus(IntEnum):
 
 
 # ------------------------------------------------------------------------------ configs
-def _check_number(cls: str, name: str, value, lo: float, hi: float, *, lo_open: bool = False,
-                  hi_open: bool = False, integer: bool = False) -> None:
-    ok_type = isinstance(value, (int, np.integer)) if integer else isinstance(value, (int, float, np.number))
-    if isinstance(value, bool) or not ok_type:
-        kind = "an integer" if integer else "a number"
-        raise ConfigError(f"{cls}.{name} must be {kind}, got {value!r}")
-    v = float(value)
-    if math.isnan(v) or (v <= lo if lo_open else v < lo) or (v >= hi if hi_open else v > hi):
-        lb, rb = ("(" if lo_open else "["), (")" if hi_open else "]")
-        raise ConfigError(f"{cls}.{name} must be in {lb}{lo}, {hi}{rb}, got {value!r}")
-
-
 @dataclass(frozen=True)
 class SensorConfig:
     """Fields shared by both sensors (see the module docstring for the model)."""
@@ -134,20 +126,20 @@ class SensorConfig:
 
     def __post_init__(self):
         c = type(self).__name__
-        _check_number(c, "max_range", self.max_range, 0.0, math.inf, lo_open=True, hi_open=True)
-        _check_number(c, "fov", self.fov, 0.0, 2.0 * math.pi, lo_open=True)
-        _check_number(c, "mount_height", self.mount_height, 0.0, math.inf, hi_open=True)
+        check_number(c, "max_range", self.max_range, 0.0, math.inf, lo_open=True, hi_open=True)
+        check_number(c, "fov", self.fov, 0.0, 2.0 * math.pi, lo_open=True)
+        check_number(c, "mount_height", self.mount_height, 0.0, math.inf, hi_open=True)
         for name in ("position_noise", "heading_noise", "velocity_noise", "size_noise"):
-            _check_number(c, name, getattr(self, name), 0.0, math.inf, hi_open=True)
+            check_number(c, name, getattr(self, name), 0.0, math.inf, hi_open=True)
         for name in ("miss_probability", "frame_drop_probability", "track_break_probability",
                      "min_visible_fraction", "target_height_fraction"):
-            _check_number(c, name, getattr(self, name), 0.0, 1.0)
-        _check_number(c, "max_gap_frames", self.max_gap_frames, 0, math.inf, integer=True)
-        _check_number(c, "samples_per_edge", self.samples_per_edge, 1, 64, integer=True)
-        _check_number(c, "building_height", self.building_height, 0.0, math.inf, lo_open=True)
+            check_number(c, name, getattr(self, name), 0.0, 1.0)
+        check_number(c, "max_gap_frames", self.max_gap_frames, 0, math.inf, integer=True)
+        check_number(c, "samples_per_edge", self.samples_per_edge, 1, 64, integer=True)
+        check_number(c, "building_height", self.building_height, 0.0, math.inf, lo_open=True)
         if not isinstance(self.road_users_occlude, bool):
             raise ConfigError(f"{c}.road_users_occlude must be a bool, got {self.road_users_occlude!r}")
-        _check_number(c, "id_base", self.id_base, 1, math.inf, integer=True, hi_open=True)
+        check_number(c, "id_base", self.id_base, 1, math.inf, integer=True, hi_open=True)
         digits = str(int(self.id_base))
         if len(digits) < 2 or digits[0] == "0" or set(digits[1:]) != {"0"}:
             raise ConfigError(f"{c}.id_base must be one non-zero digit followed by zeros (e.g. 100000), "
@@ -198,7 +190,7 @@ class InfrastructureSensorConfig(SensorConfig):
             if p is None or p.shape != (2,) or not np.isfinite(p).all():
                 raise ConfigError(f"{c}.position must be None or finite [x, y], got {self.position!r}")
             object.__setattr__(self, "position", (float(p[0]), float(p[1])))
-        _check_number(c, "fov_heading", self.fov_heading, -math.inf, math.inf, lo_open=True, hi_open=True)
+        check_number(c, "fov_heading", self.fov_heading, -math.inf, math.inf, lo_open=True, hi_open=True)
 
 
 def _is_numeric_seq(value) -> bool:
@@ -664,6 +656,49 @@ class Detections:
             observer_xy=None if self.observer_xy is None else self.observer_xy[start:stop],
             observer_index=obs_index if obs_index is None or obs_index >= 0 else None)
 
+    def through_link(self, config: V2XLinkConfig, rng: np.random.Generator, dt: float | None = None) -> "Detections":
+        """These detections (an infrastructure view) as the vehicle receives them over the V2X link.
+
+        The model is ``coplan.data.v2x``'s (call it through ``apply_link``): the delay shifts rows
+        by whole frames of ``dt`` (default ``self.dt``; ConfigError otherwise), ``capture_frame``
+        keeps when each row was captured, ``status`` and ``visible`` move with the content
+        (frames before the first arrival read ``DROPPED``, lost messages too). ``rng`` draws one
+        loss draw per captured frame, then the noise of the kept rows.
+        """
+        self.validate("apply_link: detections")
+        shift = config.delay_steps(self.dt if dt is None else dt)
+        t = self.num_frames
+        lost = rng.random(t) < config.packet_loss  # [T] one draw per captured frame
+        keep = ~lost[self.capture_frame]
+        states = self.states[keep].copy()
+        n = states.shape[0]
+        noise = rng.standard_normal((n, 5))
+        states[:, AgentState.X] += config.position_noise * noise[:, 0]
+        states[:, AgentState.Y] += config.position_noise * noise[:, 1]
+        states[:, AgentState.HEADING] = wrap_exact(states[:, AgentState.HEADING] + config.heading_noise * noise[:, 2])
+        states[:, AgentState.VX] += config.velocity_noise * noise[:, 3]
+        states[:, AgentState.VY] += config.velocity_noise * noise[:, 4]
+        frame = self.frame[keep] + shift
+        arrived = frame < t
+        status = self.status.copy()
+        lost_rows = np.zeros(status.shape, dtype=bool)
+        lost_rows[self.agent[~keep], self.frame[~keep]] = True
+        status[lost_rows] = DetectionStatus.DROPPED
+        visible = self.visible
+        if shift:
+            shift = min(shift, t)
+            head = np.where(self.status[:, :shift] == DetectionStatus.ABSENT, DetectionStatus.ABSENT,
+                            DetectionStatus.DROPPED).astype(np.int8)
+            status = np.concatenate([head, status[:, :t - shift]], axis=1)
+            visible = np.concatenate([np.full((self.num_agents, shift), np.nan), visible[:, :t - shift]], axis=1)
+        ids = self.sensor_id[keep][arrived]
+        logger.debug("V2X link: %d of %d rows lost, %d not arrived, delay %d frames", int((~keep).sum()),
+                     self.num_rows, int((~arrived).sum()), shift)
+        return dataclasses.replace(
+            self, frame=frame[arrived], agent=self.agent[keep][arrived], sensor_id=ids, states=states[arrived],
+            z=self.z[keep][arrived], sizes=self.sizes[keep][arrived], capture_frame=self.capture_frame[keep][arrived],
+            status=status, visible=visible.copy(), truth_of={s: self.truth_of[s] for s in dict.fromkeys(ids.tolist())})
+
     def to_table(self, truth: GroundTruth, tags: dict[str, Tag] | None, city: str, intersect_id: str,
                  t_offset: float = 0.0) -> pd.DataFrame:
         """A V2X-Seq trajectory table (``coplan.data.schema``) of these detections.
@@ -708,19 +743,6 @@ class Detections:
 
 
 # ------------------------------------------------------------------------------ observe
-def _wrap(a: np.ndarray) -> np.ndarray:
-    """``wrap_angle`` applied only where needed, so that wrapped angles come back bit-identical."""
-    a = np.asarray(a, dtype=np.float64)
-    return np.where((a > -np.pi) & (a <= np.pi), a, wrap_angle(a))
-
-
-def _check_rng(rng) -> np.random.Generator:
-    if not isinstance(rng, np.random.Generator):
-        raise TypeError(f"rng must be a numpy.random.Generator (np.random.default_rng(seed)), "
-                        f"got {type(rng).__name__}")
-    return rng
-
-
 def observe(truth: GroundTruth, observer: Observer, config: SensorConfig, rng: np.random.Generator,
             buildings: Sequence[np.ndarray] | np.ndarray = ()) -> Detections:
     """Run one sensor over a whole ``GroundTruth`` (see the module docstring for the model).
@@ -735,7 +757,7 @@ def observe(truth: GroundTruth, observer: Observer, config: SensorConfig, rng: n
         ``Detections`` of this view.
     """
     truth.validate("observe: truth")
-    rng = _check_rng(rng)
+    rng = check_rng(rng)
     if not isinstance(config, SensorConfig):
         raise TypeError(f"config must be a SensorConfig, got {type(config).__name__}")
     a, t = truth.num_agents, truth.num_frames
@@ -786,11 +808,12 @@ def observe(truth: GroundTruth, observer: Observer, config: SensorConfig, rng: n
     noise = rng.standard_normal((k, 8))
     states[noisy, AgentState.X] += config.position_noise * noise[:, 0]
     states[noisy, AgentState.Y] += config.position_noise * noise[:, 1]
-    states[noisy, AgentState.HEADING] = _wrap(states[noisy, AgentState.HEADING] + config.heading_noise * noise[:, 2])
+    states[noisy, AgentState.HEADING] = wrap_exact(states[noisy, AgentState.HEADING]
+                                                   + config.heading_noise * noise[:, 2])
     states[noisy, AgentState.VX] += config.velocity_noise * noise[:, 3]
     states[noisy, AgentState.VY] += config.velocity_noise * noise[:, 4]
     sizes[noisy] = np.maximum(sizes[noisy] + config.size_noise * noise[:, 5:8], _MIN_SIZE)
-    states[is_self, AgentState.HEADING] = _wrap(states[is_self, AgentState.HEADING])
+    states[is_self, AgentState.HEADING] = wrap_exact(states[is_self, AgentState.HEADING])
 
     nums = sensor_num[rows_a, rows_f]
     nums[is_self] = 0

@@ -77,24 +77,21 @@ import xml.sax.saxutils as saxutils
 from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from coplan.data.checks import check_seed, check_time, is_finite_number
 from coplan.errors import ConfigError, CoplanError
 from coplan.geometry import points_in_polygon, wrap_angle
 from coplan.sim.networks import NETWORKS, NetworkFiles, resolve_network
 from coplan.sim.truth import GroundTruth
 from coplan.types import AgentType, LightColor, SubType, Tag
 
-if TYPE_CHECKING:  # EgoSpec lives with the co-simulation; only its attributes are used here
-    from coplan.sim.cosim import EgoSpec
-
 log = logging.getLogger(__name__)
 
 __all__ = [
     "SUMO_INSTALL_HINT", "import_libsumo", "TruncNormal", "AgentClass", "AGENT_CLASSES",
-    "DemandConfig", "DriverConfig", "SumoConfig", "NetInfo", "net_info", "DemandEntry",
+    "DemandConfig", "DriverConfig", "SumoConfig", "NetInfo", "net_info", "EgoSpec", "DemandEntry",
     "build_demand", "write_routes", "LightStates", "TrafficRecord", "SumoSession",
     "prepare_run", "record_traffic", "run_traffic", "ConflictConfig", "in_junction", "path_conflict",
     "find_conflicts", "SceneCut", "cut_scenes",
@@ -122,10 +119,6 @@ def _import_sumolib():
 
 
 # ------------------------------------------------------------------ distributions
-def _finite(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-
 @dataclass(frozen=True)
 class TruncNormal:
     """Normal distribution N(mean, std^2) truncated to [low, high] (by rejection).
@@ -139,7 +132,7 @@ class TruncNormal:
     high: float = math.inf
 
     def __post_init__(self):
-        if not _finite(self.mean) or not _finite(self.std) or self.std < 0:
+        if not is_finite_number(self.mean) or not is_finite_number(self.std) or self.std < 0:
             raise ConfigError(f"TruncNormal: expected a finite mean and std >= 0, got mean={self.mean!r}, "
                               f"std={self.std!r}")
         if not (isinstance(self.low, (int, float)) and isinstance(self.high, (int, float))) \
@@ -258,15 +251,15 @@ class DemandConfig:
     def __post_init__(self):
         for name in ("vehicle_rate", "bicycle_rate", "pedestrian_rate"):
             v = getattr(self, name)
-            if not _finite(v) or v < 0 or v > 20000:
+            if not is_finite_number(v) or v < 0 or v > 20000:
                 raise ConfigError(f"DemandConfig.{name}: expected a rate in [0, 20000] per hour, got {v!r}")
         shares = self.class_shares
-        if any(not _finite(s) or s < 0 for s in shares.values()) or sum(shares.values()) <= 0:
+        if any(not is_finite_number(s) or s < 0 for s in shares.values()) or sum(shares.values()) <= 0:
             raise ConfigError(f"DemandConfig: class shares must be >= 0 and not all 0, got {shares}")
         if self.route_mode not in _ROUTE_MODES:
             raise ConfigError(f"DemandConfig.route_mode: expected one of {_ROUTE_MODES}, got {self.route_mode!r}")
         tr = tuple(self.turning_ratios)
-        if len(tr) != 3 or any(not _finite(r) or r < 0 for r in tr) or sum(tr) <= 0:
+        if len(tr) != 3 or any(not is_finite_number(r) or r < 0 for r in tr) or sum(tr) <= 0:
             raise ConfigError(f"DemandConfig.turning_ratios: expected 3 ratios (left, straight, right) "
                               f">= 0, not all 0, got {self.turning_ratios!r}")
         for name in ("walking_speed", "cycling_speed"):
@@ -327,7 +320,7 @@ class DriverConfig:
             d.check("DriverConfig", name, lo, hi, low_open=open_)
         for name in ("jm_ignore_foe_speed", "emergency_decel"):
             v = getattr(self, name)
-            if not _finite(v) or v < 0:
+            if not is_finite_number(v) or v < 0:
                 raise ConfigError(f"DriverConfig.{name}: expected a finite number >= 0, got {v!r}")
         if self.emergency_decel < self.decel.mean:
             raise ConfigError(f"DriverConfig.emergency_decel: expected >= the mean decel "
@@ -351,9 +344,9 @@ class SumoConfig:
     pedestrian_model: str = "striping"
 
     def __post_init__(self):
-        if not _finite(self.step_length) or not 0.0 < self.step_length <= 1.0:
+        if not is_finite_number(self.step_length) or not 0.0 < self.step_length <= 1.0:
             raise ConfigError(f"SumoConfig.step_length: expected a step in (0, 1] s, got {self.step_length!r}")
-        if not _finite(self.record_dt) or self.record_dt <= 0:
+        if not is_finite_number(self.record_dt) or self.record_dt <= 0:
             raise ConfigError(f"SumoConfig.record_dt: expected a period > 0 s, got {self.record_dt!r}")
         ratio = self.record_dt / self.step_length
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
@@ -362,13 +355,13 @@ class SumoConfig:
         if self.collision_action not in _COLLISION_ACTIONS:
             raise ConfigError(f"SumoConfig.collision_action: expected one of {_COLLISION_ACTIONS}, "
                               f"got {self.collision_action!r}")
-        if not _finite(self.time_to_teleport) or (self.time_to_teleport < 0 and self.time_to_teleport != -1):
+        if not is_finite_number(self.time_to_teleport) or (self.time_to_teleport < 0 and self.time_to_teleport != -1):
             raise ConfigError(f"SumoConfig.time_to_teleport: expected -1 (never) or >= 0 s, "
                               f"got {self.time_to_teleport!r}")
-        if not _finite(self.lanechange_duration) or self.lanechange_duration < 0:
+        if not is_finite_number(self.lanechange_duration) or self.lanechange_duration < 0:
             raise ConfigError(f"SumoConfig.lanechange_duration: expected >= 0 s, got {self.lanechange_duration!r}")
-        if not _finite(self.junction_blocker_timeout) or (self.junction_blocker_timeout < 0
-                                                          and self.junction_blocker_timeout != -1):
+        if not is_finite_number(self.junction_blocker_timeout) or (self.junction_blocker_timeout < 0
+                                                                   and self.junction_blocker_timeout != -1):
             raise ConfigError(f"SumoConfig.junction_blocker_timeout: expected -1 (never) or >= 0 s, "
                               f"got {self.junction_blocker_timeout!r}")
         if self.pedestrian_model not in ("striping", "nonInteracting", "jupedsim"):
@@ -597,6 +590,74 @@ def net_info(net: NetworkFiles | str | Path) -> NetInfo:
     return info
 
 
+# --------------------------------------------------------------------------- ego
+@dataclass(frozen=True)
+class EgoSpec:
+    """The ego vehicle: route, departure and vehicle type.
+
+    ``route`` is a tuple of SUMO edge ids (checked against the net when a run starts;
+    ConfigError names the bad edge) or None for a random route between two arms, drawn
+    from the run's seed. ``depart`` is SUMO time [s]. The car-following values apply when
+    SUMO drives the ego (dataset mode, and the reactivity branches).
+    """
+
+    route: tuple[str, ...] | None = None
+    depart: float = 0.0  # [s]
+    id: str = "ego"
+    vclass: str = "passenger"
+    length: float = 4.6  # [m]
+    width: float = 1.85  # [m]
+    height: float = 1.5  # [m]
+    max_speed: float = 25.0  # [m/s]
+    accel: float = 2.6  # [m/s^2]
+    decel: float = 4.5  # [m/s^2]
+    tau: float = 1.0  # [s]
+    min_gap: float = 2.5  # [m]
+    speed_factor: float = 1.0  # [-]
+    depart_speed: str = "max"  # SUMO departSpeed ("max", "desired", "0", or a number in m/s)
+
+    def __post_init__(self):
+        if self.route is not None:
+            if isinstance(self.route, str) or not all(isinstance(e, str) and e for e in self.route):
+                raise ConfigError(f"EgoSpec.route: expected None or a tuple of edge ids, got {self.route!r}")
+            object.__setattr__(self, "route", tuple(self.route))
+            if not self.route:
+                raise ConfigError("EgoSpec.route: expected at least one edge, got an empty route")
+        if not is_finite_number(self.depart) or self.depart < 0:
+            raise ConfigError(f"EgoSpec.depart: expected a time >= 0 s, got {self.depart!r}")
+        if not isinstance(self.id, str) or not self.id or any(c in self.id for c in " <>&\"'"):
+            raise ConfigError(f"EgoSpec.id: expected a plain non-empty string, got {self.id!r}")
+        for name in ("length", "width", "height", "max_speed", "accel", "decel", "tau", "speed_factor"):
+            v = getattr(self, name)
+            if not is_finite_number(v) or v <= 0:
+                raise ConfigError(f"EgoSpec.{name}: expected a number > 0, got {v!r}")
+        if not is_finite_number(self.min_gap) or self.min_gap < 0:
+            raise ConfigError(f"EgoSpec.min_gap: expected >= 0 m, got {self.min_gap!r}")
+        ds = str(self.depart_speed)
+        if ds not in ("max", "desired", "random", "avg", "last", "speedLimit"):
+            try:
+                if float(ds) < 0:
+                    raise ValueError
+            except ValueError:
+                raise ConfigError(f"EgoSpec.depart_speed: expected 'max', 'desired' or a speed >= 0 m/s, "
+                                  f"got {self.depart_speed!r}") from None
+
+    def vtype_attributes(self) -> dict[str, str]:
+        """SUMO vType attributes of the ego."""
+        return {"vClass": self.vclass, "length": f"{self.length:g}", "width": f"{self.width:g}",
+                "height": f"{self.height:g}", "maxSpeed": f"{self.max_speed:g}", "carFollowModel": "IDM",
+                "accel": f"{self.accel:g}", "decel": f"{self.decel:g}", "emergencyDecel": f"{max(9.0, self.decel):g}",
+                "tau": f"{self.tau:g}", "minGap": f"{self.min_gap:g}", "speedFactor": f"{self.speed_factor:g}",
+                "speedDev": "0", "color": "1,0,0", "guiShape": "passenger"}
+
+    def resolve_route(self, info: NetInfo, rng: np.random.Generator) -> tuple[str, ...]:
+        """The given route checked against the net, or a random arm-to-arm route."""
+        if self.route is not None:
+            return info.check_route(self.route, "EgoSpec.route")
+        routes = [r for arm in sorted(info.vehicle_routes) for r, _turn in info.vehicle_routes[arm]]
+        return routes[int(rng.integers(len(routes)))]
+
+
 # ------------------------------------------------------------------------ demand
 @dataclass(frozen=True)
 class DemandEntry:
@@ -742,7 +803,7 @@ def _xml_attrs(attrs: dict[str, str]) -> str:
 
 
 def write_routes(entries: Iterable[DemandEntry], path: str | Path, *,
-                 ego: "EgoSpec | None" = None, ego_route: tuple[str, ...] | None = None) -> Path:
+                 ego: EgoSpec | None = None, ego_route: tuple[str, ...] | None = None) -> Path:
     """Write a SUMO routes file: one vType per road user, then vehicles and persons by departure.
 
     The ego (when given, with its resolved ``ego_route``) is an ordinary vehicle with id
@@ -1049,9 +1110,7 @@ class SumoSession:
                  sizes: dict[str, tuple[float, float, float]] | None = None,
                  extra_args: Sequence[str] = ()):
         self.net_path = _net_path(net)
-        if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
-            raise ConfigError(f"seed: expected an int >= 0, got {seed!r}")
-        self.seed = int(seed)
+        self.seed = check_seed(seed)
         self.sumo = sumo if sumo is not None else SumoConfig()
         if not isinstance(self.sumo, SumoConfig):
             raise ConfigError(f"sumo: expected a SumoConfig, got {type(self.sumo).__name__}")
@@ -1214,24 +1273,12 @@ class SumoSession:
 
 
 # ----------------------------------------------------------------------- run API
-def _check_time(name: str, v, allow_zero: bool) -> float:
-    if not _finite(v) or v < 0 or (v == 0 and not allow_zero):
-        raise ConfigError(f"{name}: expected a {'non-negative' if allow_zero else 'positive'} time in s, got {v!r}")
-    return float(v)
-
-
-def _check_seed(seed) -> int:
-    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
-        raise ConfigError(f"seed: expected an int >= 0, got {seed!r}")
-    return int(seed)
-
-
 def prepare_run(net: NetworkFiles | str | Path, duration: float, *, demand: DemandConfig, drivers: DriverConfig,
-                seed: int, warmup: float, ego: "EgoSpec | None", folder: Path
+                seed: int, warmup: float, ego: EgoSpec | None, folder: Path
                 ) -> tuple[Path, dict[str, str], dict[str, tuple[float, float, float]], tuple[str, ...] | None]:
     """Write the routes file of a run into ``folder``; returns (routes path, kinds, sizes, ego route)."""
     info = net_info(net)
-    rng = np.random.default_rng(np.random.SeedSequence([_check_seed(seed), 0x5EED]))
+    rng = np.random.default_rng(np.random.SeedSequence([check_seed(seed), 0x5EED]))
     demand_rng = rng if demand.seed is None else np.random.default_rng(
         np.random.SeedSequence([demand.seed, 0xDE3A]))
     ego_route = None
@@ -1263,11 +1310,11 @@ def _resample_entry(e: DemandEntry, drivers: DriverConfig, s: dict[str, float]) 
 
 def record_traffic(net: NetworkFiles | str | Path, duration: float, *, demand: DemandConfig | None = None,
                    drivers: DriverConfig | None = None, seed: int = 0, warmup: float = 60.0,
-                   ego: "EgoSpec | None" = None, sumo: SumoConfig | None = None,
+                   ego: EgoSpec | None = None, sumo: SumoConfig | None = None,
                    time_origin: float = 0.0) -> TrafficRecord:
     """``run_traffic`` plus the traffic-light signals on the same frames (see there)."""
-    duration = _check_time("duration", duration, allow_zero=False)
-    warmup = _check_time("warmup", warmup, allow_zero=True)
+    duration = check_time("duration", duration, allow_zero=False)
+    warmup = check_time("warmup", warmup, allow_zero=True)
     demand = DemandConfig() if demand is None else demand
     drivers = DriverConfig() if drivers is None else drivers
     sumo = SumoConfig() if sumo is None else sumo
@@ -1275,7 +1322,7 @@ def record_traffic(net: NetworkFiles | str | Path, duration: float, *, demand: D
                            ("sumo", sumo, SumoConfig)):
         if not isinstance(obj, cls):
             raise ConfigError(f"{name}: expected a {cls.__name__}, got {type(obj).__name__}")
-    if not _finite(time_origin):
+    if not is_finite_number(time_origin):
         raise ConfigError(f"time_origin: expected a finite time in s, got {time_origin!r}")
     folder = Path(tempfile.mkdtemp(prefix="coplan-traffic-"))
     try:
@@ -1297,14 +1344,14 @@ def record_traffic(net: NetworkFiles | str | Path, duration: float, *, demand: D
 
 def run_traffic(net: NetworkFiles | str | Path, duration: float, *, demand: DemandConfig | None = None,
                 drivers: DriverConfig | None = None, seed: int = 0, warmup: float = 60.0,
-                ego: "EgoSpec | None" = None, sumo: SumoConfig | None = None,
+                ego: EgoSpec | None = None, sumo: SumoConfig | None = None,
                 time_origin: float = 0.0) -> GroundTruth:
     """Simulate ``warmup + duration`` seconds of traffic and return the recorded ground truth.
 
     The first ``warmup`` seconds fill the empty net and are not recorded; then
     ``duration / record_dt`` frames are recorded, the first at SUMO time ``warmup +
     record_dt``. ``timestamps`` are SUMO's clock plus ``time_origin`` [s]. With ``ego``
-    (a ``coplan.sim.cosim.EgoSpec``; its ``depart`` is SUMO time) the ego is an ordinary
+    (an ``EgoSpec``; its ``depart`` is SUMO time) the ego is an ordinary
     SUMO-driven vehicle ("dataset mode") and ``truth.ego_id`` names it. Deterministic per
     (net, configs, seed).
 
@@ -1338,9 +1385,9 @@ class ConflictConfig:
     def __post_init__(self):
         for name in ("radius", "max_time_gap"):
             v = getattr(self, name)
-            if not _finite(v) or v <= 0:
+            if not is_finite_number(v) or v <= 0:
                 raise ConfigError(f"ConflictConfig.{name}: expected > 0, got {v!r}")
-        if not _finite(self.junction_margin) or self.junction_margin < 0:
+        if not is_finite_number(self.junction_margin) or self.junction_margin < 0:
             raise ConfigError(f"ConflictConfig.junction_margin: expected >= 0 m, got {self.junction_margin!r}")
 
 
@@ -1512,7 +1559,7 @@ def cut_scenes(truth: GroundTruth, scene_s: float = 10.0, *, rng: np.random.Gene
     candidate are skipped. Junction polygons come from ``junctions`` or from ``net``
     (without either, every point counts as inside a junction).
     """
-    if not _finite(scene_s) or scene_s <= 0:
+    if not is_finite_number(scene_s) or scene_s <= 0:
         raise ConfigError(f"scene_s: expected a scene length > 0 s, got {scene_s!r}")
     n = int(round(scene_s / truth.dt))
     if n < 2:

@@ -17,9 +17,9 @@ from commonroad.planning.planning_problem import PlanningProblemSet  # noqa: E40
 
 import coplan  # noqa: E402
 from coplan.candidates import fit_quintic_plans  # noqa: E402
-from coplan.data.commonroad import (EGO_ID, commonroad_to_plan, ego_size, load_recording,  # noqa: E402
-                                    plan_result_to_commonroad, plan_result_to_prediction, read_scenario,
-                                    scenario_map, scenario_scenes, scenario_to_scene, write_solution)
+from coplan.data.commonroad import (EGO_ID, commonroad_to_plan, ego_size, plan_result_to_commonroad,  # noqa: E402
+                                    plan_result_to_prediction, read_scenario, scenario_map, write_solution)
+from coplan.sim.commonroad import load_recording, scenario_scenes, scenario_to_scene  # noqa: E402
 from coplan.errors import DataFormatError, RouteError  # noqa: E402
 from coplan.types import (LaneRelation, LightColor, PlanState, Provenance, Tag, Trajectory,  # noqa: E402
                           TurnDirection)

@@ -376,7 +376,7 @@ def test_recorded_ego_at_standstill_off_the_centreline_leaves_standstill():
     # the CommonRoad fixture (NGSIM Peachtree): the ego waits at 0 m/s, 0.36 m off its lane's centreline;
     # with lateral profiles over time ~60 % of the candidates broke max_curvature and the plan did not move
     pytest.importorskip("commonroad")
-    from coplan.data.commonroad import load_recording
+    from coplan.sim.commonroad import load_recording
 
     import coplan
 

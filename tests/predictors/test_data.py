@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from coplan.errors import ConfigError
-from coplan.sim.v2x import V2XLinkConfig
+from coplan.data.v2x import V2XLinkConfig
 from predictors.data import SampleSet
 
 FIXTURE = "tests/fixtures/tfd_mini"
@@ -54,8 +54,7 @@ def test_delay_uses_older_intentions_and_drops_the_first_frames(sim_dataset):
     assert min(frames) >= 35  # intentions are stored for frames 30..49; 0.5 s = 5 frames
     assert delayed.dropped > 0 and len(delayed) + delayed.dropped == len(clean)
     # The sample at frame f carries the intentions made at f - 5 (stale content, stamped now).
-    from coplan.sim.dataset import read_intentions
-    from coplan.sim.intentions import attach_intentions
+    from coplan.data.intentions import attach_intentions, read_intentions
 
     i = next(i for i in range(len(delayed)) if delayed[i].scene.infra_prediction is not None)
     _, sid, frame = delayed.key(i)

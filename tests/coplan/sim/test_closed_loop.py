@@ -10,7 +10,7 @@ pytest.importorskip("sumolib")
 from coplan.errors import ConfigError  # noqa: E402
 from coplan.sim.closed_loop import (RESERVED_SEEDS, ClosedLoopConfig, EgoDriver, make_scenarios,  # noqa: E402
                                     network_files, route_lane_chain, run_episode)
-from coplan.sim.v2x import V2XLinkConfig  # noqa: E402
+from coplan.data.v2x import V2XLinkConfig  # noqa: E402
 from coplan.types import AgentState, PlanState, Trajectory  # noqa: E402
 
 

@@ -8,10 +8,10 @@ libsumo = pytest.importorskip("libsumo")
 pytest.importorskip("sumolib")
 
 from coplan.errors import ConfigError, CoplanError  # noqa: E402
-from coplan.sim.cosim import (CoSimulation, EgoSpec, NonFinitePlanError, PlanError, PlanJumpError,  # noqa: E402
+from coplan.sim.cosim import (CoSimulation, NonFinitePlanError, PlanError, PlanJumpError,  # noqa: E402
                               PlanPlacementError, PlanShapeError, ReactivityConfig, measure_reactivity)
 from coplan.sim.networks import NETWORKS, build_network  # noqa: E402
-from coplan.sim.traffic import DemandConfig, run_traffic  # noqa: E402
+from coplan.sim.traffic import DemandConfig, EgoSpec, run_traffic  # noqa: E402
 from coplan.types import AgentState  # noqa: E402
 
 STRAIGHT = ("W_approach", "W_in", "E_out")  # west to east through the signalised junction

@@ -10,7 +10,8 @@ pytest.importorskip("libsumo")
 
 from coplan.data import TFDDataset, build_samples, segment_map  # noqa: E402
 from coplan.errors import ConfigError  # noqa: E402
-from coplan.sim.dataset import SimDatasetConfig, read_intentions, simulate_dataset  # noqa: E402
+from coplan.data.intentions import read_intentions  # noqa: E402
+from coplan.sim.dataset import SimDatasetConfig, simulate_dataset  # noqa: E402
 from coplan.types import Tag  # noqa: E402
 
 CONFIG = SimDatasetConfig(scenes_per_run=2, warmup=40.0, val_fraction=0.5)
@@ -102,7 +103,7 @@ def test_lights_table_without_signalised_lanes_is_an_empty_typed_table(tmp_path)
 
     from coplan.data import Fragment, write_fragment
     from coplan.data.tfd import as_trajectory_table
-    from coplan.sim.dataset import _lights_table
+    from coplan.sim.dataset import traffic_light_table as _lights_table
     from coplan.sim.traffic import LightStates
 
     lights = LightStates(tls_ids=np.array(["J0"]), link_index=np.array([0]), lanes=np.array(["not_incoming_0"]),
@@ -136,7 +137,7 @@ def _first_sample_with_intentions(out):
 
 
 def test_attach_intentions_renames_infrastructure_ids_to_fused_tracks(dataset):
-    from coplan.sim.intentions import attach_intentions
+    from coplan.data.intentions import attach_intentions
 
     out, _ = dataset
     sample, ids, xy = _first_sample_with_intentions(out)
@@ -161,7 +162,7 @@ def test_attach_intentions_renames_infrastructure_ids_to_fused_tracks(dataset):
 
 def test_attach_intentions_rejects_bad_arrays(dataset):
     from coplan.errors import ShapeError
-    from coplan.sim.intentions import attach_intentions
+    from coplan.data.intentions import attach_intentions
 
     out, _ = dataset
     sample, ids, xy = _first_sample_with_intentions(out)

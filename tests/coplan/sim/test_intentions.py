@@ -1,11 +1,11 @@
-"""coplan.sim.intentions: infrastructure ids -> fused ids, and the vehicle-only view of a scene."""
+"""coplan.data.intentions: infrastructure ids -> fused ids, and the vehicle-only view of a scene."""
 import dataclasses
 
 import numpy as np
 import pytest
 
 from coplan.errors import ShapeError
-from coplan.sim.intentions import attach_intentions, fused_rows_of_infra_ids, vehicle_only
+from coplan.data.intentions import attach_intentions, fused_rows_of_infra_ids, vehicle_only
 from coplan.types import Provenance
 
 
@@ -55,7 +55,7 @@ def test_attach_intentions_rejects_bad_shapes_and_nan(scene):
 
 def test_the_bundled_intentions_all_find_their_fused_track():
     from coplan.resources import demo_manifest, demo_root
-    from coplan.sim.dataset import read_intentions
+    from coplan.data.intentions import read_intentions
     from coplan.resources import demo_scene
 
     m = demo_manifest()

@@ -12,14 +12,14 @@ pytest.importorskip("sumolib")
 from coplan.config import SampleConfig  # noqa: E402
 from coplan.data import TFDDataset, build_samples  # noqa: E402
 from coplan.data.tfd import Fragment, write_fragment  # noqa: E402
+from coplan.data.v2x import V2XLinkConfig, apply_link  # noqa: E402
 from coplan.errors import ConfigError, ShapeError  # noqa: E402
-from coplan.sim.cosim import EgoSpec  # noqa: E402
-from coplan.sim.dataset import CITY, INFRA_CLOCK_OFFSET, INTERSECT_ID, _lights_table  # noqa: E402
+from coplan.sim.dataset import CITY, INFRA_CLOCK_OFFSET, INTERSECT_ID  # noqa: E402
+from coplan.sim.dataset import traffic_light_table as _lights_table  # noqa: E402
 from coplan.sim.networks import NETWORKS, build_network  # noqa: E402
 from coplan.sim.online import OnlineConfig, OnlineContext, scene_from_truth  # noqa: E402
 from coplan.sim.sensors import InfrastructureSensorConfig, infrastructure_view, vehicle_view  # noqa: E402
-from coplan.sim.traffic import record_traffic  # noqa: E402
-from coplan.sim.v2x import V2XLinkConfig, apply_link  # noqa: E402
+from coplan.sim.traffic import EgoSpec, record_traffic  # noqa: E402
 from coplan.types import Provenance, Tag  # noqa: E402
 
 ROUTE = ("W_approach", "W_in", "N_out")  # left turn through the signalised junction

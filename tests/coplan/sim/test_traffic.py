@@ -230,7 +230,7 @@ def test_bad_config_errors(nets, tmp_path):
     broken.write_text('<net version="1.20"><edge id="a" from="x" to="y"><lane id="a_0"', encoding="utf-8")
     with pytest.raises(ConfigError, match="broken.net.xml"):
         run_traffic(broken, 10.0)
-    from coplan.sim.cosim import EgoSpec
+    from coplan.sim.traffic import EgoSpec
     with pytest.raises(ConfigError, match="'no_such_edge'"):
         run_traffic(net, 10.0, ego=EgoSpec(route=("W_in", "no_such_edge")))
     with pytest.raises(ConfigError, match="does not lead to"):

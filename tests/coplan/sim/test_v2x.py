@@ -1,4 +1,4 @@
-"""coplan.sim.v2x: link delay, noise and packet loss; shared predictions; intentions from the truth."""
+"""coplan.data.v2x: link delay, noise and packet loss; shared predictions; coplan.sim.intentions: from the truth."""
 from __future__ import annotations
 
 import dataclasses
@@ -11,7 +11,8 @@ import pytest
 from coplan.errors import ConfigError
 from coplan.sim.sensors import DetectionStatus, InfrastructureSensorConfig, infrastructure_view
 from coplan.sim.truth import GroundTruth
-from coplan.sim.v2x import V2XLinkConfig, apply_link, apply_link_to_prediction, intentions_from_truth
+from coplan.data.v2x import V2XLinkConfig, apply_link, apply_link_to_prediction
+from coplan.sim.intentions import intentions_from_truth
 from coplan.types import AgentState, AgentType, Prediction, SubType, V2XMeta
 
 X0, Y0 = 400_000.0, 4_700_000.0

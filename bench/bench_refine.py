@@ -22,14 +22,15 @@ import time
 import numpy as np
 import torch
 
+from coplan.errors import SolverError
 from coplan.geometry import FrenetFrame
 from coplan.types import PlanState, Trajectory
 import planners.differentiable as diff_mod
 from planners.differentiable import build_cvxpylayer, refine_differentiable
-from planners.refine_nlp import NLPRefiner
-from planners.refine_qp import (
-    CostWeight, QPRefiner, RefineConfig, RefineProblem, obstacles_from_prediction, refine_cvxpy,
-)
+from planners.refine.casadi import CasadiQPRefiner, NLPRefiner
+from planners.refine.cvxpy import refine_cvxpy
+from planners.refine.osqp import QPRefiner
+from planners.refine.problem import CostWeight, RefineConfig, RefineProblem, obstacles_from_prediction
 
 F, DT = 25, 0.2
 UTM = np.array([426310.0, 4736250.0])
@@ -195,6 +196,10 @@ def main() -> None:
         row(f"cvxpy + {solver} (build+canonicalise+solve)", t, it, fb)
 
     # ------------------------------------------------------------- CasADi
+    qpsol = CasadiQPRefiner(config)
+    qpsol.refine(problems[0])  # the conic's set-up and first (allocating) solve
+    t, it, fb = timed(qpsol.refine, slow)
+    row("casadi qpsol (HiGHS) of the same QP", t, it, fb, note="the statement through another solver")
     nlp = NLPRefiner()
     t0 = time.perf_counter()
     nlp.refine(problems[0])
@@ -278,26 +283,33 @@ def main() -> None:
         print(f"  osqp adjoint_derivative: failed ({type(exc).__name__}: {exc})")
     finally:
         diff_mod._kkt_backward = original
+    # cvxpylayers on the same statement: its defaults (diffcp + SCS at 1e-11, exact "dense" adjoint), diffcp's
+    # Clarabel path (it stops "AlmostSolved") with the dense adjoint, and with diffcp's default "lsqr" adjoint
+    clarabel = {"solve_method": "Clarabel", "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}
+    layer_setups = (("cvxpylayers (diffcp+SCS, dense adjoint)", {}),
+                    ("cvxpylayers (diffcp+Clarabel, dense adjoint)", dict(solver_args=clarabel)),
+                    ("cvxpylayers (diffcp+Clarabel, lsqr adjoint)", dict(solver_args=clarabel, adjoint_mode=None)))
     try:
-        t0 = time.perf_counter()
-        layer = build_cvxpylayer(p, diff_cfg, solver_args={"solve_method": "Clarabel", "tol_gap_abs": 1e-10,
-                                                           "tol_gap_rel": 1e-10, "tol_feas": 1e-10})
-        t_build = time.perf_counter() - t0
-        t_c = []
-        for _ in range(5):
-            w_c = w0.clone().requires_grad_(True)
-            o_c = torch.tensor(p.obstacles, requires_grad=True)
+        for name, kwargs in layer_setups:
             t0 = time.perf_counter()
-            sd = layer(w_c, o_c)
-            xy = diff_mod.frenet_to_cartesian(p.frame, sd[:, 0], sd[:, 1])
-            c_w, c_o = torch.autograd.grad(((xy - torch.as_tensor(p.reference.xy)) * c).sum(), (w_c, o_c))
-            t_c.append(time.perf_counter() - t0)
-        print(f"  {'cvxpylayers (diffcp+Clarabel), fwd+bwd':<44s} {1e3 * np.median(t_c):9.3f} {rel(c_w, fd_w):9.1e} "
-              f"{rel(c_o, fd_o):9.1e}  (+{t_build * 1e3:.0f} ms build per problem)")
-        err = ((c_w - fd_w).abs() / fd_w.norm()).numpy()
-        worst = int(np.argmax(err))
-        print(f"    cvxpylayers worst weight: {CostWeight(worst).name}: {float(c_w[worst]):.3e} vs FD "
-              f"{float(fd_w[worst]):.3e}")
+            layer = build_cvxpylayer(p, diff_cfg, **kwargs)
+            t_build = time.perf_counter() - t0
+            t_c = []
+            try:
+                for _ in range(3):
+                    w_c = w0.clone().requires_grad_(True)
+                    o_c = torch.tensor(p.obstacles, requires_grad=True)
+                    t0 = time.perf_counter()
+                    sd = layer(w_c, o_c)
+                    xy = diff_mod.frenet_to_cartesian(p.frame, sd[:, 0], sd[:, 1])
+                    c_w, c_o = torch.autograd.grad(((xy - torch.as_tensor(p.reference.xy)) * c).sum(), (w_c, o_c))
+                    t_c.append(time.perf_counter() - t0)
+            except SolverError as exc:
+                print(f"  {name:<44s} failed: {exc}")
+                continue
+            print(f"  {name:<44s} {1e3 * np.median(t_c):9.3f} {rel(c_w, fd_w):9.1e} {rel(c_o, fd_o):9.1e}  "
+                  f"(+{t_build * 1e3:.0f} ms build per problem; vs the KKT layer: w {rel(c_w, g_w):.1e}, "
+                  f"pred {rel(c_o, g_o):.1e})")
     except ImportError:
         print("  cvxpylayers: not installed (pip install cvxpylayers to compare)")
 

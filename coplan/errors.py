@@ -84,4 +84,10 @@ class RouteError(CoplanError, ValueError):
 
 
 class SolverError(CoplanError):
-    """A solver failed in a way the caller asked not to be hidden behind a fallback."""
+    """A solver failed where there is no fallback to hide it behind.
+
+    The refiners never raise it: a failed solve keeps the candidate and says why in
+    ``SolverInfo.fallback_reason``. ``planners.differentiable.build_cvxpylayer`` (a reference
+    for checks, with no candidate to keep) raises it when its solve fails or returns a point
+    that violates the QP's constraints.
+    """

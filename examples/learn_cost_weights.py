@@ -11,7 +11,7 @@ For each demonstration ``coplan.plan_differentiable`` runs the planner once (rou
 lattice, constant-velocity prediction conditioned on every candidate, scoring, QP refinement of
 the best candidate) and keeps the refinement as a differentiable layer
 (``DifferentiablePlan.refine``). Training then adjusts the 8 cost weights of the QP
-(``planners.refine_qp.CostWeight``: tracking s / d, acceleration, jerk, lateral offset / rate /
+(``planners.refine.problem.CostWeight``: tracking s / d, acceleration, jerk, lateral offset / rate /
 acceleration, clearance slack), parameterised as ``exp(log_w)`` so they stay positive, by Adam on
 
     loss = mean over steps of |refined position - demonstrated position|^2   [m^2]
@@ -36,7 +36,7 @@ import coplan
 from coplan.planning.differentiable import plan_differentiable
 from coplan.candidates import LatticeConfig
 from coplan.errors import CoplanError
-from planners.refine_qp import CostWeight
+from planners.refine.problem import CostWeight
 
 from _common import dataset_root, fragment_samples
 

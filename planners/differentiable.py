@@ -1,8 +1,8 @@
 """Differentiable QP refinement: torch gradients of the refined plan w.r.t. cost weights and predictions.
 
-The layer solves exactly the QP of :mod:`planners.refine_qp` (same structure, same linearisation)
-with OSQP and differentiates its solution implicitly through the KKT conditions of the active
-set (OptNet-style):
+The layer solves exactly the QP of :mod:`planners.refine.problem` (the same statement, through the
+same OSQP refiner, :class:`~planners.refine.osqp.QPRefiner`) and differentiates its solution
+implicitly through the KKT conditions of the active set (OptNet-style):
 
     min 0.5 z'Pz + q'z  s.t.  l <= Az <= u,   OSQP's duals y: y_i > 0 upper bound active, y_i < 0 lower.
 
@@ -35,9 +35,11 @@ Why this method (see ``bench/bench_refine.py``): on the full-size problem the KK
 central finite differences (relative error ~1e-5, limited by the finite differences), costs
 about 1 ms, and needs nothing beyond scipy. OSQP's own ``adjoint_derivative_compute`` gives the
 same numbers at a similar cost but only after a solve in its own workspace (and OSQP's bundled
-torch module returns NaN gradients for ``x.sum()`` losses); cvxpylayers 1.2 (diffcp + Clarabel)
-is 10x slower, needs a compilation per problem, and its gradients w.r.t. the lateral weights and
-the predictions disagree with finite differences on this QP.
+torch module returns NaN gradients for ``x.sum()`` losses). cvxpylayers 1.2 on the same statement
+(:func:`build_cvxpylayer`, heading band and stop hold included) passes gradcheck on a small problem
+and agrees with this layer to ~1e-4 on the full one, but only with diffcp's exact "dense" adjoint,
+at 60-500x the cost (diffcp's default "lsqr" adjoint is 10x slower than this layer and off by O(1)
+here), and it needs a compilation per problem.
 """
 from __future__ import annotations
 
@@ -47,13 +49,14 @@ import logging
 import numpy as np
 import torch
 
-from coplan.errors import ConfigError, ShapeError
+from coplan.errors import ConfigError, ShapeError, SolverError
 from coplan.geometry import FrenetFrame
 from coplan.types import SolverInfo
 
-from planners.refine_qp import (
-    Block, CostWeight, QPRefiner, RefineConfig, RefineProblem, _reference_primal, _slot_rows,
-    active_set_solve, frenet_jacobian, kkt_matrix, kkt_solve,
+from planners.refine.kkt import active_set_solve, kkt_matrix, kkt_solve
+from planners.refine.osqp import QPRefiner
+from planners.refine.problem import (
+    Block, CostWeight, Layout, RefineConfig, RefineProblem, assemble, frenet_jacobian, reference_primal, slot_rows,
 )
 
 __all__ = ["DifferentiableQP", "refine_differentiable", "qp_solve", "frenet_to_cartesian", "build_cvxpylayer"]
@@ -111,7 +114,7 @@ class _QPFunction(torch.autograd.Function):
         layout = data.layout
         ctx.failed = info.fallback_reason is not None
         if ctx.failed:
-            z = _reference_primal(data.lin, layout)
+            z = reference_primal(data.lin, layout)
             y = np.zeros(layout.num_rows)
         elif not polished:
             # OSQP's polish did not take: solve the KKT system of its active set ourselves
@@ -227,15 +230,15 @@ def refine_differentiable(weights: torch.Tensor, obstacles: torch.Tensor, proble
     """Refine ``problem`` with the QP and return a plan torch can differentiate.
 
     Args:
-        weights:   [W] cost weights in :class:`~planners.refine_qp.CostWeight` order (``config.weight_vector()``
+        weights:   [W] cost weights in :class:`~planners.refine.problem.CostWeight` order (``config.weight_vector()``
                    gives the defaults); ``requires_grad`` as you like.
         obstacles: [A,F,2] predicted obstacle centres [m] (replaces ``problem.obstacles``; radii and
                    weights stay the problem's).
-        problem:   the :class:`~planners.refine_qp.RefineProblem`.
+        problem:   the :class:`~planners.refine.problem.RefineProblem`.
         config:    geometry and OSQP settings (its weight fields are ignored; polishing is forced on,
                    the backward pass needs the exact active set).
         output:    ``"xy"`` -> [F,2] global positions [m]; ``"sd"`` -> [F,2] Frenet (s, d) [m].
-        refiner:   reuse a :class:`~planners.refine_qp.QPRefiner` (its OSQP workspace and warm start).
+        refiner:   reuse a :class:`~planners.refine.osqp.QPRefiner` (its OSQP workspace and warm start).
         return_info: also return the SolverInfo.
         obstacle_weights: [A] weights in [0, 1] (e.g. the mode probabilities) replacing
                    ``problem.obstacle_weights`` in the slack prices, so gradients reach them too;
@@ -280,7 +283,7 @@ def refine_differentiable(weights: torch.Tensor, obstacles: torch.Tensor, proble
                                                  obstacle_weights[torch.as_tensor(lin.slot_agent[used])])
         q = q.index_put((torch.as_tensor(layout.ix_sl),), weights[CostWeight.SLACK] * slot_w)
     if used.size:
-        g_s, g_d, b = _slot_rows(torch, lin, layout, obstacles, used, convert=as_t)
+        g_s, g_d, b = slot_rows(torch, lin, layout, obstacles, used, convert=as_t)
         a_values = a_values.index_put((torch.as_tensor(layout.a_pos_gs[used]),), g_s)
         a_values = a_values.index_put((torch.as_tensor(layout.a_pos_gd[used]),), g_d)
         l = l.index_put((torch.as_tensor(layout.r_obs[used]),), b)
@@ -330,71 +333,94 @@ class DifferentiableQP(torch.nn.Module):
 
 
 # ----------------------------------------------------------- reference alternative
+_CVXPYLAYER_SOLVER_ARGS = {"solve_method": "SCS", "eps_abs": 1e-11, "eps_rel": 1e-11, "max_iters": 100000}
+
+
 def build_cvxpylayer(problem: RefineProblem, config: RefineConfig | None = None, *, solver: str = "DIFFCP",
-                     solver_args: dict | None = None):
+                     solver_args: dict | None = None, adjoint_mode: str | None = "dense",
+                     feasibility_tol: float = 1e-6):
     """The same differentiable refinement through cvxpylayers (optional dependency; for checks and the bench).
 
-    The QP of :func:`refine_differentiable` is stated once as a parametric (DPP) cvxpy problem
-    with the cost weights and the clearance rows ``(g_s, g_d, b)`` of every slot as parameters; the
-    slot assignment is fixed from ``problem.obstacles`` at build time. Returns a function
+    The QP of :func:`refine_differentiable` -- the statement of :mod:`planners.refine.problem`,
+    heading band, stop hold and reachable bounds included -- as the parametric (DPP) cvxpy problem
+    of :func:`planners.refine.cvxpy.cvxpy_statement`: the cost weights and the clearance rows
+    ``(g_s, g_d, b)`` of the used slots are parameters; the slot assignment (and the rest of the
+    linearisation) is fixed from ``problem.obstacles`` at build time. Returns a function
     ``(weights [W], obstacles [A,F,2]) -> sd [F,2]`` differentiable with torch. Building costs a
     cvxpy compilation (tens to hundreds of ms); each call is a conic solve plus a diffcp-style
     backward. Raises ImportError when cvxpylayers is not installed.
+
+    ``solver_args`` go to the solver at build time (default: diffcp with SCS at 1e-11; diffcp's
+    Clarabel path stops "AlmostSolved" about 1e-4 m off on this QP). ``adjoint_mode`` is diffcp's
+    ``mode`` for the backward, passed on the calls that need gradients only (the solve-only path
+    rejects it): "dense" solves the adjoint system exactly; diffcp's default "lsqr" stops early
+    and its gradients are off by O(1) on this QP (which is what the bench used to report as
+    cvxpylayers disagreeing with finite differences). None: diffcp's default.
+
+    There is no fallback here (the function is a reference for checks, it has no candidate to
+    keep): a call whose solver fails, or whose solution violates the statement's rows by more
+    than ``feasibility_tol`` (an infeasible problem; diffcp's Clarabel path returns one without
+    raising), raises :class:`~coplan.errors.SolverError`.
     """
-    import cvxpy as cp
     from cvxpylayers.torch import CvxpyLayer
 
-    from planners.refine_qp import _Layout, _linearise, _reachable_bounds
+    from planners.refine.cvxpy import cvxpy_statement
 
+    solver_errors: tuple = ()
+    if solver == "DIFFCP":
+        import diffcp
+
+        solver_errors = (diffcp.SolverError,)
     cfg = RefineConfig() if config is None else config
     problem.validate()
-    f, dt, m = problem.num_steps, problem.dt, int(cfg.obstacles_per_step)
-    layout = _Layout(f, dt, m)
-    lin = _linearise(problem, layout, cfg)
-    fm = max(f * m, 1)
-    w = cp.Parameter(len(CostWeight), nonneg=True, name="weights")
-    g_s, g_d, b = cp.Parameter(fm, name="g_s"), cp.Parameter(fm, name="g_d"), cp.Parameter(fm, name="b")
-    s, speed, accel, jerk, d, lat_rate, lat_accel = (cp.Variable(f) for _ in range(7))
-    slack = cp.Variable(fm)
-    x0 = {chain[0]: value for chain, value in lin.initial.items()}
-    speed_max, accel_lo, accel_hi = _reachable_bounds(problem, lin, layout)
-
-    def integrates(x, rate, block):
-        return x == cp.hstack([np.array([x0[block]]), x[:-1]]) + dt * rate
-
-    cw = CostWeight
-    slot_weight = lin.slot_weight if f * m else np.ones(1)
-    step = np.repeat(np.arange(f), m) if f * m else np.zeros(1, dtype=int)
-    cost = (w[cw.TRACK_S] * cp.sum_squares(s - lin.s_ref) + w[cw.TRACK_D] * cp.sum_squares(d - lin.d_ref)
-            + w[cw.ACCEL] * cp.sum_squares(accel) + w[cw.JERK] * cp.sum_squares(jerk)
-            + w[cw.LATERAL_OFFSET] * cp.sum_squares(d) + w[cw.LATERAL_RATE] * cp.sum_squares(lat_rate)
-            + w[cw.LATERAL_ACCEL] * cp.sum_squares(lat_accel)
-            + w[cw.SLACK] * (slot_weight @ slack) + 0.5 * cfg.slack_quadratic * cp.sum_squares(slack))
-    cons = [integrates(s, speed, Block.S), integrates(speed, accel, Block.SPEED), integrates(accel, jerk, Block.ACCEL),
-            integrates(d, lat_rate, Block.D), integrates(lat_rate, lat_accel, Block.LATERAL_RATE),
-            speed >= 0.0, speed <= speed_max, accel >= accel_lo, accel <= accel_hi, cp.abs(jerk) <= problem.jerk_max,
-            d >= -problem.right, d <= problem.left, slack >= 0.0,
-            cp.multiply(g_s, s[step]) + cp.multiply(g_d, d[step]) + slack >= b]
-    if problem.stop_s is not None:
-        cons.append(s <= problem.stop_s)
-    prob = cp.Problem(cp.Minimize(cost), cons)
-    layer = CvxpyLayer(prob, parameters=[w, g_s, g_d, b], variables=[s, d], solver=solver,
-                       solver_args={"solve_method": "Clarabel"} if solver_args is None else solver_args)
-    used = np.flatnonzero(lin.slot_agent >= 0)
+    data = assemble(problem, Layout(problem.num_steps, problem.dt, int(cfg.obstacles_per_step)), cfg)
+    layout, lin = data.layout, data.lin
+    statement = cvxpy_statement(data, cfg, parametric=True)
+    z_var = statement.variables.z
+    layer = CvxpyLayer(statement.problem, parameters=list(statement.parameters), variables=[z_var], solver=solver,
+                       solver_args=dict(_CVXPYLAYER_SOLVER_ARGS) if solver_args is None else solver_args)
+    used = statement.used
+    a = data.a_matrix()
+    # rows the solution is checked against (the clearance rows are checked with the call's own b)
+    checked = ~layout.equality
+    checked[layout.r_obs] = False
 
     def apply(weights: torch.Tensor, obstacles: torch.Tensor) -> torch.Tensor:
         _check_inputs(weights, obstacles, problem)
-        as_t = lambda a: torch.as_tensor(a, dtype=weights.dtype)  # noqa: E731
-        gs_full = torch.zeros(fm, dtype=weights.dtype)
-        gd_full = torch.zeros(fm, dtype=weights.dtype)
-        b_full = torch.full((fm,), -1e3, dtype=weights.dtype)  # unused slots: never active
+        as_t = lambda a_: torch.as_tensor(a_, dtype=weights.dtype)  # noqa: E731
+        params = [weights]
         if used.size:
-            gs_u, gd_u, b_u = _slot_rows(torch, lin, layout, obstacles, used, convert=as_t)
-            idx = torch.as_tensor(used)
-            gs_full = gs_full.index_put((idx,), gs_u)
-            gd_full = gd_full.index_put((idx,), gd_u)
-            b_full = b_full.index_put((idx,), b_u)
-        s_opt, d_opt = layer(weights, gs_full, gd_full, b_full)
-        return torch.stack([s_opt, d_opt], dim=-1)
+            params += list(slot_rows(torch, lin, layout, obstacles, used, convert=as_t))
+        needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in params)
+        call_args = {"mode": adjoint_mode} if needs_grad and adjoint_mode is not None else None
+        try:
+            (z,) = layer(*params, solver_args=call_args)
+        except solver_errors as exc:
+            raise SolverError(f"cvxpylayers ({solver}) failed: {exc}; this reference path has no fallback") from exc
+        _check_solution(z.detach().cpu().double().numpy(), params[1:], used, a, data, checked, feasibility_tol)
+        return torch.stack([z[layout.ix[Block.S]], z[layout.ix[Block.D]]], dim=-1)
 
     return apply
+
+
+def _check_solution(z: np.ndarray, rows: list, used: np.ndarray, a, data, checked: np.ndarray, tol: float) -> None:
+    """Raise SolverError when the cvxpylayers solution ``z`` violates the statement's rows by more than ``tol``.
+
+    ``rows``: the call's clearance rows (g_s, g_d, b) of the slots ``used`` (empty when none).
+    """
+    layout = data.layout
+    az = a @ z
+    violation = np.zeros(layout.num_rows)
+    eq = layout.equality
+    violation[eq] = np.abs(az[eq] - data.l[eq])
+    violation[checked] = np.maximum(np.maximum(data.l - az, az - data.u)[checked], 0.0)
+    if rows:
+        g_s, g_d, b = (r.detach().cpu().double().numpy() for r in rows)
+        k = layout.slot_step[used]
+        lhs = g_s * z[layout.ix_s[k]] + g_d * z[layout.ix_d[k]] + z[layout.ix_sl[used]]
+        violation[layout.r_obs[used]] = np.maximum(b - lhs, 0.0)
+    if not np.all(np.isfinite(z)) or violation.max(initial=0.0) > tol:
+        worst = int(np.argmax(np.where(np.isfinite(violation), violation, np.inf)))
+        raise SolverError(f"cvxpylayers returned a solution that violates the refinement QP's rows by "
+                          f"{violation[worst]:.3g} (row {worst}; expected <= {tol:g}): an infeasible problem or a "
+                          f"failed solve, and this reference path has no fallback")

@@ -96,7 +96,7 @@ def test_refinement_uses_the_lattice_frenet_coordinates(scene):
     np.testing.assert_array_equal(diff.problem.frenet[1:, 1], cands.d[i])
     assert diff.problem.frenet[0, 0] == cands.start.s and diff.problem.frenet[0, 1] == cands.start.d
     # the same QP with the projection instead gives the same plan (to the solver's tolerance)
-    from planners.refine_qp import QPRefiner
+    from planners.refine.osqp import QPRefiner
 
     projected, info = QPRefiner().refine(dataclasses.replace(diff.problem, frenet=None))
     assert info.fallback_reason is None
@@ -279,7 +279,7 @@ def test_refined_plans_stay_near_their_candidates_heading_in_a_closed_loop_turn(
     # turning candidate swung to -0.73 rad, SUMO could not place the ego on its lanes and the episode failed
     pytest.importorskip("libsumo")
     from coplan.sim.closed_loop import EgoDriver, make_scenarios, run_episode
-    from coplan.sim.v2x import V2XLinkConfig
+    from coplan.data.v2x import V2XLinkConfig
 
     cfg = coplan.PlanConfig()
     jumps = []

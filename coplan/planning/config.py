@@ -5,8 +5,8 @@ from dataclasses import dataclass, field
 
 from coplan.candidates import LatticeConfig
 from coplan.errors import ConfigError
-from planners.refine_nlp import NLPConfig
-from planners.refine_qp import RefineConfig
+from planners.refine.casadi import NLPConfig
+from planners.refine.problem import RefineConfig
 from planners.scoring import ScoringConfig
 
 REFINERS = ("osqp", "casadi", "none")

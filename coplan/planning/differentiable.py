@@ -29,7 +29,8 @@ from coplan.planning.config import PlanConfig
 from coplan.planning.stages import assemble_result, refine_problem, refiner_for, run_stages, skip_reason
 from coplan.types import PlanResult, Prediction, Scene, SolverInfo, Trajectory
 from planners.differentiable import frenet_to_cartesian, refine_differentiable
-from planners.refine_qp import CostWeight, QPRefiner, RefineProblem, frenet_to_trajectory, select_obstacle_modes
+from planners.refine.osqp import QPRefiner
+from planners.refine.problem import CostWeight, RefineProblem, frenet_to_trajectory, select_obstacle_modes
 from predictors.base import Predictor
 
 
@@ -69,7 +70,7 @@ class DifferentiablePlan:
         result         ``PlanResult`` of the same call (numpy; its ``trajectory`` is the QP solution)
         xy             [F,2] refined positions [m], global frame (dtype of ``weights``)
         sd             [F,2] refined Frenet (s, d) [m] on ``problem.frame`` (the route)
-        weights        [W] the QP cost weights (``planners.refine_qp.CostWeight`` order)
+        weights        [W] the QP cost weights (``planners.refine.problem.CostWeight`` order)
         trajectories   [A,K,F,2] the chosen candidate's predicted trajectories [m]
         probabilities  [A,K] their mode probabilities
         obstacle_agent, obstacle_mode  [M] which (agent, mode) became each QP obstacle
@@ -155,7 +156,7 @@ def plan_differentiable(scene: Scene, predictor: Predictor | None = None, config
     """``plan`` with the QP refinement as a differentiable layer: torch gradients of the refined plan.
 
     Stages 1-4 run as in :func:`plan`; the chosen candidate is refined with the OSQP QP of
-    ``planners.refine_qp`` (``config.refine`` must be "osqp") through
+    ``planners.refine.osqp`` (``config.refine`` must be "osqp") through
     ``planners.differentiable.refine_differentiable`` (implicit KKT gradients).
 
     Args:

@@ -26,8 +26,9 @@ from coplan.errors import ConfigError, ShapeError
 from coplan.planning.config import PlanConfig
 from coplan.route import Route, ego_route
 from coplan.types import AgentState, PlanResult, PlanState, Prediction, Scene, SolverInfo, Trajectory
-from planners.refine_nlp import NLPRefiner
-from planners.refine_qp import QPRefiner, RefineProblem, obstacles_from_prediction, select_obstacle_modes
+from planners.refine.casadi import NLPRefiner
+from planners.refine.osqp import QPRefiner
+from planners.refine.problem import RefineProblem, obstacles_from_prediction, select_obstacle_modes
 from planners.scoring import ScoreTable, score_candidates
 from predictors.base import Predictor
 

@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 import torch
 
-from coplan.errors import ConfigError, ShapeError
+from coplan.errors import ConfigError, ShapeError, SolverError
 from coplan.geometry import FrenetFrame
 from coplan.types import PlanState, Trajectory
 from planners.differentiable import DifferentiableQP, frenet_to_cartesian, qp_solve, refine_differentiable
-from planners.refine_qp import CostWeight, QPRefiner, RefineConfig, RefineProblem, frenet_jacobian
+from planners.refine.osqp import QPRefiner
+from planners.refine.problem import CostWeight, RefineConfig, RefineProblem, frenet_jacobian
 
 DT = 0.2
 TIGHT = RefineConfig(eps_abs=1e-10, eps_rel=1e-10, max_iter=100000, polish=True)
@@ -283,15 +284,76 @@ def test_module_learns_cost_weights_from_a_demonstration():
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")  # cvxpylayers' own numpy-2 copy warning
 def test_cvxpylayer_reference_statement_agrees_in_the_forward_pass():
-    """The cvxpylayers statement solves the same QP (its gradients are not asserted: see the bench)."""
+    """The cvxpylayers statement solves the same QP (its default solver: diffcp's Clarabel path stops
+    "AlmostSolved" 1e-4 m off on this QP; gradients: the gradcheck below)."""
     pytest.importorskip("cvxpylayers")
     from planners.differentiable import build_cvxpylayer
     p = problem_with_obstacles(10, curved_frame(), [(9.0, 2.2)])
     w, o = inputs(p)
-    layer = build_cvxpylayer(p, TIGHT, solver_args={"solve_method": "Clarabel", "tol_gap_abs": 1e-10,
-                                                    "tol_gap_rel": 1e-10, "tol_feas": 1e-10})
+    layer = build_cvxpylayer(p, TIGHT)
     ours = refine_differentiable(w, o, p, TIGHT, output="sd")
     np.testing.assert_allclose(layer(w, o).detach().numpy(), ours.detach().numpy(), atol=1e-5)
+
+
+def stopping_problem(f=8, v0=4.0, stop_at=3.0) -> RefineProblem:
+    """A reference braking to rest at s = stop_at (quintic stop, then held) on the curved frame, with an obstacle
+    2 m left of its rest point: the plan is held at the rest point and its heading band binds."""
+    from coplan.candidates import polyval, quintic_coefficients
+
+    frame = curved_frame()
+    t = DT * np.arange(0, f + 1)
+    c = quintic_coefficients(0.0, v0, 0.0, stop_at, 0.0, 0.0, 2.0 * stop_at / v0)
+    tc = np.minimum(t, 2.0 * stop_at / v0)
+    s = polyval(c, tc)
+    xy, heading = frame.to_cartesian(s, np.zeros_like(s))
+    states = np.zeros((f + 1, len(PlanState)))
+    states[:, :2], states[:, PlanState.HEADING] = xy, heading
+    states[:, PlanState.SPEED], states[:, PlanState.ACCEL] = polyval(c, tc, 1), polyval(c, tc, 2)
+    obstacle = frame.to_cartesian(np.array([stop_at + 0.5]), np.array([2.0]))[0]
+    return RefineProblem.create(Trajectory(states[1:], DT), states[0], frame=frame, left=1.5, right=1.5,
+                                obstacles=np.repeat(obstacle[None], f, axis=1), obstacle_radii=1.0)
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # cvxpylayers' own numpy-2 copy warning
+def test_cvxpylayer_gradcheck_with_the_heading_band_and_the_stop_hold_active():
+    """cvxpylayers solves the statement, heading band and stop hold included, and its gradients are right."""
+    pytest.importorskip("cvxpylayers")
+    from planners.differentiable import build_cvxpylayer
+    from planners.refine.problem import Block
+    p = stopping_problem()
+    refiner = QPRefiner(TIGHT)
+    data = refiner.assemble(p)
+    _, y, info, polished = refiner.solve_data(data)
+    assert info.fallback_reason is None and polished and data.lin.s_rest is not None
+    lay = data.layout
+    assert np.abs(y[np.concatenate([lay.r_head_hi, lay.r_head_lo])]).max() > 1e-6  # the heading band binds
+    assert y[lay.r_box[Block.S]].max() > 1e-6  # the rest point holds the plan
+    w, o = inputs(p)
+    ours = lambda w_, o_: refine_differentiable(w_, o_, p, TIGHT, output="sd")  # noqa: E731
+    for cfg in (dataclasses.replace(TIGHT, max_heading_deviation=None),
+                dataclasses.replace(TIGHT, hold_reference_stop=False)):
+        moved = refine_differentiable(w, o, p, cfg, output="sd") - ours(w, o)
+        assert float(moved.detach().abs().max()) > 0.1  # both matter
+    # SCS converged to 1e-14, so that central differences of the forward (eps = 1e-6) are good to ~1e-6
+    layer = build_cvxpylayer(p, TIGHT, solver_args={"solve_method": "SCS", "eps_abs": 1e-14, "eps_rel": 1e-14,
+                                                    "max_iters": 500000})
+    np.testing.assert_allclose(layer(w, o).detach().numpy(), ours(w, o).detach().numpy(), atol=1e-9)
+    assert torch.autograd.gradcheck(layer, (w, o), eps=1e-6, atol=1e-5, rtol=1e-4)
+    for got, want in zip(torch.autograd.functional.jacobian(layer, (w, o)),
+                         torch.autograd.functional.jacobian(ours, (w, o))):
+        np.testing.assert_allclose(got.numpy(), want.numpy(), atol=1e-5)  # the KKT layer's gradients
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # cvxpylayers' own numpy-2 copy warning
+def test_cvxpylayer_failure_raises_solver_error_instead_of_returning_garbage():
+    pytest.importorskip("cvxpylayers")
+    from planners.differentiable import build_cvxpylayer
+    p = problem_with_obstacles(8, straight_frame(), [(10.0, 2.0)], speed=15.0, stop_s=3.0, accel_min=-3.0)
+    w, o = inputs(p)
+    for solver_args in (None, {"solve_method": "Clarabel"}):  # SCS reports infeasible; Clarabel's answer is checked
+        layer = build_cvxpylayer(p, TIGHT, solver_args=solver_args)
+        with pytest.raises(SolverError, match="no fallback"):
+            layer(w, o)
 
 
 # --------------------------------------------------------- obstacle weights (slack prices)

@@ -1,4 +1,4 @@
-"""Tests of planners.refine_nlp: the kinematic-bicycle NLP refiner (CasADi + ipopt)."""
+"""Tests of planners.refine.casadi: the kinematic-bicycle NLP refiner (ipopt) and the QP statement through qpsol."""
 from __future__ import annotations
 
 import dataclasses
@@ -9,8 +9,8 @@ import pytest
 from coplan.errors import ConfigError
 from coplan.geometry import FrenetFrame
 from coplan.types import PlanState, Trajectory
-from planners.refine_nlp import NLPConfig, NLPRefiner
-from planners.refine_qp import RefineProblem
+from planners.refine.casadi import NLPConfig, NLPRefiner
+from planners.refine.problem import RefineProblem
 
 F, DT = 25, 0.2
 UTM = np.array([426000.0, 4736000.0])
@@ -197,3 +197,36 @@ def test_nlp_keeps_the_reference_stop_when_an_agent_closes_in_from_behind():
     # contest and the reference comes back): either way the stop is kept
     traj, _ = NLPRefiner(dataclasses.replace(CFG, ignore_followers=False)).refine(p)
     assert traj.states[:, 0].max() <= s_rest + 1e-3
+
+
+# ------------------------------------------------------------ the QP statement through qpsol
+def test_casadi_qp_refiner_gives_the_osqp_plan_as_a_validated_trajectory():
+    from planners.refine.casadi import CasadiQPRefiner
+    from planners.refine.osqp import QPRefiner
+    from planners.refine.problem import RefineConfig
+
+    tight = RefineConfig(eps_abs=1e-9, eps_rel=1e-9, max_iter=100000)
+    p = make_problem(left=3.0, obstacles=np.tile(np.array([[[20.0, 4.5]]]), (1, F, 1)), obstacle_radii=1.0)
+    want, _ = QPRefiner(tight).refine(p)
+    for plugin in ("highs", "qpoases"):  # exact active-set solvers both
+        traj, info = CasadiQPRefiner(tight, plugin=plugin).refine(p)
+        assert info.fallback_reason is None and info.converged and info.solver == f"casadi-{plugin}"
+        traj.validate()
+        np.testing.assert_allclose(traj.xy, want.xy, atol=1e-6)
+
+
+def test_casadi_qp_refiner_checks_its_arguments():
+    from planners.refine.casadi import CasadiQPRefiner
+
+    with pytest.raises(ConfigError, match="no conic plugin 'nosuchsolver'"):
+        CasadiQPRefiner(plugin="nosuchsolver")
+    with pytest.raises(ConfigError, match="expects a RefineConfig, got NLPConfig"):
+        CasadiQPRefiner(CFG)
+
+
+def test_casadi_qp_refiner_falls_back_on_an_infeasible_problem():
+    from planners.refine.casadi import CasadiQPRefiner
+
+    p = make_problem(speed=20.0, speed_limit=25.0, stop_s=3.0, accel_min=-2.0)
+    traj, info = CasadiQPRefiner().refine(p)
+    assert traj is p.reference and not info.converged and "Infeasible" in info.fallback_reason

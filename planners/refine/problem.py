@@ -1,12 +1,24 @@
-"""QP refinement of the best candidate: path-and-speed smoothing in the Frenet frame, solved with OSQP.
+"""The refinement QP, stated once: what the OSQP, CasADi and cvxpy solvers of :mod:`planners.refine` solve.
 
-The refinement contract (shared with :mod:`planners.refine_nlp` and :mod:`planners.differentiable`):
+The refinement contract (shared by every refiner and by :mod:`planners.differentiable`):
 
 * :class:`RefineProblem` -- what to refine: the reference (best candidate) trajectory, the current ego
   state, the route's :class:`~coplan.geometry.FrenetFrame` and lateral corridor, the predicted
   obstacles (circles), an optional stop line and the kinematic bounds.
 * :class:`RefineConfig` -- how: cost weights (:class:`CostWeight` orders them as a vector), the
-  circle/clearance geometry, the obstacle-constraint budget and the OSQP settings.
+  circle/clearance geometry, the obstacle-constraint budget and the solver settings.
+
+The statement itself is :func:`assemble`: ``QPData``, the numbers of
+
+    min 0.5 z'Pz + q'z   s.t.   l <= A z <= u        (z [n], A [rows, n]; rows of l = u are equalities)
+
+on the fixed sparsity patterns of a :class:`Layout`, built from the :class:`Linearisation` of the
+problem (:func:`linearise`), the bounds (:func:`bounds`) and the cost (``P = sum_i w_i P_i``,
+``q = sum_i w_i q_i``: :attr:`Layout.p_basis`, :func:`q_basis`). The solvers only translate it:
+``planners.refine.osqp`` (the direct OSQP API, warm-started; what ``plan()`` uses),
+``planners.refine.casadi`` (CasADi ``qpsol``; the same module holds the kinematic-bicycle NLP, a
+different formulation), ``planners.refine.cvxpy`` (cvxpy, also the parametric statement of the
+cvxpylayers layer) and ``planners.differentiable`` (torch gradients through its KKT conditions).
 
 The QP (F steps of ``dt``; step k is at t0 + k*dt, k = 1..F)
 -----------------------------------------------------------
@@ -50,22 +62,23 @@ the reference has driven by step k)): the plan turns away from its reference no 
 steers, so at a crawl it cannot swerve. Written as the two linear rows above; at s' = 0 they force
 d' = 0: no lateral motion without forward motion. They always admit going on in the current
 direction, so they never make the QP infeasible; a current state outside the corridor gets the
-corridor bound relaxed to its fastest heading-limited return (``_reachable_corridor``).
+corridor bound relaxed to its fastest heading-limited return (:func:`reachable_corridor`).
 
-A reference that comes to rest (``hold_reference_stop``; its last step slower than ``rest_speed``)
-bounds s by its rest point ``s_rest``: the refinement smooths a stop the scorer chose (for a red
-light, a conflict point, a predicted collision), it never undoes it. Agents closing in from behind
-(``followers``; ``ignore_followers``) get no rows at those steps: keeping the distance is theirs,
-and their half-planes only push the plan forward, faster than its reference and through its stop.
-Obstacles the caller's exact check found the reference to clear (``RefineProblem.obstacle_clear``,
-``cap_cleared_obstacles``) keep the plan no closer than the reference where that is inside their
-circle, instead of the circle's full clearance (one circle of half a car's diagonal reaches into the
-next lane, and every oncoming car there would push the plan to the kerb).
+A reference that comes to rest (``hold_reference_stop``; its last step slower than ``rest_speed``,
+:func:`rest_point`) bounds s by its rest point ``s_rest`` (:func:`stop_bound`): the refinement
+smooths a stop the scorer chose (for a red light, a conflict point, a predicted collision), it
+never undoes it. Agents closing in from behind (:func:`followers`; ``ignore_followers``) get no
+rows at those steps: keeping the distance is theirs, and their half-planes only push the plan
+forward, faster than its reference and through its stop. Obstacles the caller's exact check found
+the reference to clear (``RefineProblem.obstacle_clear``, ``cap_cleared_obstacles``) keep the plan
+no closer than the reference where that is inside their circle, instead of the circle's full
+clearance (one circle of half a car's diagonal reaches into the next lane, and every oncoming car
+there would push the plan to the kerb).
 
 The kinematic bounds act on the path rate s' (for a small heading error and |kappa d| << 1 it is
 the ego speed; documented approximation). When the current state already violates a bound (speed
 above the limit, acceleration outside its bounds) the bound follows the fastest jerk-limited
-return to it instead, so such a state does not make the QP infeasible.
+return to it instead (:func:`reachable_bounds`), so such a state does not make the QP infeasible.
 
 Collision constraints (the linearisation)
 -----------------------------------------
@@ -93,38 +106,30 @@ J_s (s - s_ref) + J_d (d - d_ref)`` with the frame's exact Jacobian (:func:`fren
 
     (n.J_s) s_k + (n.J_d) d_k + sigma_j >= r - n.(p_ref_k - o) + (n.J_s) s_ref_k + (n.J_d) d_ref_k .
 
-The half-plane is a conservative (inner) approximation of "outside the circle" near the
-reference. The slack turns it into an exact L1 penalty: with ``slack`` large enough the
-constraint holds whenever it can, and an unreachable clearance degrades gracefully instead of
-making the QP infeasible. Each slot's slack cost is scaled by the obstacle's weight (its mode
-probability).
+(:func:`slot_rows` computes these rows, in numpy or in torch for the differentiable layer.) The
+half-plane is a conservative (inner) approximation of "outside the circle" near the reference.
+The slack turns it into an exact L1 penalty: with ``slack`` large enough the constraint holds
+whenever it can, and an unreachable clearance degrades gracefully instead of making the QP
+infeasible. Each slot's slack cost is scaled by the obstacle's weight (its mode probability).
 
 Obstacle radii (circle approximation of boxes): :func:`covering_radius` gives the radius of n
 equal circles covering a length x width box (n = 1: half its diagonal, conservative);
 :func:`obstacles_from_prediction` expands a multimodal prediction into weighted circles.
 
-The structure is fixed: the sparsity patterns of P and A depend only on (F, m), constraint rows
-for all F*m slots exist and unused slots get ``l = -inf, u = +inf``. A :class:`QPRefiner` sets up
-one OSQP workspace per (F, dt) and afterwards only calls ``update(q=, l=, u=, Px=, Ax=)`` (the
-matrices only when their numbers changed) and warm-starts from the previous solution.
-
-The same QP written in cvxpy (:func:`build_cvxpy_problem`) is the readable reference and the
-extension point for user constraints and costs.
+The structure is fixed: the sparsity patterns of P and A depend only on (F, m) (:class:`Layout`),
+constraint rows for all F*m slots exist and unused slots get ``l = -inf, u = +inf``, so a solver
+can set its workspace up once per (F, dt) and afterwards only update numbers.
 """
 from __future__ import annotations
 
-import logging
 import math
-import time
 import weakref
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any, Callable, NamedTuple
+from typing import Callable
 
 import numpy as np
-import osqp
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from coplan.candidates import plan_from_xy_derivatives
 from coplan.errors import ConfigError, ShapeError
@@ -132,12 +137,12 @@ from coplan.geometry import FrenetFrame, wrap_angle
 from coplan.types import PlanState, SolverInfo, Trajectory
 
 __all__ = [
-    "CostWeight", "Block", "RefineConfig", "RefineProblem", "QPSolution", "QPRefiner", "QPVariables",
-    "build_cvxpy_problem", "refine_cvxpy", "covering_radius", "obstacles_from_prediction", "select_obstacle_modes",
-    "path_frame", "frenet_jacobian", "frenet_to_trajectory", "active_set_solve", "followers",
+    "CostWeight", "RefineConfig", "RefineProblem", "path_frame", "covering_radius", "select_obstacle_modes",
+    "obstacles_from_prediction", "frenet_coordinates", "frenet_jacobian", "frenet_to_trajectory", "same_frame",
+    "Block", "Layout", "Linearisation", "linearise", "slot_rows", "rest_point", "stop_bound", "followers",
+    "q_basis", "bounds", "reachable_corridor", "reachable_bounds", "reference_primal", "QPData", "assemble",
+    "QPSolution", "solution", "refined_trajectory", "with_reason",
 ]
-
-logger = logging.getLogger(__name__)
 
 _DEGENERATE_DISTANCE = 1e-3  # [m] below this the separating direction falls back to -tangent
 
@@ -231,7 +236,7 @@ class RefineConfig:
                          self.lateral_rate, self.lateral_accel, self.slack], dtype=np.float64)
 
 
-# --------------------------------------------------------------------------- problem
+
 def path_frame(current: np.ndarray, reference: Trajectory, min_spacing: float = 0.05,
                min_length: float = 5.0) -> FrenetFrame:
     """A Frenet frame along the reference's own path, starting at the current position.
@@ -484,6 +489,22 @@ def obstacles_from_prediction(trajectories: np.ndarray, probabilities: np.ndarra
 
 
 # ------------------------------------------------------------------- Frenet helpers
+def frenet_coordinates(problem: RefineProblem) -> tuple[np.ndarray, np.ndarray]:
+    """(s [F+1], d [F+1]) [m] in ``problem.frame``: row 0 the current position, rows 1..F the reference.
+
+    ``problem.frenet`` when the caller gave them (the lattice's own coordinates), else projected.
+    """
+    if problem.frenet is None:
+        return problem.frame.project(np.vstack([problem.current[None, :2], problem.reference.xy]))
+    return problem.frenet[:, 0], problem.frenet[:, 1]
+
+
+def same_frame(a: FrenetFrame | None, b: FrenetFrame | None) -> bool:
+    """Whether two frames are the same polyline (routes are rebuilt at every planning call: compare by value)."""
+    if a is None or b is None:
+        return False
+    return a is b or (a.points.shape == b.points.shape and np.array_equal(a.points, b.points))
+
 _FRAME_CONSTANTS: "weakref.WeakKeyDictionary[FrenetFrame, tuple]" = weakref.WeakKeyDictionary()
 
 
@@ -555,7 +576,6 @@ def frenet_to_trajectory(frame: FrenetFrame, s: np.ndarray, d: np.ndarray, curre
                                       initial_heading=cur[PlanState.HEADING])
     return Trajectory(states=states, dt=float(dt), t0=float(t0))
 
-
 class Block(IntEnum):
     """The F-long variable blocks of the QP, in the order they sit in ``z`` (slacks follow)."""
 
@@ -583,7 +603,7 @@ def _halfplane_rows(xp, centres, clearance, p_ref, j_s, j_d, s_ref, d_ref, fixed
 
     All arguments are [Q,...] arrays of one backend ``xp`` (the numpy or torch module). The
     separating direction is ``(p_ref - o)/|p_ref - o|``, or ``fixed_dir`` [Q,2] where ``fixed`` [Q]
-    (a yield / pass / keep-side decision, see ``_linearise``). Returns (g_s [Q], g_d [Q], b [Q]).
+    (a yield / pass / keep-side decision, see ``linearise``). Returns (g_s [Q], g_d [Q], b [Q]).
     """
     delta = p_ref - centres
     sq = (delta * delta).sum(-1)
@@ -596,9 +616,16 @@ def _halfplane_rows(xp, centres, clearance, p_ref, j_s, j_d, s_ref, d_ref, fixed
     return g_s, g_d, b
 
 
-def _slot_rows(xp, lin: "_Linearisation", layout: "_Layout", centres, used: np.ndarray,
-               convert: Callable = lambda a: a):
-    """(g_s, g_d, b) of the used slots ``used`` for obstacle centres [A,F,2] of backend ``xp``."""
+def slot_rows(xp, lin: "Linearisation", layout: "Layout", centres, used: np.ndarray,
+              convert: Callable = lambda a: a):
+    """The clearance rows ``g_s s_k + g_d d_k + sigma_j >= b`` of the slots ``used`` (indices into F*m).
+
+    ``xp`` is the backend (the numpy or the torch module) of ``centres`` [A,F,2] [m], the obstacle
+    centres; ``convert`` turns the linearisation's numpy arrays into that backend (torch: a tensor
+    of the right dtype), so gradients flow from the centres into the rows. Returns (g_s [Q] [-],
+    g_d [Q] [-], b [Q] [m]) for Q = ``used.size``; in the QP data g_s, g_d are the A entries of row
+    ``layout.r_obs[j]`` at the columns of s_k, d_k and b its lower bound.
+    """
     k = layout.slot_step[used]
     agents = lin.slot_agent[used]
     if xp is np:
@@ -612,13 +639,26 @@ def _slot_rows(xp, lin: "_Linearisation", layout: "_Layout", centres, used: np.n
 
 
 # ------------------------------------------------------------------- QP structure
-class _Layout:
-    """Fixed QP structure for (F, dt, m): index maps, sparsity patterns and the weight basis of P.
+class Layout:
+    """Fixed QP structure for (F steps, dt [s], m slots per step): index maps, sparsity patterns, cost basis.
 
-    z = [S, SPEED, ACCEL, JERK, D, LATERAL_RATE, LATERAL_ACCEL (F each), slacks (F*m)].
-    Rows: 5F chain equalities, 5F + F*m bound rows (boxed blocks and slacks), F*m clearance rows,
-    2F heading rows (upper, then lower).
-    P is diagonal (every cost term is a square of one variable), so its pattern is the diagonal.
+    Columns, n = 7F + F*m: ``z = [S, SPEED, ACCEL, JERK, D, LATERAL_RATE, LATERAL_ACCEL (F each,
+    Block order), slacks (F*m)]``; ``ix[block]`` [F] and ``ix_sl`` [F*m] index them (``ix_s``, ``ix_d``
+    for S and D). Rows, ``num_rows`` = 12F + 2F*m, in this order:
+
+    * ``r_chain[(x, rate)]`` [F]: the chain equalities ``x_k - x_{k-1} - dt rate_k = 0`` (row 0 of
+      each has ``= x_0``; ``equality`` [rows] marks them);
+    * ``r_box[block]`` [F] for S, SPEED, ACCEL, JERK, D, then ``r_slack`` [F*m]: identity rows that
+      carry the variables' bounds;
+    * ``r_obs`` [F*m]: the clearance rows (slot j at step ``slot_step[j]``), entries g_s at s_k,
+      g_d at d_k (data positions ``a_pos_gs``, ``a_pos_gd``) and 1 at sigma_j;
+    * ``r_head_hi``, ``r_head_lo`` [F]: the heading rows ``d'_k - hi_k s'_k <= 0`` and
+      ``d'_k - lo_k s'_k >= 0`` (their s' entries at ``a_pos_head_hi``, ``a_pos_head_lo``).
+
+    A is stored in CSC order: ``a_rows``, ``a_cols`` [nnzA] and ``a_const`` (the numbers that do
+    not depend on the problem; :func:`assemble` fills in the problem's). P is diagonal (every cost
+    term is a square of one variable): ``P = diag(w @ p_basis + slack_quadratic * p_const)`` with
+    ``p_basis`` [W, n] (2 on the squared blocks of each weight) and ``p_const`` [n] (1 on the slacks).
     """
 
     def __init__(self, f: int, dt: float, m: int):
@@ -699,15 +739,18 @@ class _Layout:
 
 
 @dataclass(frozen=True)
-class _Linearisation:
-    """Per-problem quantities of the QP (numpy): Frenet reference, current Frenet state, obstacle slots."""
+class Linearisation:
+    """Per-problem quantities of the QP (numpy; :func:`linearise`): Frenet reference, current Frenet state, slots.
 
-    s_ref: np.ndarray  # [F]
-    d_ref: np.ndarray  # [F]
-    initial: dict  # chain -> x_0 (current s, s', s'', d, d')
-    p_ref: np.ndarray  # [F,2] Cartesian point of (s_ref, d_ref)
-    j_s: np.ndarray  # [F,2]
-    j_d: np.ndarray  # [F,2]
+    Slot j (of F*m) belongs to step ``Layout.slot_step[j]``; unused slots have ``slot_agent = -1``.
+    """
+
+    s_ref: np.ndarray  # [F] [m] arc length of the reference
+    d_ref: np.ndarray  # [F] [m] lateral offset of the reference
+    initial: dict  # (block, rate block) chain -> x_0: current s [m], s' [m/s], s'' [m/s^2], d [m], d' [m/s]
+    p_ref: np.ndarray  # [F,2] [m] Cartesian point of (s_ref, d_ref)
+    j_s: np.ndarray  # [F,2] [-] dxy/ds at the reference (frenet_jacobian)
+    j_d: np.ndarray  # [F,2] [-] dxy/dd at the reference (the unit normal)
     slot_agent: np.ndarray  # [F*m] obstacle index per slot, -1 when unused
     slot_weight: np.ndarray  # [F*m] obstacle weight (1 for unused slots)
     slot_clearance: np.ndarray  # [F*m] [m]
@@ -718,15 +761,18 @@ class _Linearisation:
     s_rest: float | None  # [m] where the reference comes to rest (None: it does not, or no hold)
 
 
-def _linearise(problem: RefineProblem, layout: _Layout, config: RefineConfig,
-               obstacles: np.ndarray | None = None) -> _Linearisation:
+def linearise(problem: RefineProblem, layout: Layout, config: RefineConfig,
+              obstacles: np.ndarray | None = None) -> Linearisation:
+    """The :class:`Linearisation` of ``problem`` on ``layout``; ``obstacles`` [A,F,2] [m] replace the problem's.
+
+    The current Frenet state, the heading band, the rest point and the obstacle slots (which
+    obstacle fills which slot, its clearance and separating direction; module doc,
+    "Collision constraints").
+    """
     frame, f, m = problem.frame, layout.f, layout.m
     centres = problem.obstacles if obstacles is None else obstacles
     cur = problem.current
-    if problem.frenet is None:
-        s_all, d_all = frame.project(np.vstack([cur[None, :2], problem.reference.xy]))
-    else:
-        s_all, d_all = problem.frenet[:, 0], problem.frenet[:, 1]
+    s_all, d_all = frenet_coordinates(problem)
     s0, d0, s_ref, d_ref = float(s_all[0]), float(d_all[0]), s_all[1:], d_all[1:]
     dtheta = float(wrap_angle(cur[PlanState.HEADING] - frame.heading_at(s0)))
     kappa0 = float(frame.curvature_at(s0))
@@ -738,7 +784,7 @@ def _linearise(problem: RefineProblem, layout: _Layout, config: RefineConfig,
     p_ref, _ = frame.to_cartesian(s_ref, d_ref)
     j_s, j_d = frenet_jacobian(frame, s_ref, d_ref)
     slope_lo, slope_hi = _slope_band(problem, config, s_all, d_all)
-    s_rest = _rest_point(problem, config, s_all)
+    s_rest = rest_point(problem, s_all, config.rest_speed) if config.hold_reference_stop else None
     slot_agent = np.full(f * m, -1, dtype=np.int64)
     slot_weight = np.ones(f * m)
     slot_clearance = np.zeros(f * m)
@@ -789,7 +835,7 @@ def _linearise(problem: RefineProblem, layout: _Layout, config: RefineConfig,
             slot_clearance[slots] = step_clearance[chosen, steps[ok]]
             slot_fixed[slots] = fixed[chosen, steps[ok]]
             slot_fixed_dir[slots] = fixed_dir[chosen, steps[ok]]
-    return _Linearisation(s_ref=s_ref, d_ref=d_ref, initial=initial, p_ref=p_ref, j_s=j_s, j_d=j_d,
+    return Linearisation(s_ref=s_ref, d_ref=d_ref, initial=initial, p_ref=p_ref, j_s=j_s, j_d=j_d,
                           slot_agent=slot_agent, slot_weight=slot_weight, slot_clearance=slot_clearance,
                           slot_fixed=slot_fixed, slot_fixed_dir=slot_fixed_dir, slope_lo=slope_lo,
                           slope_hi=slope_hi, s_rest=s_rest)
@@ -833,18 +879,25 @@ def _slope_band(problem: RefineProblem, config: RefineConfig, s_all: np.ndarray,
     return np.minimum(rho, rho0) - beta, np.maximum(rho, rho0) + beta
 
 
-def _rest_point(problem: RefineProblem, config: RefineConfig, s_all: np.ndarray) -> float | None:
+def rest_point(problem: RefineProblem, s_all: np.ndarray, rest_speed: float) -> float | None:
     """Arc length [m] where the reference comes to rest, or None.
 
-    At rest: its last step moves less than ``rest_speed * dt`` along the frame (``s_all`` [F+1],
-    row 0 the current point) and its speed column agrees.
+    At rest: its last step moves slower than ``rest_speed`` [m/s] along the frame (``s_all`` [F+1]
+    from :func:`frenet_coordinates`, row 0 the current point) and its speed column agrees. The
+    refiners bound s by it when their config's ``hold_reference_stop`` is set (:func:`stop_bound`).
     """
-    if not config.hold_reference_stop or problem.num_steps < 1:
+    if problem.num_steps < 1:
         return None
     last_rate = abs(float(s_all[-1] - s_all[-2])) / problem.dt
-    if last_rate >= config.rest_speed or problem.reference.states[-1, PlanState.SPEED] >= config.rest_speed:
+    if last_rate >= rest_speed or problem.reference.states[-1, PlanState.SPEED] >= rest_speed:
         return None
     return float(np.max(s_all[1:]))
+
+
+def stop_bound(problem: RefineProblem, s_rest: float | None) -> float | None:
+    """The upper bound [m] of s: the nearer of the stop line ``problem.stop_s`` and the rest point, or None."""
+    stops = [x for x in (problem.stop_s, s_rest) if x is not None]
+    return min(stops) if stops else None
 
 
 def followers(centres: np.ndarray, clearance: np.ndarray, p_ref: np.ndarray, j_s: np.ndarray, j_d: np.ndarray,
@@ -951,7 +1004,7 @@ def _decided_directions(centres: np.ndarray, clearance: np.ndarray, p_ref: np.nd
     return fixed | degenerate, fixed_dir
 
 
-def _q_basis(lin: _Linearisation, layout: _Layout) -> np.ndarray:
+def q_basis(lin: Linearisation, layout: Layout) -> np.ndarray:
     """[W, n] linear cost per unit weight: q = weights @ q_basis."""
     q = np.zeros((len(CostWeight), layout.n))
     q[CostWeight.TRACK_S, layout.ix_s] = -2.0 * lin.s_ref
@@ -960,7 +1013,7 @@ def _q_basis(lin: _Linearisation, layout: _Layout) -> np.ndarray:
     return q
 
 
-def _bounds(problem: RefineProblem, lin: _Linearisation, layout: _Layout) -> tuple[np.ndarray, np.ndarray]:
+def bounds(problem: RefineProblem, lin: Linearisation, layout: Layout) -> tuple[np.ndarray, np.ndarray]:
     """(l, u) [rows] without the clearance rows' lower bounds (those are set by the half-planes)."""
     l = np.full(layout.num_rows, -np.inf)
     u = np.full(layout.num_rows, np.inf)
@@ -968,29 +1021,29 @@ def _bounds(problem: RefineProblem, lin: _Linearisation, layout: _Layout) -> tup
         l[rows] = u[rows] = 0.0
         l[rows[0]] = u[rows[0]] = lin.initial[chain]
     box = layout.r_box
-    stops = [x for x in (problem.stop_s, lin.s_rest) if x is not None]
-    if stops:
-        u[box[Block.S]] = min(stops)
+    stop = stop_bound(problem, lin.s_rest)
+    if stop is not None:
+        u[box[Block.S]] = stop
     finite = np.isfinite(lin.slope_hi)
     u[layout.r_head_hi[finite]] = 0.0
     l[layout.r_head_lo[finite]] = 0.0
-    speed_max, accel_lo, accel_hi = _reachable_bounds(problem, lin, layout)
+    speed_max, accel_lo, accel_hi = reachable_bounds(problem, lin, layout)
     l[box[Block.SPEED]], u[box[Block.SPEED]] = 0.0, speed_max
     l[box[Block.ACCEL]], u[box[Block.ACCEL]] = accel_lo, accel_hi
     l[box[Block.JERK]], u[box[Block.JERK]] = -problem.jerk_max, problem.jerk_max
-    left, right = _reachable_corridor(problem, lin, layout)
+    left, right = reachable_corridor(problem, lin, layout)
     l[box[Block.D]], u[box[Block.D]] = -right, left
     l[layout.r_slack] = 0.0
     return l, u
 
 
-def _reachable_corridor(problem: RefineProblem, lin: _Linearisation, layout: _Layout):
+def reachable_corridor(problem: RefineProblem, lin: Linearisation, layout: Layout):
     """Corridor half-widths [F] (left, right), relaxed where the current state is outside the corridor.
 
     With the heading rows the plan cannot jump sideways: from an offset d0 beyond a bound it
     returns at most at the heading band's rate, ``slope_lo_k s'_k`` / ``slope_hi_k s'_k``, taken at
     the reference's path rate s'_k; the bound follows that fastest return, so a current state
-    outside the corridor does not make the QP infeasible (as ``_reachable_bounds`` for speed and
+    outside the corridor does not make the QP infeasible (as ``reachable_bounds`` for speed and
     accel; a QP slower than its reference may still find it so and fall back).
     """
     left, right = problem.left, problem.right
@@ -1004,7 +1057,7 @@ def _reachable_corridor(problem: RefineProblem, lin: _Linearisation, layout: _La
     return np.maximum(left, d0 - down + 1e-9), np.maximum(right, -(d0 + up) + 1e-9)
 
 
-def _reachable_bounds(problem: RefineProblem, lin: _Linearisation, layout: _Layout):
+def reachable_bounds(problem: RefineProblem, lin: Linearisation, layout: Layout):
     """Speed and acceleration bounds [F], relaxed where the current state already violates them.
 
     An ego above the speed limit (or outside the acceleration bounds) cannot satisfy them at the
@@ -1026,7 +1079,7 @@ def _reachable_bounds(problem: RefineProblem, lin: _Linearisation, layout: _Layo
     return speed_max, accel_lo, accel_hi
 
 
-def _reference_primal(lin: _Linearisation, layout: _Layout) -> np.ndarray:
+def reference_primal(lin: Linearisation, layout: Layout) -> np.ndarray:
     """z of the reference itself (rates by the same backward differences), slacks 0: a warm start."""
     z = np.zeros(layout.n)
     z[layout.ix_s], z[layout.ix_d] = lin.s_ref, lin.d_ref
@@ -1037,156 +1090,67 @@ def _reference_primal(lin: _Linearisation, layout: _Layout) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class _QPData:
-    """Numerical QP data ``min 0.5 z'Pz + q'z  s.t.  l <= Az <= u`` on a layout's fixed patterns."""
+class QPData:
+    """Numerical QP data ``min 0.5 z'Pz + q'z  s.t.  l <= Az <= u`` on a layout's fixed patterns.
 
-    layout: _Layout
-    lin: _Linearisation
-    p_values: np.ndarray  # [nnzP] upper triangle, CSC order
+    Units follow the rows and columns (:class:`Layout`, :class:`Block`); infinite bounds mean "no
+    bound" (unused slots, no stop, no heading band). :meth:`p_matrix` / :meth:`a_matrix` give P
+    (upper triangle) and A as scipy CSC matrices.
+    """
+
+    layout: Layout
+    lin: Linearisation
+    p_values: np.ndarray  # [nnzP] upper triangle, CSC order (P is diagonal: nnzP = n)
     q: np.ndarray  # [n]
-    a_values: np.ndarray  # [nnzA] CSC order
+    a_values: np.ndarray  # [nnzA] CSC order (Layout.a_rows, Layout.a_cols)
     l: np.ndarray  # [rows]
     u: np.ndarray  # [rows]
-    q_basis: np.ndarray  # [W, n]
+    q_basis: np.ndarray  # [W, n] q = weights @ q_basis
+
+    def p_matrix(self) -> sp.csc_matrix:
+        return self.layout.p_matrix(self.p_values)
+
+    def a_matrix(self) -> sp.csc_matrix:
+        return self.layout.a_matrix(self.a_values)
 
 
-def _assemble(problem: RefineProblem, layout: _Layout, config: RefineConfig,
-              weights: np.ndarray | None = None, obstacles: np.ndarray | None = None) -> _QPData:
-    """QP data of ``problem``; ``weights`` [W] and ``obstacles`` [A,F,2] override the config's / problem's."""
+def assemble(problem: RefineProblem, layout: Layout, config: RefineConfig,
+             weights: np.ndarray | None = None, obstacles: np.ndarray | None = None) -> QPData:
+    """The statement: the QP data of ``problem`` (validated) on ``layout`` (see the module doc).
+
+    ``weights`` [W] (:class:`CostWeight` order) and ``obstacles`` [A,F,2] [m] override the config's
+    weights / the problem's centres (the differentiable layer passes its inputs).
+    """
     w = config.weight_vector() if weights is None else np.asarray(weights, np.float64)
     centres_all = problem.obstacles if obstacles is None else np.asarray(obstacles, np.float64)
-    lin = _linearise(problem, layout, config, centres_all)
-    qb = _q_basis(lin, layout)
+    lin = linearise(problem, layout, config, centres_all)
+    qb = q_basis(lin, layout)
     p_values = w @ layout.p_basis + config.slack_quadratic * layout.p_const
     q = w @ qb
-    l, u = _bounds(problem, lin, layout)
+    l, u = bounds(problem, lin, layout)
     a_values = layout.a_const.copy()
     used = np.flatnonzero(lin.slot_agent >= 0)
     if used.size:
-        g_s, g_d, b = _slot_rows(np, lin, layout, centres_all, used)
+        g_s, g_d, b = slot_rows(np, lin, layout, centres_all, used)
         a_values[layout.a_pos_gs[used]] = g_s
         a_values[layout.a_pos_gd[used]] = g_d
         l[layout.r_obs[used]] = b
     a_values[layout.a_pos_head_hi] = -np.where(np.isfinite(lin.slope_hi), lin.slope_hi, 0.0)
     a_values[layout.a_pos_head_lo] = -np.where(np.isfinite(lin.slope_lo), lin.slope_lo, 0.0)
-    return _QPData(layout=layout, lin=lin, p_values=p_values, q=q, a_values=a_values, l=l, u=u, q_basis=qb)
+    return QPData(layout=layout, lin=lin, p_values=p_values, q=q, a_values=a_values, l=l, u=u, q_basis=qb)
 
 
-def kkt_matrix(data: _QPData, active: np.ndarray) -> sp.csc_matrix:
-    """Sparse KKT matrix ``[[P, A_a'], [A_a, 0]]`` of the rows ``active`` (indices) of ``data``."""
-    layout = data.layout
-    n = layout.n
-    row_of = np.full(layout.num_rows, -1, dtype=np.int64)
-    row_of[active] = n + np.arange(active.size)
-    keep = row_of[layout.a_rows] >= 0
-    a_r, a_c, a_v = row_of[layout.a_rows[keep]], layout.a_cols[keep], data.a_values[keep]
-    pr, pc, pv = layout.p_rows, layout.p_cols, data.p_values
-    off = pr != pc
-    rows = np.concatenate([pr, pc[off], a_r, a_c])
-    cols = np.concatenate([pc, pr[off], a_c, a_r])
-    vals = np.concatenate([pv, pv[off], a_v, a_v])
-    size = n + active.size
-    return sp.csc_matrix((vals, (rows, cols)), shape=(size, size))
-
-
-def kkt_solve(kkt: sp.csc_matrix, rhs: np.ndarray, num_primal: int | None = None, *,
-              dense_fallback: bool = True) -> np.ndarray | None:
-    """Solve the (symmetric, indefinite) KKT system ``[[P, A'], [A, 0]] x = rhs`` (P: the first ``num_primal`` rows).
-
-    With ``num_primal`` the dual block is regularised, ``[[P, A'], [A, -delta I]]`` (quasi-definite
-    since P > 0, so its sparse LU is stable whatever the active rows), factorised once and
-    iteratively refined against the exact matrix: this solves the regular case to machine
-    precision in one or two refinement steps and the singular one (linearly dependent active
-    rows, e.g. the stop line and the speed bound at once; the primal part is still unique)
-    without factorising a singular matrix. Without ``num_primal``: plain sparse LU. When
-    neither reaches the tolerance: dense least squares (QR with pivoting) of the whole system,
-    or None with ``dense_fallback=False`` (an inconsistent system, e.g. a wrongly guessed
-    active set).
-    """
-    tol = 1e-8 * max(1.0, float(np.linalg.norm(rhs)))
-
-    def good(x):
-        return np.all(np.isfinite(x)) and np.linalg.norm(kkt @ x - rhs) <= tol
-
-    try:
-        if num_primal is not None and kkt.shape[0] > num_primal:
-            diag = np.zeros(kkt.shape[0])
-            diag[num_primal:] = -1e-9 * max(1.0, float(abs(kkt).max()))
-            lu = spla.splu((kkt + sp.diags(diag)).tocsc())
-            sol = lu.solve(rhs)
-            # iterative refinement against the exact (possibly singular) matrix, to machine precision
-            # (the duals are gradients too: stopping at the acceptance tolerance would cost them digits)
-            res = np.linalg.norm(kkt @ sol - rhs)
-            for _ in range(30):
-                if not np.isfinite(res) or res <= 1e-15 * max(1.0, float(np.linalg.norm(rhs))):
-                    break
-                step = sol + lu.solve(rhs - kkt @ sol)
-                res_new = np.linalg.norm(kkt @ step - rhs)
-                if not res_new < res:
-                    break
-                sol, res = step, res_new
-        else:
-            sol = spla.splu(kkt).solve(rhs)
-        if good(sol):
-            return sol
-    except RuntimeError:  # "Factor is exactly singular"
-        pass
-    if not dense_fallback:
-        return None
-    import scipy.linalg
-
-    return scipy.linalg.lstsq(kkt.toarray(), rhs, lapack_driver="gelsy")[0]
-
-
-def active_set_solve(data: _QPData, z: np.ndarray, y: np.ndarray, tol: float = 1e-9):
-    """Exact solution on the active set guessed from an approximate OSQP (z, y).
-
-    The active set follows OSQP's polishing rule (row i is at its lower bound when
-    ``(Az)_i - l_i < -y_i``, at its upper bound when ``u_i - (Az)_i < y_i``; equality rows always);
-    the equality-constrained KKT system of those rows is solved directly. Returns
-    ``(z, y, ok)``; ``ok`` is False (and the input z, y come back) when the result is not primal
-    feasible, not stationary, or has multipliers of the wrong sign.
-    """
-    layout = data.layout
-    a = layout.a_matrix(data.a_values)
-    az = a @ z
-    eq = layout.equality
-    lower = ((az - data.l < -y) & np.isfinite(data.l)) | eq
-    upper = (data.u - az < y) & np.isfinite(data.u) & ~lower
-    active = np.flatnonzero(lower | upper)
-    b = np.where(lower, data.l, data.u)[active]
-    kkt = kkt_matrix(data, active)
-    rhs = np.concatenate([-data.q, b])
-    sol = kkt_solve(kkt, rhs, num_primal=layout.n, dense_fallback=False)
-    if sol is None:  # the guessed active set admits no KKT point
-        return z, y, False
-    z_new = sol[:layout.n]
-    y_new = np.zeros(layout.num_rows)
-    y_new[active] = sol[layout.n:]
-    az = a @ z_new
-    finite_l, finite_u = np.isfinite(data.l), np.isfinite(data.u)
-    scale = max(1.0, float(np.max(np.abs(data.l[finite_l]), initial=0.0)), float(np.max(np.abs(data.u[finite_u]), initial=0.0)))
-    feasible = bool(np.all(az >= data.l - tol * scale) and np.all(az <= data.u + tol * scale))
-    y_scale = max(1.0, float(np.max(np.abs(y_new))))
-    ineq = ~eq
-    signs = bool(np.all(y_new[lower & ineq] <= tol * y_scale) and np.all(y_new[upper] >= -tol * y_scale))
-    p_full = kkt[:layout.n, :layout.n]
-    stationary = np.linalg.norm(p_full @ z_new + data.q + a.T @ y_new) <= 1e-7 * max(1.0, np.linalg.norm(data.q))
-    if feasible and signs and stationary and np.all(np.isfinite(z_new)):
-        return z_new, y_new, True
-    return z, y, False
-
-
-# ------------------------------------------------------------------------- refiner
+# ------------------------------------------------------------------ solutions
 @dataclass(frozen=True)
 class QPSolution:
-    """A QP refinement in Frenet coordinates (``QPRefiner.solve``); arrays are [F] unless noted.
+    """A solve of the statement in Frenet coordinates (each QP solver's ``solve``); arrays are [F] unless noted.
 
     Fields:
         s, d                 arc length and lateral offset [m] (the reference's when the solve failed)
         speed, accel, jerk   path rate s' [m/s], s'' [m/s^2], s''' [m/s^3] (NaN when the solve failed)
         slack                [F*m] clearance slacks [m] (> 0: that clearance could not be kept)
-        z, y                 primal [n] and dual [rows] OSQP solution (finite only when ``ok``)
+        z, y                 primal [n] and dual [rows] solution (finite only when ``ok``); y_i > 0: row i
+                             at its upper bound, y_i < 0: at its lower bound (OSQP's sign convention)
         info                 SolverInfo
     """
 
@@ -1204,305 +1168,30 @@ class QPSolution:
     def ok(self) -> bool:
         return self.info.fallback_reason is None
 
-
-class _Workspace:
-    """One OSQP solver on a fixed layout, and what it last solved."""
-
-    def __init__(self, layout: _Layout, data: _QPData, settings: dict):
-        self.layout = layout
-        self.solver = osqp.OSQP()
-        self.solver.setup(layout.p_matrix(data.p_values), data.q, layout.a_matrix(data.a_values),
-                          data.l, data.u, **settings)
-        self.p_values = data.p_values.copy()
-        self.a_values = data.a_values.copy()
-        self.last_frame: FrenetFrame | None = None  # the frame of the last successful solve
-        self.primal_valid = False  # the solver's current iterate is that solve's solution
-        self.cold = False  # reset(): the next solve starts from zero, not from the reference
-
-    def same_frame(self, frame: FrenetFrame | None) -> bool:
-        """Whether ``frame`` is (by value) the frame of the last successful solve (its primal is a valid warm start)."""
-        last = self.last_frame
-        if not self.primal_valid or frame is None or last is None:
-            return False
-        # routes are rebuilt every planning call: compare the polylines, not the objects
-        return frame is last or (frame.points.shape == last.points.shape and np.array_equal(frame.points, last.points))
-
-    def update(self, data: _QPData) -> None:
-        """Vectors always; matrices only when their numbers changed (a matrix update refactorises)."""
-        kwargs = dict(q=data.q, l=data.l, u=data.u)
-        if not np.array_equal(data.p_values, self.p_values):
-            kwargs["Px"] = data.p_values
-            self.p_values = data.p_values.copy()
-        if not np.array_equal(data.a_values, self.a_values):
-            kwargs["Ax"] = data.a_values
-            self.a_values = data.a_values.copy()
-        self.solver.update(**kwargs)
+def solution(data: QPData, z: np.ndarray, y: np.ndarray, info: SolverInfo) -> QPSolution:
+    """The :class:`QPSolution` of a solve of ``data``: the blocks of z, or the reference when ``info`` falls back."""
+    ix = data.layout.ix
+    if info.fallback_reason is None:
+        return QPSolution(s=z[ix[Block.S]], d=z[ix[Block.D]], speed=z[ix[Block.SPEED]], accel=z[ix[Block.ACCEL]],
+                          jerk=z[ix[Block.JERK]], slack=z[data.layout.ix_sl], z=z, y=y, info=info)
+    nan = np.full(data.layout.f, np.nan)
+    return QPSolution(s=data.lin.s_ref.copy(), d=data.lin.d_ref.copy(), speed=nan, accel=nan, jerk=nan,
+                      slack=np.zeros(data.layout.ix_sl.size), z=z, y=y, info=info)
 
 
-def _osqp_settings(config: RefineConfig) -> dict:
-    settings = dict(verbose=False, rho=float(config.rho), eps_abs=config.eps_abs, eps_rel=config.eps_rel,
-                    max_iter=int(config.max_iter),
-                    polishing=bool(config.polish), warm_starting=bool(config.warm_start),
-                    check_termination=int(config.check_termination))
-    if config.time_limit > 0.0:
-        settings["time_limit"] = float(config.time_limit)
-    return settings
+def refined_trajectory(problem: RefineProblem, sol: QPSolution, where: str) -> tuple[Trajectory, SolverInfo]:
+    """The trajectory [F,6] of a solution (validated; ``where`` names it in errors), or the reference on failure."""
+    if not sol.ok:
+        return problem.reference, sol.info
+    traj = frenet_to_trajectory(problem.frame, sol.s, sol.d, problem.current, problem.dt, problem.reference.t0)
+    try:
+        traj.validate(where)
+    except ShapeError as exc:
+        return problem.reference, with_reason(sol.info, f"refined trajectory invalid: {exc}")
+    return traj, sol.info
 
 
-def _finite_data(data: _QPData) -> str | None:
-    for name in ("p_values", "q", "a_values"):
-        if not np.all(np.isfinite(getattr(data, name))):
-            return f"non-finite QP data in {name}"
-    if np.any(np.isnan(data.l)) or np.any(np.isnan(data.u)):
-        return "non-finite QP data in bounds"
-    if np.any(data.l > data.u):
-        rows = np.flatnonzero(data.l > data.u)
-        return f"QP bounds inconsistent (l > u) in {rows.size} rows, first row {int(rows[0])}"
-    return None
-
-
-class QPRefiner:
-    """Refines a candidate with the QP of this module through the direct OSQP API.
-
-    Built once; ``refine`` only updates the numbers of a fixed-structure OSQP workspace (one per
-    horizon length and step) and warm-starts from the previous solve (from the reference when the
-    Frenet frame changed, since that moves the s origin). A failed or infeasible solve returns the
-    reference with ``SolverInfo.fallback_reason`` set; nothing raises from inside the solver. Not
-    thread-safe (the workspace is reused); use one refiner per thread.
-
-    Example:
-        >>> refiner = QPRefiner(RefineConfig(jerk=0.2))
-        >>> trajectory, info = refiner.refine(problem)     # problem: RefineProblem
-        >>> if info.fallback_reason: log.warning("kept the candidate: %s", info.fallback_reason)
-    """
-
-    def __init__(self, config: RefineConfig | None = None):
-        self.config = RefineConfig() if config is None else config
-        if not isinstance(self.config, RefineConfig):
-            raise ConfigError(f"QPRefiner expects a RefineConfig, got {type(self.config).__name__}")
-        self._settings = _osqp_settings(self.config)
-        self._layouts: dict[tuple[int, float], _Layout] = {}
-        self._workspaces: dict[tuple[int, float], _Workspace] = {}
-
-    def layout(self, num_steps: int, dt: float) -> _Layout:
-        key = (int(num_steps), round(float(dt), 12))
-        if key not in self._layouts:
-            self._layouts[key] = _Layout(int(num_steps), float(dt), int(self.config.obstacles_per_step))
-        return self._layouts[key]
-
-    def reset(self) -> None:
-        """Forget the warm start: the next solve starts from zero (a truly cold start)."""
-        if not self.config.warm_start:
-            return  # every solve starts cold already (and OSQP's warm_start() would switch warm starting on)
-        for ws in self._workspaces.values():
-            ws.solver.warm_start(x=np.zeros(ws.layout.n), y=np.zeros(ws.layout.num_rows))
-            ws.primal_valid, ws.cold = False, True
-
-    def assemble(self, problem: RefineProblem, weights: np.ndarray | None = None,
-                 obstacles: np.ndarray | None = None) -> _QPData:
-        """The QP data of ``problem`` (``weights`` [W] / ``obstacles`` [A,F,2] override config / problem)."""
-        return _assemble(problem, self.layout(problem.num_steps, problem.dt), self.config, weights, obstacles)
-
-    def solve_data(self, data: _QPData, frame: FrenetFrame | None = None):
-        """Solve assembled QP data on the cached workspace: (z [n], y [rows], SolverInfo, polished)."""
-        layout = data.layout
-        key = (layout.f, round(layout.dt, 12))
-        t_start = time.perf_counter()
-        reason = _finite_data(data)
-        if reason is not None:
-            return self._failed(layout, "invalid", reason, t_start)
-        try:
-            ws = self._workspaces.get(key)
-            if ws is None:
-                ws = self._workspaces[key] = _Workspace(layout, data, self._settings)
-            else:
-                ws.update(data)
-            if self.config.warm_start and not ws.same_frame(frame) and not ws.cold:
-                # new workspace, new frame (the s origin moved) or a failed last solve:
-                # start the primal at the reference, keep the duals (the active set carries over)
-                ws.solver.warm_start(x=_reference_primal(data.lin, layout))
-            ws.cold = False
-            res = ws.solver.solve(raise_error=False)
-        except Exception as exc:  # noqa: BLE001 -- a solver failure must become a fallback
-            self._workspaces.pop(key, None)
-            return self._failed(layout, "error", f"osqp raised {type(exc).__name__}: {exc}", t_start)
-        elapsed = time.perf_counter() - t_start
-        info = res.info
-        z, y = np.asarray(res.x, np.float64), np.asarray(res.y, np.float64)
-        status = str(info.status)
-        reason = None
-        if info.status_val != osqp.SolverStatus.OSQP_SOLVED:
-            reason = f"osqp status '{status}' after {info.iter} iterations"
-        elif not (np.all(np.isfinite(z)) and np.all(np.isfinite(y))):
-            reason = "osqp returned a non-finite solution"
-        if reason is not None:
-            if self.config.warm_start:  # do not carry a failed iterate into the next solve
-                ws.solver.warm_start(x=_reference_primal(data.lin, layout), y=np.zeros(layout.num_rows))
-            ws.primal_valid = False
-        else:
-            ws.last_frame, ws.primal_valid = frame, frame is not None
-        out = SolverInfo(solver="osqp", status=status, converged=reason is None, iterations=int(info.iter),
-                         residual=float(max(info.prim_res, info.dual_res)), solve_time=elapsed,
-                         fallback_reason=reason)
-        return z, y, out, bool(info.status_polish == 1)
-
-    def _failed(self, layout: _Layout, status: str, reason: str, t_start: float):
-        info = SolverInfo(solver="osqp", status=status, converged=False, solve_time=time.perf_counter() - t_start,
-                          fallback_reason=reason)
-        return np.full(layout.n, np.nan), np.full(layout.num_rows, np.nan), info, False
-
-    def solve(self, problem: RefineProblem, *, validate: bool = True) -> QPSolution:
-        """Solve in Frenet coordinates; on failure s, d are the reference's and ``info.fallback_reason`` says why.
-
-        ``validate=False`` skips ``problem.validate()`` for a problem already validated (``RefineProblem.create``).
-        """
-        if validate:
-            problem.validate()
-        data = self.assemble(problem)
-        z, y, info, _ = self.solve_data(data, frame=problem.frame)
-        ix = data.layout.ix
-        if info.fallback_reason is None:
-            return QPSolution(s=z[ix[Block.S]], d=z[ix[Block.D]], speed=z[ix[Block.SPEED]], accel=z[ix[Block.ACCEL]],
-                              jerk=z[ix[Block.JERK]], slack=z[data.layout.ix_sl], z=z, y=y, info=info)
-        logger.info("QP refinement fell back to the reference: %s", info.fallback_reason)
-        nan = np.full(data.layout.f, np.nan)
-        return QPSolution(s=data.lin.s_ref.copy(), d=data.lin.d_ref.copy(), speed=nan, accel=nan, jerk=nan,
-                          slack=np.zeros(data.layout.ix_sl.size), z=z, y=y, info=info)
-
-    def refine(self, problem: RefineProblem, *, validate: bool = True) -> tuple[Trajectory, SolverInfo]:
-        """The refined trajectory [F,6] (or the reference on failure) and what the solver did.
-
-        ``validate``: see :meth:`solve`.
-        """
-        sol = self.solve(problem, validate=validate)
-        if not sol.ok:
-            return problem.reference, sol.info
-        traj = frenet_to_trajectory(problem.frame, sol.s, sol.d, problem.current, problem.dt, problem.reference.t0)
-        try:
-            traj.validate("QPRefiner output")
-        except ShapeError as exc:
-            return problem.reference, _with_reason(sol.info, f"refined trajectory invalid: {exc}")
-        return traj, sol.info
-
-
-def _with_reason(info: SolverInfo, reason: str) -> SolverInfo:
+def with_reason(info: SolverInfo, reason: str) -> SolverInfo:
+    """``info`` marked as not converged, with ``fallback_reason`` = ``reason``."""
     return SolverInfo(solver=info.solver, status=info.status, converged=False, iterations=info.iterations,
                       residual=info.residual, solve_time=info.solve_time, fallback_reason=reason)
-
-
-# ---------------------------------------------------------------------------- cvxpy
-class QPVariables(NamedTuple):
-    """The cvxpy variables of :func:`build_cvxpy_problem` ([F] each, slack [F*m])."""
-
-    s: Any  # arc length [m]
-    d: Any  # lateral offset [m]
-    slack: Any  # clearance slacks [m]
-    speed: Any  # s' [m/s]
-    accel: Any  # s'' [m/s^2]
-    jerk: Any  # s''' [m/s^3]
-    lateral_rate: Any  # d' [m/s]
-    lateral_accel: Any  # d'' [m/s^2]
-
-
-def build_cvxpy_problem(problem: RefineProblem, config: RefineConfig | None = None, *,
-                        extra_cost: Callable[[QPVariables], Any] | None = None,
-                        extra_constraints: Callable[[QPVariables], list] | None = None):
-    """The refinement QP stated in cvxpy: ``(cvxpy.Problem, QPVariables)``.
-
-    This is the readable reference of what :class:`QPRefiner` solves (same variables, same
-    linearisation, same slots; a test checks both agree to 1e-6) and the place to add your own
-    terms. cvxpy problems are immutable (``problem.constraints += [...]`` raises AttributeError in
-    cvxpy 1.9: the property has no setter); add terms through the hooks, or build a new problem
-    from the parts:
-
-        >>> prob, v = build_cvxpy_problem(p, cfg,
-        ...     extra_cost=lambda v: 5.0 * cp.sum_squares(v.d[-5:]),          # settle laterally
-        ...     extra_constraints=lambda v: [v.s[-1] >= v.s[0] + 20.0])       # progress >= 20 m
-        >>> prob.solve(solver=cp.CLARABEL)
-        >>> # the same without hooks:
-        >>> prob2 = cp.Problem(cp.Minimize(prob.objective.expr + 5.0 * cp.sum_squares(v.d[-5:])),
-        ...                    prob.constraints + [v.s[-1] >= v.s[0] + 20.0])
-        >>> traj = frenet_to_trajectory(p.frame, v.s.value, v.d.value, p.current, p.dt)
-
-    (:func:`refine_cvxpy` builds, solves and converts in one call.)
-    """
-    import cvxpy as cp
-
-    config = RefineConfig() if config is None else config
-    problem.validate()
-    f, dt, m = problem.num_steps, problem.dt, int(config.obstacles_per_step)
-    layout = _Layout(f, dt, m)
-    lin = _linearise(problem, layout, config)
-    s, speed, accel, jerk = (cp.Variable(f, name=name) for name in ("s", "speed", "accel", "jerk"))
-    d, lat_rate, lat_accel = (cp.Variable(f, name=name) for name in ("d", "lateral_rate", "lateral_accel"))
-    slack = cp.Variable(max(f * m, 1), name="slack")
-    v = QPVariables(s, d, slack, speed, accel, jerk, lat_rate, lat_accel)
-    x0 = {chain[0]: value for chain, value in lin.initial.items()}  # current s, s', s'', d, d'
-    # speed_limit / accel bounds, relaxed where the current state already violates them
-    speed_max, accel_lo, accel_hi = _reachable_bounds(problem, lin, layout)
-    corridor_left, corridor_right = _reachable_corridor(problem, lin, layout)
-
-    def integrates(x, rate, block):
-        """x_k = x_{k-1} + dt * rate_k for k = 1..F, x_0 the current value."""
-        return x == cp.hstack([np.array([x0[block]]), x[:-1]]) + dt * rate
-
-    cost = (config.track_s * cp.sum_squares(s - lin.s_ref) + config.track_d * cp.sum_squares(d - lin.d_ref)
-            + config.accel * cp.sum_squares(accel) + config.jerk * cp.sum_squares(jerk)
-            + config.lateral_offset * cp.sum_squares(d) + config.lateral_rate * cp.sum_squares(lat_rate)
-            + config.lateral_accel * cp.sum_squares(lat_accel))
-    if f * m:
-        cost = cost + config.slack * (lin.slot_weight @ slack) + 0.5 * config.slack_quadratic * cp.sum_squares(slack)
-    constraints = [
-        integrates(s, speed, Block.S), integrates(speed, accel, Block.SPEED), integrates(accel, jerk, Block.ACCEL),
-        integrates(d, lat_rate, Block.D), integrates(lat_rate, lat_accel, Block.LATERAL_RATE),
-        speed >= 0.0, speed <= speed_max,
-        accel >= accel_lo, accel <= accel_hi,
-        cp.abs(jerk) <= problem.jerk_max,
-        d >= -corridor_right, d <= corridor_left,
-        slack >= 0.0,
-    ]
-    stops = [x for x in (problem.stop_s, lin.s_rest) if x is not None]
-    if stops:
-        constraints.append(s <= min(stops))
-    finite = np.flatnonzero(np.isfinite(lin.slope_hi))
-    if finite.size:
-        constraints += [lat_rate[finite] <= cp.multiply(lin.slope_hi[finite], speed[finite]),
-                        lat_rate[finite] >= cp.multiply(lin.slope_lo[finite], speed[finite])]
-    used = np.flatnonzero(lin.slot_agent >= 0)
-    if used.size:
-        k = layout.slot_step[used]
-        g_s, g_d, b = _slot_rows(np, lin, layout, problem.obstacles, used)
-        constraints.append(cp.multiply(g_s, s[k]) + cp.multiply(g_d, d[k]) + slack[used] >= b)
-    if extra_cost is not None:
-        cost = cost + extra_cost(v)
-    if extra_constraints is not None:
-        constraints += list(extra_constraints(v))
-    return cp.Problem(cp.Minimize(cost), constraints), v
-
-
-def refine_cvxpy(problem: RefineProblem, config: RefineConfig | None = None, *, solver: str | None = None,
-                 extra_cost: Callable[[QPVariables], Any] | None = None,
-                 extra_constraints: Callable[[QPVariables], list] | None = None,
-                 **solve_kwargs: Any) -> tuple[Trajectory, SolverInfo]:
-    """Build, solve (default solver CLARABEL) and convert the cvxpy statement; falls back like ``QPRefiner``."""
-    import cvxpy as cp
-
-    t_start = time.perf_counter()
-    prob, v = build_cvxpy_problem(problem, config, extra_cost=extra_cost, extra_constraints=extra_constraints)
-    solver = cp.CLARABEL if solver is None else solver
-    name = f"cvxpy-{str(solver).lower()}"
-    try:
-        prob.solve(solver=solver, **solve_kwargs)
-    except Exception as exc:  # noqa: BLE001 -- a solver failure must become a fallback
-        info = SolverInfo(solver=name, status="error", converged=False, solve_time=time.perf_counter() - t_start,
-                          fallback_reason=f"cvxpy raised {type(exc).__name__}: {exc}")
-        return problem.reference, info
-    stats = prob.solver_stats
-    iters = int(stats.num_iters) if stats is not None and stats.num_iters is not None else 0
-    elapsed = time.perf_counter() - t_start
-    ok = prob.status == cp.OPTIMAL and v.s.value is not None and bool(np.all(np.isfinite(v.s.value)))
-    if not ok:
-        return problem.reference, SolverInfo(solver=name, status=str(prob.status), converged=False, iterations=iters,
-                                             solve_time=elapsed, fallback_reason=f"cvxpy status '{prob.status}'")
-    traj = frenet_to_trajectory(problem.frame, v.s.value, v.d.value, problem.current, problem.dt, problem.reference.t0)
-    return traj, SolverInfo(solver=name, status=str(prob.status), converged=True, iterations=iters, solve_time=elapsed)

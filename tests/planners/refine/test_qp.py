@@ -1,4 +1,4 @@
-"""Tests of planners.refine_qp: the refinement contract, the OSQP QP, its cvxpy statement."""
+"""Tests of planners.refine.problem / .osqp / .cvxpy: the refinement contract, the OSQP QP, its cvxpy statement."""
 from __future__ import annotations
 
 import dataclasses
@@ -9,9 +9,11 @@ import pytest
 from coplan.errors import ConfigError, ShapeError
 from coplan.geometry import FrenetFrame
 from coplan.types import PlanState, Trajectory
-from planners.refine_qp import (
-    Block, QPRefiner, RefineConfig, RefineProblem, build_cvxpy_problem, covering_radius, frenet_jacobian,
-    frenet_to_trajectory, obstacles_from_prediction, path_frame, refine_cvxpy,
+from planners.refine.cvxpy import build_cvxpy_problem, refine_cvxpy
+from planners.refine.osqp import QPRefiner
+from planners.refine.problem import (
+    Block, RefineConfig, RefineProblem, covering_radius, frenet_jacobian, frenet_to_trajectory,
+    obstacles_from_prediction, path_frame,
 )
 
 F, DT = 25, 0.2
@@ -317,6 +319,24 @@ def test_non_finite_qp_data_falls_back_instead_of_raising():
     assert info.fallback_reason == "non-finite QP data in p_values"
 
 
+@pytest.mark.parametrize("rows, bound, value", [("slack", "l", np.inf), ("slack", "l", 5e30),
+                                                ("s", "u", -np.inf), ("s", "u", -2e30)])
+def test_bounds_beyond_osqp_infinity_fall_back_instead_of_a_stale_solution(rows, bound, value):
+    # rows without the other bound (slack: u = +inf, s: l = -inf), so l <= u as given; but osqp 1.1.3 clips l to
+    # >= -1e30 and u to <= 1e30 only, the row then fails its validation, OSQP.update keeps the old data and the
+    # next solve reports "solved" with the previous problem's solution
+    refiner = QPRefiner()
+    assert refiner.solve(make_problem()).ok  # a workspace exists: the next data is an update
+    data = refiner.assemble(make_problem(speed=8.0, obstacles=static_obstacle(straight_frame(), 30.0, 1.0)))
+    row = (data.layout.r_slack if rows == "slack" else data.layout.r_box[Block.S])[3]
+    assert np.isinf(data.u[row] if bound == "l" else data.l[row])
+    getattr(data, bound)[row] = value
+    z, y, info, _ = refiner.solve_data(data)
+    assert info.fallback_reason is not None and not info.converged and np.isnan(z).all()
+    assert "QP bounds" in info.fallback_reason and "first row" in info.fallback_reason
+    assert refiner.solve(make_problem(speed=8.0)).ok  # the workspace is still usable
+
+
 def test_given_frenet_coordinates_skip_the_projection_and_give_the_same_plan():
     frame = curved_frame()
     p = make_problem(frame, d_of_t=lambda t: 0.5 * np.sin(t), obstacles=static_obstacle(frame, 30.0, 1.5),
@@ -433,7 +453,7 @@ def test_kkt_solve_handles_dependent_active_rows_without_dense_least_squares(mon
     import scipy.linalg
     import scipy.sparse as sp
 
-    from planners.refine_qp import kkt_solve
+    from planners.refine.kkt import kkt_solve
 
     rng = np.random.default_rng(0)
     n = 6

@@ -1,4 +1,16 @@
-"""NLP refinement of the best candidate: a kinematic-bicycle optimal control problem solved with ipopt (CasADi).
+"""CasADi refiners: the refinement QP through ``qpsol`` and the kinematic-bicycle NLP through ipopt.
+
+Two solvers of two formulations live here:
+
+* :class:`CasadiQPRefiner` solves the statement of :mod:`planners.refine.problem` (the QP that
+  :class:`~planners.refine.osqp.QPRefiner` solves, the same ``QPData``) with a CasADi ``conic``
+  (``qpsol``) plugin that ships with the casadi wheel: HiGHS by default (its active-set QP solver,
+  without its default 1e-7 Hessian regularisation, so its solutions are exact: a cross-check of
+  OSQP's ADMM and of cvxpy's interior-point solvers); "qpoases" works too (exact as well, but
+  qpOASES prints its copyright banner to stdout once per solver). The conic is built once per
+  (F, dt) on the layout's sparsity patterns; each solve passes the numbers.
+* :class:`NLPRefiner` solves a different problem, a kinematic-bicycle optimal control problem
+  (``PlanConfig(refine="casadi")``), below.
 
 The NLP (N = F steps of dt, multiple shooting, RK4 with controls held over each step)::
 
@@ -18,14 +30,16 @@ The NLP (N = F steps of dt, multiple shooting, RK4 with controls held over each 
 
 ``hinge(x) = 0.5 (x + sqrt(x^2 + eps^2))`` is a smooth ReLU, so the collision term is a smooth,
 one-sided penalty that only acts inside the clearance ``r_j = radius_j + ego_radius + margin``.
-Obstacles are the problem's circles (see :mod:`planners.refine_qp`); the ``max_obstacles`` of them
-closest to the reference enter the NLP, the rest are ignored (logged at debug level). As in the QP,
-an agent closing in from behind as a follower (``planners.refine_qp.followers``) gets no cost at
-those steps: keeping the distance is its duty, and the penalty would only push the plan forward.
-An obstacle the reference clears by the caller's exact check (``RefineProblem.obstacle_clear``)
-gets its clearance capped at the reference's closest approach to it (``cap_cleared_obstacles``).
-A reference that comes to rest (its last step slower than ``rest_speed``) bounds the plan by its rest point
-along the route (``hold_reference_stop``): refinement smooths a stop, it never undoes one.
+Obstacles are the problem's circles (see :mod:`planners.refine.problem`); the ``max_obstacles`` of
+them closest to the reference enter the NLP, the rest are ignored (logged at debug level). As in
+the QP, an agent closing in from behind as a follower (:func:`~planners.refine.problem.followers`)
+gets no cost at those steps: keeping the distance is its duty, and the penalty would only push the
+plan forward. An obstacle the reference clears by the caller's exact check
+(``RefineProblem.obstacle_clear``) gets its clearance capped at the reference's closest approach to
+it (``cap_cleared_obstacles``). A reference that comes to rest (its last step slower than
+``rest_speed``, :func:`~planners.refine.problem.rest_point`) bounds the plan by its rest point along
+the route (``hold_reference_stop``; the nearer of it and the stop line,
+:func:`~planners.refine.problem.stop_bound`): refinement smooths a stop, it never undoes one.
 
 The NLP is built once as a parametric ``nlpsol`` (current state, previous controls, reference,
 obstacles, corridor, stop line and the cost weights are the parameter vector ``p``; the bounds
@@ -50,12 +64,105 @@ from coplan.errors import ConfigError
 from coplan.geometry import to_global, to_local, wrap_angle
 from coplan.types import PlanState, SolverInfo, Trajectory
 
-from planners.refine_qp import RefineProblem, followers, frenet_jacobian
+from planners.refine.problem import (
+    Layout, QPData, QPSolution, RefineConfig, RefineProblem, assemble, followers, frenet_coordinates,
+    frenet_jacobian, refined_trajectory, rest_point, same_frame, solution, stop_bound,
+)
 
-__all__ = ["NLPConfig", "NLPRefiner"]
+__all__ = ["CasadiQPRefiner", "NLPConfig", "NLPRefiner"]
 
 logger = logging.getLogger(__name__)
 
+
+# ------------------------------------------------------------------ the QP statement
+_QP_OPTIONS = {  # per plugin: quiet, exact (HiGHS regularises the Hessian by 1e-7 unless told not to)
+    "highs": {"highs.output_flag": False, "highs.qp_regularization_value": 0.0},
+    "qpoases": {"printLevel": "none", "hessian_type": "posdef", "sparse": True},
+}
+
+
+class CasadiQPRefiner:
+    """Solves the refinement QP of :mod:`planners.refine.problem` with a CasADi ``conic`` (qpsol) plugin.
+
+    The same statement as :class:`~planners.refine.osqp.QPRefiner` (``assemble`` gives the QP data;
+    ``y`` has OSQP's signs: CasADi's ``lam_a``), through another solver: ``plugin`` is any conic
+    plugin of the casadi wheel ("highs" by default, "qpoases", "proxqp", ...), ``options`` are
+    merged over this module's defaults for it. Built once; one conic per (F, dt). A failed solve
+    returns the reference with ``SolverInfo.fallback_reason`` set, as every refiner does.
+
+    Example:
+        >>> sol = CasadiQPRefiner().solve(problem)              # QPSolution, like QPRefiner().solve
+        >>> trajectory, info = CasadiQPRefiner(plugin="qpoases").refine(problem)
+    """
+
+    def __init__(self, config: RefineConfig | None = None, *, plugin: str = "highs", options: dict | None = None):
+        self.config = RefineConfig() if config is None else config
+        if not isinstance(self.config, RefineConfig):
+            raise ConfigError(f"CasadiQPRefiner expects a RefineConfig, got {type(self.config).__name__}")
+        if not ca.has_conic(plugin):
+            raise ConfigError(f"CasadiQPRefiner: casadi has no conic plugin {plugin!r}")
+        self.plugin = plugin
+        self.options = {**_QP_OPTIONS.get(plugin, {}), **(options or {}), "error_on_fail": False}
+        self._solvers: dict[tuple[int, float], tuple[Layout, ca.Function, ca.Sparsity, ca.Sparsity]] = {}
+
+    def _solver(self, num_steps: int, dt: float):
+        key = (int(num_steps), round(float(dt), 12))
+        if key not in self._solvers:
+            layout = Layout(int(num_steps), float(dt), int(self.config.obstacles_per_step))
+            h = ca.Sparsity(layout.n, layout.n, layout.p_indptr.tolist(), layout.p_rows.tolist())
+            a = ca.Sparsity(layout.num_rows, layout.n, layout.a_indptr.tolist(), layout.a_rows.tolist())
+            solver = ca.conic(f"refine_qp_{self.plugin}", self.plugin, {"h": h, "a": a}, self.options)
+            self._solvers[key] = (layout, solver, h, a)
+        return self._solvers[key]
+
+    def assemble(self, problem: RefineProblem) -> QPData:
+        """The QP data of ``problem`` (validated) on this refiner's layout."""
+        return assemble(problem, self._solver(problem.num_steps, problem.dt)[0], self.config)
+
+    def solve_data(self, data: QPData) -> tuple[np.ndarray, np.ndarray, SolverInfo]:
+        """Solve assembled QP data: (z [n], y [rows], SolverInfo); z, y are NaN on failure."""
+        layout = data.layout
+        _, solver, h, a = self._solver(layout.f, layout.dt)
+        name = f"casadi-{self.plugin}"
+        t_start = time.perf_counter()
+        nan_z, nan_y = np.full(layout.n, np.nan), np.full(layout.num_rows, np.nan)
+        try:
+            res = solver(h=ca.DM(h, data.p_values), g=data.q, a=ca.DM(a, data.a_values), lba=data.l, uba=data.u)
+            stats = solver.stats()
+        except Exception as exc:  # noqa: BLE001 -- a solver failure must become a fallback
+            info = SolverInfo(solver=name, status="error", converged=False, solve_time=time.perf_counter() - t_start,
+                              fallback_reason=f"casadi {self.plugin} raised {type(exc).__name__}: {exc}")
+            return nan_z, nan_y, info
+        elapsed = time.perf_counter() - t_start
+        z = np.asarray(res["x"], np.float64).ravel()
+        y = np.asarray(res["lam_a"], np.float64).ravel()
+        status = str(stats.get("return_status", "unknown"))
+        iters = max(int(stats.get("iter_count", 0) or 0), 0)  # -1: the plugin does not count
+        reason = None
+        if not stats.get("success", False):
+            reason = f"casadi {self.plugin} status '{status}'"
+        elif not (np.all(np.isfinite(z)) and np.all(np.isfinite(y))):
+            reason = f"casadi {self.plugin} returned a non-finite solution"
+        info = SolverInfo(solver=name, status=status, converged=reason is None, iterations=iters,
+                          solve_time=elapsed, fallback_reason=reason)
+        return (z, y, info) if reason is None else (nan_z, nan_y, info)
+
+    def solve(self, problem: RefineProblem, *, validate: bool = True) -> QPSolution:
+        """Solve in Frenet coordinates; on failure s, d are the reference's and ``info.fallback_reason`` says why."""
+        if validate:
+            problem.validate()
+        data = self.assemble(problem)
+        z, y, info = self.solve_data(data)
+        if info.fallback_reason is not None:
+            logger.info("CasADi QP refinement fell back to the reference: %s", info.fallback_reason)
+        return solution(data, z, y, info)
+
+    def refine(self, problem: RefineProblem, *, validate: bool = True) -> tuple[Trajectory, SolverInfo]:
+        """The refined trajectory [F,6] (or the reference on failure) and what the solver did."""
+        return refined_trajectory(problem, self.solve(problem, validate=validate), "CasadiQPRefiner output")
+
+
+# ------------------------------------------------------------------ the bicycle NLP
 _SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 _FAR = 1.0e5  # [m] where unused obstacle slots are parked (with weight 0)
 _STATE, _CONTROL = 4, 2
@@ -68,14 +175,14 @@ class NLPConfig:
     wheelbase: float = 2.8  # [m]
     steer_max: float = 0.6  # [rad]
     steer_rate_max: float = 0.8  # [rad/s]
-    # cost weights
-    track_position: float = 1.0  # [1/m^2]
-    track_heading: float = 1.0  # [1/rad^2]
-    track_speed: float = 0.5  # [s^2/m^2]
-    accel: float = 0.2  # [s^4/m^2]
-    steer: float = 1.0  # [1/rad^2]
-    accel_rate: float = 0.05  # [s^6/m^2]
-    steer_rate: float = 2.0  # [s^2/rad^2]
+    # cost weights (the NLP's terms in the module doc)
+    track_position: float = 1.0  # [1/m^2] of |p - p_ref|^2
+    track_heading: float = 1.0  # [1/rad^2] of (h - h_ref)^2
+    track_speed: float = 0.5  # [s^2/m^2] of (v - v_ref)^2
+    accel: float = 0.2  # [s^4/m^2] of a^2
+    steer: float = 1.0  # [1/rad^2] of steer^2
+    accel_rate: float = 0.05  # [s^6/m^2] of (da/dt)^2
+    steer_rate: float = 2.0  # [s^2/rad^2] of (dsteer/dt)^2
     collision: float = 500.0  # [1/m^2] times the obstacle weight
     hinge_eps: float = 0.1  # [m] smoothing of the collision hinge
     # collision geometry (same meaning as in RefineConfig)
@@ -198,11 +305,6 @@ class _NLP:
         self.g_fun = ca.Function("g", [w, p], [g])
 
 
-def _same_frame(a, b) -> bool:
-    """Whether two FrenetFrames are the same polyline (routes are rebuilt at every planning call)."""
-    return a is b or (a.points.shape == b.points.shape and np.array_equal(a.points, b.points))
-
-
 class NLPRefiner:
     """Refines a candidate with the kinematic-bicycle NLP (ipopt through CasADi).
 
@@ -216,7 +318,7 @@ class NLPRefiner:
 
     Example:
         >>> refiner = NLPRefiner(NLPConfig(collision=1000.0))
-        >>> trajectory, info = refiner.refine(problem)     # problem: planners.refine_qp.RefineProblem
+        >>> trajectory, info = refiner.refine(problem)     # problem: planners.refine.problem.RefineProblem
     """
 
     def __init__(self, config: NLPConfig | None = None):
@@ -269,10 +371,8 @@ class NLPRefiner:
         p[pl.slices["ref"]] = np.column_stack([ref_xy, ref_h, ref_v]).ravel()
         frame = problem.frame
         # the route coordinates of each reference point: given by the caller (the lattice's) or projected
-        if problem.frenet is not None:
-            s_ref, d_ref = problem.frenet[1:, 0], problem.frenet[1:, 1]
-        else:
-            s_ref, d_ref = frame.project(ref[:, :2])
+        s_all, d_all = frenet_coordinates(problem)
+        s_ref, d_ref = s_all[1:], d_all[1:]
         obs = np.full((m, n, 2), _FAR)
         clear = np.zeros(m)
         obs_w = np.zeros(m)
@@ -293,12 +393,9 @@ class NLPRefiner:
         p[pl.slices["obs"]] = obs.reshape(m * n, 2).ravel()  # column j*n + k, (x, y) each
         p[pl.slices["clear"]] = clear
         p[pl.slices["obs_w"]] = obs_w
-        stop_s = problem.stop_s
-        resting = ref[-1, PlanState.SPEED] < cfg.rest_speed and (
-            problem.num_steps < 2 or abs(float(s_ref[-1] - s_ref[-2])) < cfg.rest_speed * problem.dt)
-        if cfg.hold_reference_stop and resting:  # hold the reference's stop
-            s_rest = float(np.max(s_ref))
-            stop_s = s_rest if stop_s is None else min(stop_s, s_rest)
+        # the stop line, or the reference's rest point when it comes to rest (hold the reference's stop)
+        s_rest = rest_point(problem, s_all, cfg.rest_speed) if cfg.hold_reference_stop else None
+        stop_s = stop_bound(problem, s_rest)
         centre_xy, heading = frame.to_cartesian(s_ref, np.zeros_like(s_ref))
         rel = heading - theta0
         p[pl.slices["centre"]] = loc(centre_xy).ravel()
@@ -342,7 +439,7 @@ class NLPRefiner:
         p, lbx, ubx, lbg, ubg, w0, origin, theta0 = self._inputs(problem, nlp)
         key = (problem.num_steps, round(problem.dt, 12))
         last = self._last.get(key)
-        if last is not None and np.array_equal(last[0], problem.current) and _same_frame(last[1], problem.frame):
+        if last is not None and np.array_equal(last[0], problem.current) and same_frame(last[1], problem.frame):
             w0 = np.clip(last[2], lbx, ubx)  # the same instant again: start from the previous solution
         try:
             sol = nlp.solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)

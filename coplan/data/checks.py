@@ -13,12 +13,20 @@ import numpy as np
 from coplan.errors import ConfigError
 from coplan.geometry import wrap_angle
 
-__all__ = ["is_finite_number", "check_number", "check_time", "check_seed", "check_rng", "wrap_exact"]
+__all__ = ["is_finite_number", "check_instance", "check_number", "check_time", "check_seed", "check_rng", "wrap_exact"]
 
 
 def is_finite_number(x) -> bool:
     """True for a finite Python int or float (not a bool)."""
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def check_instance(name: str, value, cls: type, error: type[Exception] = ConfigError):
+    """``value`` itself; ``error`` naming ``name`` unless it is a ``cls``."""
+    if not isinstance(value, cls):
+        article = "an" if cls.__name__[:1].lower() in "aeiou" else "a"
+        raise error(f"{name}: expected {article} {cls.__name__}, got {type(value).__name__}")
+    return value
 
 
 def check_number(cls: str, name: str, value, lo: float, hi: float, *, lo_open: bool = False,

@@ -75,6 +75,7 @@ from pathlib import Path
 
 import numpy as np
 
+from coplan.data.checks import check_instance
 from coplan.data.v2x import V2XLinkConfig
 from coplan.errors import ConfigError, CoplanError
 from coplan.geometry import FrenetFrame, wrap_angle
@@ -467,14 +468,9 @@ def run_episode(driver: EgoDriver, scenario: Scenario, link: V2XLinkConfig,
     Raises:
         ConfigError: bad arguments; CoplanError: the ego never entered the net.
     """
-    if not isinstance(driver, EgoDriver):
-        raise ConfigError(f"driver: expected an EgoDriver, got {type(driver).__name__}")
-    if not isinstance(scenario, Scenario):
-        raise ConfigError(f"scenario: expected a Scenario, got {type(scenario).__name__}")
-    if not isinstance(link, V2XLinkConfig):
-        raise ConfigError(f"link: expected a V2XLinkConfig, got {type(link).__name__}")
-    if not isinstance(config, ClosedLoopConfig):
-        raise ConfigError(f"config: expected a ClosedLoopConfig, got {type(config).__name__}")
+    for name, value, cls in (("driver", driver, EgoDriver), ("scenario", scenario, Scenario),
+                             ("link", link, V2XLinkConfig), ("config", config, ClosedLoopConfig)):
+        check_instance(name, value, cls)
     wall0 = time.perf_counter()
     rng = np.random.default_rng([scenario.seed, 7]) if rng is None else rng
     files = network_files(scenario.net, nets_dir)

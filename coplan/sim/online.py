@@ -61,7 +61,7 @@ import numpy as np
 import pandas as pd
 
 from coplan.config import MapConfig, SampleConfig, TimeConfig
-from coplan.data.checks import check_rng
+from coplan.data.checks import check_instance, check_rng
 from coplan.data.intentions import attach_intentions
 from coplan.data.samples import build_samples
 from coplan.data.schema import TRAJECTORY_COLUMNS
@@ -238,12 +238,9 @@ def scene_from_truth(history: GroundTruth, lights: LightStates, context: OnlineC
         CoplanError: the ego is not in ``history`` at its last frame.
     """
     rng = check_rng(rng)
-    if not isinstance(history, GroundTruth):
-        raise ShapeError(f"history: expected a GroundTruth, got {type(history).__name__}")
-    if not isinstance(link, V2XLinkConfig):
-        raise ConfigError(f"link: expected a V2XLinkConfig, got {type(link).__name__}")
-    if not isinstance(config, OnlineConfig):
-        raise ConfigError(f"config: expected an OnlineConfig, got {type(config).__name__}")
+    check_instance("history", history, GroundTruth, ShapeError)
+    check_instance("link", link, V2XLinkConfig)
+    check_instance("config", config, OnlineConfig)
     tc = config.time_config
     if abs(history.dt - tc.raw_dt) > 1e-9:
         raise ConfigError(f"history: frames every {history.dt} s, the time base expects raw_dt={tc.raw_dt} s")

@@ -87,11 +87,14 @@ class MultiHeadEdgeAttention(nn.Module):
     forward(query [*G,N,Q,D], groups [(kv [*G,N,M_g,D], mask [*G,N,M_g] bool or None), ...])
         -> [*G,N,Q,D]
 
-    One softmax runs jointly over all groups, so a group that does not depend on the
-    candidate is passed with G = 1 and broadcast (never copied C times). Masked slots get
-    zero weight. With ``null_kv`` a learnable key/value pair is always attendable ("attend
-    to nothing"): a query without valid keys gets the null value. Without it such a query
-    gets exactly 0 (never NaN, finite gradients).
+    One softmax runs jointly over all groups. A group's leading (candidate) shape is either the
+    query's or all ones (shared by every candidate): a shared group is never copied C times, its
+    keys meet the C candidates' queries folded into one query axis, and the parts of the softmax
+    are merged by their log-sum-exp (as flash attention merges blocks). Masked slots get zero
+    weight. With ``null_kv`` a learnable key/value pair is always attendable ("attend to
+    nothing"): a query without valid keys gets the null value. Without it such a query gets
+    exactly 0 (never NaN, finite gradients). Every attention product runs on 4-D tensors
+    ([batch, heads, queries, keys]).
     """
 
     def __init__(self, dim: int, heads: int, dropout: float = 0.0, null_kv: bool = False):
@@ -106,73 +109,91 @@ class MultiHeadEdgeAttention(nn.Module):
         self.drop = nn.Dropout(dropout)
         self.scale = 1.0 / math.sqrt(self.head_dim)
 
-    def _split(self, x: torch.Tensor) -> torch.Tensor:
-        """[..., L, D] -> [..., H, L, dh]."""
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        """[B,N,L,D] -> [B,N,H,L,dh]."""
         return x.unflatten(-1, (self.heads, self.head_dim)).transpose(-2, -3)
 
     def forward(self, query: torch.Tensor,
                 groups: Sequence[tuple[torch.Tensor, torch.Tensor | None]]) -> torch.Tensor:
+        (n, nq, d) = query.shape[-3:]
         groups = [(kv, m) for kv, m in groups if kv.shape[-2] > 0]
+        lead = torch.broadcast_shapes(query.shape[:-3], *(kv.shape[:-3] for kv, _ in groups))
+        out_shape = lead + (n, nq, d)
         if not groups and self.null is None:
-            return query.new_zeros(query.shape)
-        q = self._split(self.q(query))  # [*G,N,H,Q,dh]
-        kvs = []
+            return query.new_zeros(out_shape)
+        g, gq = math.prod(lead), math.prod(query.shape[:-3])
+        q = self._heads(self.q(query).reshape(gq, n, nq, d))  # [Gq,N,H,Q,dh], Gq = 1 or G
+        # Keys and values by leading shape: "own" (G candidates) or "shared" (G = 1, broadcast).
+        parts: dict[str, list] = {"own": [], "shared": []}
         for kv, m in groups:
-            k, v = self.kv(kv).chunk(2, dim=-1)
-            kvs.append((k, v, None if m is None else m.expand(k.shape[:-1])))
-        if self.null is not None:  # the null slot: a [1,1,D] group, always valid
-            shape = query.shape[:-2] + (1, query.shape[-1])
-            kvs.append((self.null[0].expand(shape), self.null[1].expand(shape), None))
-        lead = {k.shape[:-2] for k, _, _ in kvs}
-        if len(lead) == 1:  # groups of one candidate shape: one fused SDPA call
-            k = self._split(torch.cat([k for k, _, _ in kvs], dim=-2))
-            v = self._split(torch.cat([v for _, v, _ in kvs], dim=-2))
-            if all(m is None for _, _, m in kvs):
-                out = F.scaled_dot_product_attention(q, k, v, dropout_p=self._p())
-            else:
-                mask = torch.cat([torch.ones(k.shape[:-1], dtype=torch.bool, device=k.device) if m is None else m
-                                  for k, _, m in kvs], dim=-1)
-                out = self._masked_sdpa(q, k, v, mask)
-        else:  # candidate-shared and candidate-specific groups: joint softmax without copying to C
-            out = self._joint(q, [(self._split(k), self._split(v), m) for k, v, m in kvs])
-        return self.o(out.transpose(-2, -3).flatten(-2))
+            kg = math.prod(kv.shape[:-3])
+            if kg not in (1, g) or gq not in (1, g) or kv.shape[-3] != n:
+                raise ValueError(f"key/value group of shape {tuple(kv.shape)} does not broadcast against the "
+                                 f"queries {tuple(query.shape)}")
+            mk = None if m is None else m.expand(kv.shape[:-1]).reshape(kg, n, kv.shape[-2])
+            parts["own" if kg == g and g > 1 else "shared"].append((kv.reshape(kg, n, kv.shape[-2], d), mk))
+        if self.null is not None:  # the null slot: one always valid shared key/value
+            parts["shared"].append((None, None))
+        blocks = [self._block(q.expand((g,) + q.shape[1:]) if name == "own" else q, parts[name], name == "own")
+                  for name in ("shared", "own") if parts[name]]
+        if len(blocks) == 1:
+            out, _, valid = blocks[0]
+        else:  # one softmax over both: merge the two normalised parts by their log-sum-exp
+            (o1, l1, v1), (o2, l2, v2) = blocks
+            top = torch.maximum(l1, l2)
+            w1, w2 = torch.exp(l1 - top), torch.exp(l2 - top)
+            out = (o1 * w1[..., None] + o2 * w2[..., None]) / (w1 + w2)[..., None]
+            valid = v1 | v2
+        out = out * valid[..., None].to(out.dtype)  # no valid key anywhere: exactly 0
+        return self.o(out.transpose(-2, -3).flatten(-2).reshape(out_shape))
 
-    def _p(self) -> float:
-        return self.drop.p if self.training else 0.0
+    def _block(self, q: torch.Tensor, groups: list, own: bool):
+        """Attention of ``q`` [G,N,H,Q,dh] over groups (kv [Gk,N,M_g,D], mask [Gk,N,M_g] | None) of one
+        leading shape Gk; (None, None) is the null slot.
 
-    def _masked_sdpa(self, q, k, v, mask: torch.Tensor) -> torch.Tensor:
-        """SDPA with a key mask [*G,N,M]; rows without any valid key give exactly 0 (and finite gradients)."""
-        any_valid = mask.any(dim=-1, keepdim=True)  # [*G,N,1]
-        empty = not bool(any_valid.all())
-        if empty:
-            first = torch.zeros_like(mask)
-            first[..., 0] = True
-            mask = mask | (first & ~any_valid)  # let empty rows attend to slot 0, then zero them below
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[..., None, None, :], dropout_p=self._p())
-        return out * any_valid[..., None, None].to(out.dtype) if empty else out
-
-    def _joint(self, q, groups) -> torch.Tensor:
-        """One softmax over groups whose leading (candidate) shapes differ; [*G,N,H,Q,dh]."""
-        q = q * self.scale
-        scores, masks = [], []
-        for k, _, mask in groups:
-            s = q @ k.transpose(-1, -2)  # [*G,N,H,Q,M]
-            m = None if mask is None else mask[..., None, None, :]
-            if m is not None:
-                s = s.masked_fill(~m, torch.finfo(s.dtype).min)
-            scores.append(s)
-            masks.append(m)
-        shape = torch.broadcast_shapes(*(s.shape[:-1] for s in scores))
-        widths = [s.shape[-1] for s in scores]
-        w = torch.cat([s.expand(shape + (s.shape[-1],)) for s in scores], dim=-1).softmax(dim=-1)
-        w = self.drop(w)
-        out = None
-        for wg, (_, v, _), m in zip(w.split(widths, dim=-1), groups, masks):
-            if m is not None:
-                wg = wg * m  # all-masked rows: uniform weights times 0 -> zero output
-            o = wg @ v
-            out = o if out is None else out + o
-        return out
+        Returns (out [G,N,H,Q,dh] normalised over these keys, log-sum-exp [G,N,H,Q] of the scaled
+        scores, any valid key [Gk,N,1,1]). Shared keys (Gk = 1) are read by the G candidates'
+        queries folded into the query axis ([N,H,G*Q,dh]); the candidates' own keys (Gk = G) by
+        G*N batches.
+        """
+        g, n, h, nq, dh = q.shape
+        real = [kv for kv, _ in groups if kv is not None]
+        gk = real[0].shape[0] if real else 1
+        parts = []
+        if real:
+            x = real[0] if len(real) == 1 else torch.cat(real, dim=-2)  # [Gk,N,M,D]
+            parts.append(self.kv(x).unflatten(-1, (2, h, dh)).permute(3, 0, 1, 4, 2, 5))  # [2,Gk,N,H,M,dh]
+        if groups[-1][0] is None:  # the null key/value, last
+            parts.append(self.null.view(2, 1, 1, h, 1, dh).expand(2, gk, n, h, 1, dh))
+        kv = (parts[0] if len(parts) == 1 else torch.cat(parts, dim=-2)).contiguous()
+        m = kv.shape[-2]
+        mask = None
+        if any(mk is not None for _, mk in groups):
+            mask = torch.cat([torch.ones(kk.shape[:-1] if kk is not None else (gk, n, 1), dtype=torch.bool,
+                                         device=q.device) if mk is None else mk for kk, mk in groups], dim=-1)
+        if own:  # [G*N,H,Q,dh] x [G*N,H,M,dh]
+            qq, kk, vv = q.reshape(g * n, h, nq, dh), kv[0].view(g * n, h, m, dh), kv[1].view(g * n, h, m, dh)
+            mm = None if mask is None else mask.reshape(g * n, 1, 1, m)
+        else:  # [N,H,G*Q,dh] x [N,H,M,dh]
+            qq = q.permute(1, 2, 0, 3, 4).reshape(n, h, g * nq, dh)
+            kk, vv = kv[0, 0], kv[1, 0]
+            mm = None if mask is None else mask[0].reshape(n, 1, 1, m)
+        scores = (qq * self.scale) @ kk.transpose(-1, -2)  # [B,H,Q',M]
+        if mm is not None:
+            scores = scores.masked_fill(~mm, torch.finfo(scores.dtype).min)
+        top = scores.amax(dim=-1, keepdim=True)
+        weights = torch.exp(scores - top)
+        total = weights.sum(dim=-1, keepdim=True)
+        lse = (top + torch.log(total))[..., 0]
+        out = self.drop(weights / total) @ vv  # [B,H,Q',dh]
+        valid = torch.ones((1, n, 1, 1), dtype=torch.bool, device=q.device) if mask is None else \
+            mask.any(dim=-1)[..., None, None]  # [Gk,N,1,1]
+        if not own:  # back to [G,N,H,Q,...]
+            out = out.reshape(n, h, g, nq, dh).permute(2, 0, 1, 3, 4)
+            lse = lse.reshape(n, h, g, nq).permute(2, 0, 1, 3)
+        else:
+            out, lse = out.reshape(g, n, h, nq, dh), lse.reshape(g, n, h, nq)
+        return out, lse, valid
 
 
 class AttentionBlock(nn.Module):
@@ -181,15 +202,16 @@ class AttentionBlock(nn.Module):
     forward(x [*G,N,Q,D], groups as ``MultiHeadEdgeAttention``; None = self-attention over x
     with ``self_mask`` [*G,N,Q]) -> [*G,N,Q,D]. ``cross=True`` (cross-attention over edges):
     the keys get their own LayerNorm and the attention a null key/value; ``cross=False``: a
-    self-attention block (temporal encoders, mode attention).
+    self-attention block (temporal encoders, mode attention). ``ffn=False``: the attention and
+    its residual only.
     """
 
-    def __init__(self, dim: int, heads: int, dropout: float = 0.0, cross: bool = True):
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0, cross: bool = True, ffn: bool = True):
         super().__init__()
         self.norm_q = nn.LayerNorm(dim)
         self.norm_kv = nn.LayerNorm(dim) if cross else None
         self.attn = MultiHeadEdgeAttention(dim, heads, dropout, null_kv=cross)
-        self.ffn = FeedForward(dim, dropout=dropout)
+        self.ffn = FeedForward(dim, dropout=dropout) if ffn else None
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor, groups=None, self_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -199,4 +221,4 @@ class AttentionBlock(nn.Module):
         else:
             groups = [(self.norm_kv(kv), m) for kv, m in groups]
         x = x + self.drop(self.attn(h, groups))
-        return x + self.ffn(x)
+        return x if self.ffn is None else x + self.ffn(x)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from coplan.cli import add_threads_option, set_threads
 from coplan.data.v2x import V2XLinkConfig
 from coplan.types import PlanState
 from predictors.baselines import ConstantVelocity, ConstantVelocityLane
@@ -343,13 +344,12 @@ def main() -> None:
     parser.add_argument("--limit", type=int, default=None, help="fragments per root and split")
     parser.add_argument("--max-samples", type=int, default=None, help="at most this many held-out samples (spaced)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=None)
+    add_threads_option(parser)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    print(set_threads(args.threads))
     if args.table:
         print(ablation_table(json.loads(Path(args.table).read_text())))
         return

@@ -1,6 +1,6 @@
 """``coplan.plan()`` latency on a simulated 30-agent intersection, per predictor, candidate count and refiner.
 
-    python bench/bench_plan.py [--calls 30] [--comtp-calls 5] [--seed 3] [--cores 2] [--data DIR]
+    python bench/bench_plan.py [--calls 30] [--comtp-calls 5] [--seed 3] [--cores 2] [--threads 1] [--data DIR]
 
 Scene: a SUMO simulation of the ``signalised_4way`` preset (``coplan.sim.dataset.simulate_dataset``,
 12 scenes, ``--seed``) written in the V2X-Seq TFD layout, read back with ``coplan.data.TFDDataset`` +
@@ -30,6 +30,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from coplan.cli import add_threads_option, set_threads
 
 STAGES = ("validate", "route", "candidates", "prediction", "scoring", "refinement")
 
@@ -148,16 +150,15 @@ def main() -> None:
     parser.add_argument("--cores", type=int, default=2, help="CPU cores this process may use (sched_setaffinity)")
     # 1 by default: on a 2-core machine shared with other jobs, 2 intra-op threads made Co-MTP's CPU
     # time 7x larger (7.0 s vs 0.65 s per plan at C=31, spin-waiting on the busy core)
-    parser.add_argument("--torch-threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    add_threads_option(parser, "--torch-threads")  # --torch-threads: the old spelling
     parser.add_argument("--data", type=Path, default=None, help="an existing simulated TFD dataset to reuse")
     parser.add_argument("--skip-comtp", action="store_true", help="constant velocity only")
     args = parser.parse_args()
 
     if hasattr(os, "sched_setaffinity") and len(os.sched_getaffinity(0)) > args.cores:
         os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:args.cores])
+    threads = set_threads(args.threads)
     import torch
-
-    torch.set_num_threads(args.torch_threads)
 
     import coplan
     from coplan.candidates import LatticeConfig
@@ -166,6 +167,7 @@ def main() -> None:
     print(f"bench_plan: {platform.processor() or platform.machine()}, {len(os.sched_getaffinity(0))} of "
           f"{os.cpu_count()} CPU cores, torch {torch.__version__} with {torch.get_num_threads()} threads; "
           f"{load_average()} (start)")
+    print(f"  {threads}")
     with tempfile.TemporaryDirectory() as tmp:
         root = args.data
         if root is None:

@@ -1,6 +1,6 @@
 """Refinement solvers and the differentiable layer, side by side, on perturbed intersection problems.
 
-    python bench/bench_refine.py [--calls 200] [--seed 0] [--slow-calls 30]
+    python bench/bench_refine.py [--calls 200] [--seed 0] [--slow-calls 30] [--threads 1]
 
 One synthetic left turn through an intersection (UTM-sized coordinates, F = 25 steps of 0.2 s):
 the reference is a smooth candidate with a lateral wiggle, the others are 6 agents with 2
@@ -22,6 +22,7 @@ import time
 import numpy as np
 import torch
 
+from coplan.cli import add_threads_option, set_threads
 from coplan.errors import SolverError
 from coplan.geometry import FrenetFrame
 from coplan.types import PlanState, Trajectory
@@ -138,7 +139,9 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=200, help="perturbed problems per QP method")
     parser.add_argument("--slow-calls", type=int, default=30, help="problems for cvxpy / CasADi / the layer")
     parser.add_argument("--seed", type=int, default=0)
+    add_threads_option(parser)
     args = parser.parse_args()
+    threads = set_threads(args.threads)
     rng = np.random.default_rng(args.seed)
     frame = left_turn_route()
     base, _, _, _ = base_problem(frame)
@@ -147,7 +150,7 @@ def main() -> None:
     load = os.getloadavg()
     print(f"bench_refine: F={F}, dt={DT}, {base.num_obstacles} obstacle circles, {args.calls} perturbed problems "
           f"({args.slow_calls} for the slow methods); {os.cpu_count()} CPUs, load average {load[0]:.2f}")
-    print(f"  torch {torch.__version__}, threads {torch.get_num_threads()}")
+    print(f"  torch {torch.__version__}, {threads}")
     print("  wall-clock p50/p95 over the calls; cpu p50 = process CPU time (not inflated by other processes)")
     print(f"  {'method':<44s} {'p50 [ms]':>9s} {'p95 [ms]':>9s} {'cpu p50':>9s} {'iters':>6s} {'fails':>5s}")
 

@@ -1,7 +1,7 @@
 """Turn a training run's checkpoint into the shipped one, with its evaluation report.
 
     python bench/release_checkpoint.py runs/small_full/last.pt --heldout D1 D2 D3 \
-        [--out predictors/comtp/pretrained/comtp_small_sim.pt]
+        [--out predictors/comtp/pretrained/comtp_small_sim.pt] [--threads 1]
     python bench/release_checkpoint.py runs/infra_only/last.pt --heldout D1 D2 D3 \
         --out predictors/comtp/pretrained/comtp_infra_only_sim.pt
 
@@ -18,6 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
+from coplan.cli import add_threads_option, set_threads
 from predictors.baselines import ConstantVelocity
 from predictors.comtp.checkpoint import PRETRAINED, PRETRAINED_DIR, load_model, save_checkpoint
 from predictors.comtp.training import evaluate_model, format_report
@@ -44,7 +45,9 @@ def main() -> None:
     parser.add_argument("ckpt")
     parser.add_argument("--heldout", nargs="+", required=True)
     parser.add_argument("--out", default=str(PRETRAINED_DIR / PRETRAINED["small"]))
+    add_threads_option(parser)
     args = parser.parse_args()
+    print(set_threads(args.threads))
     model, blob = load_model(args.ckpt)
     meta = dict(blob["meta"])
     data = SampleSet(args.heldout, ("train", "val"))

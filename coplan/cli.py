@@ -7,6 +7,8 @@
     coplan demo [--out demo.png] [--predictor comtp|cv]
     coplan benchmark closed-loop --scenarios N [--seed S] [--workers W] [--out DIR] [--rows a,b,...] [--delays 0,0.5]
 
+Commands that run torch (train, evaluate, demo, benchmark) take ``--threads N``: torch intra-op
+threads per process, default 1 (``set_threads``). ``coplan --version`` prints the version.
 Exit status: 0 on success, 2 on bad input (the message names the file, line and field).
 """
 from __future__ import annotations
@@ -17,9 +19,57 @@ import logging
 import os
 import sys
 
-from coplan.errors import CoplanError
+from coplan import __version__
+from coplan.errors import ConfigError, CoplanError
 
 log = logging.getLogger("coplan")
+
+THREADS_HELP = ("torch intra-op threads per process (default 1; also OMP_NUM_THREADS for the processes it starts, "
+                "and OMP_WAIT_POLICY=PASSIVE, unless already set): more threads spin-wait when the machine is busy")
+
+
+def _thread_count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected an int >= 1, got {text!r}")
+    return n
+
+
+def add_threads_option(parser: argparse.ArgumentParser, *aliases: str) -> None:
+    """Add ``--threads N`` (default 1, ``THREADS_HELP``) to a command's, bench's or example's parser;
+    apply the parsed value with ``set_threads``."""
+    parser.add_argument("--threads", *aliases, type=_thread_count, default=1, metavar="N", help=THREADS_HELP)
+
+
+def set_threads(n: int) -> str:
+    """Run torch with ``n`` intra-op threads in this process and in the processes it starts.
+
+    Sets ``OMP_NUM_THREADS=n`` and ``OMP_WAIT_POLICY=PASSIVE`` in ``os.environ`` unless they are
+    set already (child processes inherit them; this process's OpenMP reads them only if torch is
+    not imported yet), then ``torch.set_num_threads(n)``. Why: with 2 threads on a 2-core machine
+    with another busy process, OpenMP spin-waiting made Co-MTP prediction 8-10x slower than with
+    one (``bench/bench_threads.py``). Returns ``threads_report()``.
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigError(f"threads: expected an int >= 1, got {n!r}")
+    os.environ.setdefault("OMP_NUM_THREADS", str(n))
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    import torch
+
+    torch.set_num_threads(n)
+    return threads_report()
+
+
+def threads_report() -> str:
+    """A line to print next to timings: torch's thread count, the OpenMP variables, the load average."""
+    import torch
+
+    load = " ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    env = ", ".join(f"{k}={os.environ.get(k, 'unset')}" for k in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY"))
+    return f"torch intra-op threads {torch.get_num_threads()} ({env}); load average {load} on {os.cpu_count()} CPUs"
 
 
 def _cmd_data_inspect(args: argparse.Namespace) -> int:
@@ -287,7 +337,7 @@ def _cmd_benchmark_closed_loop(args: argparse.Namespace) -> int:
                                       closed_loop=ClosedLoopConfig(duration=args.duration,
                                                                    replan_period=args.replan_period),
                                       presets=tuple(args.net) if args.net else None, nets_dir=args.nets,
-                                      progress=not args.no_progress)
+                                      torch_threads=args.threads, progress=not args.no_progress)
     seconds = time.perf_counter() - t0
     print(bench.markdown())
     out = Path(args.out)
@@ -295,14 +345,17 @@ def _cmd_benchmark_closed_loop(args: argparse.Namespace) -> int:
     path = out / "closed_loop.json"
     blob = bench.as_json()
     blob["config"]["wall_s"] = seconds
+    blob["config"]["threads"] = threads_report()
     path.write_text(json.dumps(blob, indent=1, default=str))
     print(f"\n{len(bench.records)} episodes in {seconds:.1f} s with {args.workers} worker(s); records in {path}")
+    print(f"{threads_report()} (each worker: {args.threads} thread(s))")
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="coplan", description=__doc__.split("\n\n")[0])
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)")
+    parser.add_argument("--version", action="version", version=f"coplan {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     data = sub.add_parser("data", help="read, check and preprocess V2X-Seq TFD folders")
@@ -378,7 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--workers", type=int, default=1, help="preprocessing processes")
     tr.add_argument("--cache", default=None, help="sample cache folder (default: ROOT/.coplan-cache in each root)")
     tr.add_argument("--loader-workers", type=int, default=0, help="processes building graphs during training")
-    tr.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
+    add_threads_option(tr)
     tr.add_argument("--no-progress", action="store_true")
     tr.set_defaults(func=_cmd_train)
 
@@ -406,6 +459,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--cache", default=None, help="sample cache folder (default: ROOT/.coplan-cache in each root)")
     ev.add_argument("--json", default=None, help="also write the report to this JSON file")
     ev.add_argument("--no-progress", action="store_true")
+    add_threads_option(ev)
     ev.set_defaults(func=_cmd_evaluate)
     demo = sub.add_parser("demo", help="plan the bundled intersection scene and draw it (both views, hidden agents, "
                                        "candidates by score, conditioned predictions)")
@@ -416,6 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="with --predictor comtp: an UNTRAINED small Co-MTP (plumbing checks only)")
     demo.add_argument("--top", type=int, default=5, help="candidate rows printed (plus the chosen one)")
     demo.add_argument("--radius", type=float, default=45.0, help="[m] half-size of the view around the ego")
+    add_threads_option(demo)
     demo.set_defaults(func=_cmd_demo)
     bench = sub.add_parser("benchmark", help="benchmarks that print figures")
     bench_sub = bench.add_subparsers(dest="benchmark_command", required=True)
@@ -442,6 +497,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the planner's refinement stage (PlanConfig.refine) for rows a-d")
     cl.add_argument("--nets", default=None, help="folder the presets are built in (default $TMPDIR/coplan-nets)")
     cl.add_argument("--no-progress", action="store_true")
+    add_threads_option(cl)  # also each worker's
     cl.set_defaults(func=_cmd_benchmark_closed_loop)
     return parser
 
@@ -450,6 +506,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     level = {0: logging.WARNING, 1: logging.INFO}.get(args.verbose, logging.DEBUG)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    if getattr(args, "threads", None) is not None:  # the commands that run torch, before they import it
+        log.info("%s", set_threads(args.threads))
     try:
         return args.func(args)
     except CoplanError as exc:

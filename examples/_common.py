@@ -2,7 +2,8 @@
 
 * ``example_parser`` / ``predictor_from`` / ``output``: the common flags (``--predictor comtp|cv``,
   default the shipped Co-MTP checkpoint; ``--fresh-weights``; ``--out DIR``, default
-  ``out/examples`` in the repository, which git ignores);
+  ``out/examples`` in the repository, which git ignores); ``ExampleParser``: the argparse parser of
+  every example, with ``--threads N`` (torch intra-op threads, default 1, applied when parsed);
 * ``scripted_run``: a SUMO run of a preset network with a dedicated ego (``EgoSpec``) and
   extra road users put exactly where a scenario needs them (``Extra``), recorded at 10 Hz;
 * ``scene_at``: the planner's ``Scene`` at one frame of such a run, through the simulator's
@@ -28,13 +29,29 @@ from pathlib import Path
 
 import numpy as np
 
+from coplan.cli import add_threads_option, set_threads
+
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = REPO / "out" / "examples"
 
 
 # ----------------------------------------------------------------------------- CLI
-def example_parser(description: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=description)
+class ExampleParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` with ``--threads N`` (``coplan.cli.add_threads_option``), which
+    parsing applies (``coplan.cli.set_threads``) before the example imports torch."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        add_threads_option(self)
+
+    def parse_known_args(self, args=None, namespace=None):
+        parsed, rest = super().parse_known_args(args, namespace)
+        set_threads(parsed.threads)
+        return parsed, rest
+
+
+def example_parser(description: str) -> ExampleParser:
+    parser = ExampleParser(description=description)
     parser.add_argument("--predictor", default="comtp", choices=("comtp", "cv"),
                         help="comtp: the shipped Co-MTP checkpoint (default); cv: constant velocity")
     parser.add_argument("--fresh-weights", action="store_true",

@@ -25,7 +25,6 @@ Every number is labelled "recorded (NGSIM via CommonRoad)".
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -43,6 +42,8 @@ from coplan.viz import plot_plan, save_figure
 from planners.metrics import collision_probability, comfort, progress
 from predictors.baselines import ConstantVelocity
 from predictors.metrics import PredictionMetrics
+
+from _common import ExampleParser
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data" / "commonroad"
@@ -208,7 +209,7 @@ def draw(rec, scene, result, metrics, path: Path) -> Path:
 
 # -------------------------------------------------------------------------------------- main
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = ExampleParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenario", action="append", type=Path,
                         help="CommonRoad XML file (repeatable); default: every file in ../shared/data/commonroad, "
                              "else the test fixture")

@@ -24,7 +24,6 @@ curve. About a minute on 2 CPU cores (most of it the simulation and the first pl
 """
 from __future__ import annotations
 
-import argparse
 import tempfile
 import time
 from pathlib import Path
@@ -38,7 +37,7 @@ from coplan.candidates import LatticeConfig
 from coplan.errors import CoplanError
 from planners.refine.problem import CostWeight
 
-from _common import dataset_root, fragment_samples
+from _common import ExampleParser, dataset_root, fragment_samples
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -83,7 +82,7 @@ def evaluate(demos: list[Demo], weights: torch.Tensor) -> tuple[float, float]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = ExampleParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seed", type=int, default=5, help="simulation seed")
     parser.add_argument("--scenes", type=int, default=8, help="scenes (fragments) to simulate")
     parser.add_argument("--stride", type=int, default=4, help="take every stride-th sample of a fragment")

@@ -18,7 +18,6 @@ an untrained small Co-MTP (plumbing only; said so in the output). Data: simulate
 """
 from __future__ import annotations
 
-import argparse
 import tempfile
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import numpy as np
 import coplan
 from coplan.candidates import LatticeConfig
 
-from _common import dataset_root, fragment_samples
+from _common import ExampleParser, dataset_root, fragment_samples
 
 REPO = Path(__file__).resolve().parents[1]
 LATTICES = {"compact": LatticeConfig.compact, "standard": LatticeConfig.standard, "full": LatticeConfig}
@@ -54,7 +53,7 @@ def make_predictor(name: str):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = ExampleParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seed", type=int, default=3, help="simulation seed")
     parser.add_argument("--scenes", type=int, default=4, help="scenes to simulate")
     parser.add_argument("--agents", type=int, default=30, help="pick the sample nearest this many other agents")

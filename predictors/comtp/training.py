@@ -79,7 +79,7 @@ class TrainConfig:
     max_minutes: float | None = None  # stop (and save, resumable) after this much wall time
     max_steps: int | None = None  # stop (and save, resumable) after this many steps in this invocation
     val_samples: int | None = 1000  # validation samples per epoch (evenly spaced), None: all
-    threads: int | None = None  # torch CPU threads (None: torch's default)
+    threads: int | None = 1  # torch intra-op threads of this process (None: leave torch's default); loader workers: 1
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1:
@@ -93,6 +93,8 @@ class TrainConfig:
             raise ConfigError(f"max_minutes must be > 0, got {self.max_minutes}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.threads is not None and self.threads < 1:
+            raise ConfigError(f"threads must be >= 1 or None (torch's default), got {self.threads}")
 
 
 @dataclass
@@ -173,6 +175,11 @@ def _identity(x):
     return x
 
 
+def _one_thread(worker_id: int) -> None:
+    """DataLoader ``worker_init_fn``: one torch thread per loader worker (several spin-wait on a busy machine)."""
+    torch.set_num_threads(1)
+
+
 def epoch_batches(n: int, batch_size: int, seed: int, epoch: int, rank: int = 0, world: int = 1,
                   skip: int = 0) -> list[tuple[int, int, list[int]]]:
     """This rank's batches of one epoch: (epoch, batch number, sample indices), same order on every rank."""
@@ -213,7 +220,7 @@ def train(model_config: CoMTPConfig, train_data, val_data=None, tc: TrainConfig 
     if device is None:
         device = torch.device(f"cuda:{local}" if torch.cuda.is_available() else "cpu")
     device = torch.device(device)
-    if tc.threads:
+    if tc.threads is not None:
         torch.set_num_threads(tc.threads)
     out = Path(out_dir)
     if rank == 0:
@@ -272,7 +279,7 @@ def train(model_config: CoMTPConfig, train_data, val_data=None, tc: TrainConfig 
                              skip if epoch == start_epoch else 0)
         done0 = skip if epoch == start_epoch else 0
         loader = torch.utils.data.DataLoader(batches, batch_size=None, sampler=todo, num_workers=tc.num_workers,
-                                             collate_fn=_identity)
+                                             collate_fn=_identity, worker_init_fn=_one_thread)
         sums = np.zeros(4)  # loss, cls, reg, samples
         t_epoch = time.perf_counter()
         bar = tqdm(loader, total=len(todo), disable=not progress or rank != 0, desc=f"epoch {epoch + 1}/{tc.epochs}",

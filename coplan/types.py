@@ -615,6 +615,24 @@ class SolverInfo:
 
 
 @dataclass(frozen=True)
+class PredictionInfo:
+    """How ``coplan.plan`` predicted the others under its C candidates (``coplan.planning.prediction``).
+
+    Fields:
+        conditioned  [C] bool: the predictor was conditioned on the candidate (False: the row is the
+                     prior's prediction, constant velocity, and the candidate could not be chosen)
+        refined      [C] bool: the row is the predictor's full prediction (False for a drafted row)
+        prior        name of the prior predictor when some rows come from it, else None
+        degraded     why fewer candidates were conditioned than configured (the deadline), else None
+    """
+
+    conditioned: np.ndarray
+    refined: np.ndarray
+    prior: str | None = None
+    degraded: str | None = None
+
+
+@dataclass(frozen=True)
 class PlanResult:
     """Output of ``coplan.plan``.
 
@@ -628,6 +646,8 @@ class PlanResult:
         chosen_index    int, the best candidate (the one refined)
         solver          SolverInfo
         timings         dict stage name -> seconds
+        prediction_info PredictionInfo: which rows of ``predictions`` are conditioned, full or drafted,
+                        and whether the deadline made the planner condition fewer (None: not recorded)
     """
 
     trajectory: Trajectory
@@ -639,6 +659,7 @@ class PlanResult:
     chosen_index: int
     solver: SolverInfo
     timings: dict[str, float] = field(default_factory=dict)
+    prediction_info: PredictionInfo | None = None
 
     def validate(self, where: str = "PlanResult") -> "PlanResult":
         self.trajectory.validate(f"{where}.trajectory")

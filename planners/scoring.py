@@ -274,7 +274,8 @@ def _stop_line_applies(route: Route, start_s: float, speed: float, config: Scori
 
 
 def score_candidates(candidates: CandidateSet, scene: Scene, route: Route, prediction: Prediction,
-                     config: ScoringConfig = ScoringConfig(), *, validated: bool = False) -> ScoreTable:
+                     config: ScoringConfig = ScoringConfig(), *, validated: bool = False,
+                     eligible: np.ndarray | None = None) -> ScoreTable:
     """Score every candidate against the (candidate-conditioned) prediction of the others.
 
     Args:
@@ -286,6 +287,8 @@ def score_candidates(candidates: CandidateSet, scene: Scene, route: Route, predi
         config:     ``ScoringConfig``.
         validated:  the prediction already passed ``Prediction.validate`` (finite values):
                     skip the NaN scan (shapes and dt are still checked).
+        eligible:   [C] bool, the candidates that may be chosen (default all); the others are
+                    scored but never best (the emergency stop stays the last resort).
     Returns:
         ``ScoreTable``.
 
@@ -300,6 +303,8 @@ def score_candidates(candidates: CandidateSet, scene: Scene, route: Route, predi
     dt = candidates.trajectory.dt
     ego_size = np.asarray(scene.fused.sizes[scene.ego_index, :2], dtype=np.float64)
     check_prediction(prediction, c_n, f_n, dt, scan_finite=not validated)  # shapes, dt, NaN: fail before any work
+    if eligible is not None and np.shape(eligible) != (c_n,):
+        raise ShapeError(f"eligible must be [C] = ({c_n},) bools, got shape {np.shape(eligible)}")
     sizes, xy0, h0, others = _agent_context(scene, prediction, config)
     if not others.all():
         keep = np.flatnonzero(others)
@@ -352,8 +357,9 @@ def score_candidates(candidates: CandidateSet, scene: Scene, route: Route, predi
     total = gates * weighted
 
     emergency = candidates.labels.kind == CandidateKind.EMERGENCY
-    pool = (gates > 0) & ~emergency
-    safe = (table[:, [Metric.NO_AT_FAULT_COLLISION, Metric.RED_LIGHT, Metric.FEASIBLE]] > 0).all(axis=1) & ~emergency
+    choosable = ~emergency if eligible is None else ~emergency & np.asarray(eligible, dtype=bool)
+    pool = (gates > 0) & choosable
+    safe = (table[:, [Metric.NO_AT_FAULT_COLLISION, Metric.RED_LIGHT, Metric.FEASIBLE]] > 0).all(axis=1) & choosable
     if pool.any():
         best = int(np.flatnonzero(pool)[np.argmax(total[pool])])
         reason = None

@@ -6,7 +6,7 @@
 
 ``predictors`` imports only the core of ``coplan``, never ``planners``.
 """
-from predictors.base import Predictor, plan_states, predicted_agents
+from predictors.base import DraftPredictor, Predictor, plan_states, predicted_agents
 from predictors.baselines import ConstantVelocity, ConstantVelocityLane
 from predictors.metrics import PredictionMetrics, evaluate_predictor, min_ade_fde_mr
 
@@ -22,5 +22,6 @@ def load_pretrained(name: str = "small", **kwargs):
     return _load(name, **kwargs)
 
 
-__all__ = ["load_pretrained", "ConstantVelocity", "ConstantVelocityLane", "PredictionMetrics", "Predictor", "evaluate_predictor",
+__all__ = ["load_pretrained", "ConstantVelocity", "ConstantVelocityLane", "DraftPredictor", "PredictionMetrics", "Predictor",
+           "evaluate_predictor",
            "min_ade_fde_mr", "plan_states", "predicted_agents"]

@@ -32,6 +32,20 @@ class Predictor(Protocol):
         ...
 
 
+@runtime_checkable
+class DraftPredictor(Predictor, Protocol):
+    """A predictor that can also draft its conditioned prediction more cheaply, for ranking candidates.
+
+    ``predict_draft(scene, ego_plans)`` has ``predict``'s shapes ([C,A,K,F,2]); the planner ranks
+    every candidate on the draft and predicts only the best few again with ``predict``
+    (``coplan.PlanConfig.refined_candidates``). Co-MTP drafts with its decoder's initial
+    regression, without the refinement CNN.
+    """
+
+    def predict_draft(self, scene: Scene, ego_plans: Trajectory | np.ndarray) -> Prediction:
+        ...
+
+
 def predicted_agents(scene: Scene) -> np.ndarray:
     """[A] indices into ``scene.fused`` of the agents a predictor predicts: all but the ego."""
     rows = np.arange(scene.fused.num_agents)

@@ -1,6 +1,7 @@
 """``PlanConfig``: everything ``coplan.plan`` needs, with units."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from coplan.candidates import LatticeConfig
@@ -27,8 +28,18 @@ class PlanConfig:
     route_lookahead: [m] route length ahead of the ego
     obstacle_top_k: modes per predicted agent handed to the refiner as obstacles
     obstacle_min_probability: [-] modes less likely than this are not obstacles
-    deadline_ms:    anytime mode: when the budget is spent before refinement, the best
-                    scored candidate is returned unrefined and ``solver.fallback_reason`` says so
+    deadline_ms:    [ms] budget of the whole call: the prediction stage conditions fewer candidates,
+                    then only the prior, when the predictor would not fit (``coplan.planning.prediction``,
+                    ``PlanResult.prediction_info.degraded``); when the budget is spent before
+                    refinement, the best scored candidate is returned unrefined and
+                    ``solver.fallback_reason`` says so
+    refined_candidates: with a predictor that drafts (Co-MTP: its decoder without the refinement
+                    CNN), every candidate is ranked on the draft and this many best are predicted
+                    again in full before the choice; 0: every candidate in full
+    conditioned_candidates: two-stage scoring for large lattices: None conditions the predictor on
+                    every candidate; M ranks every candidate on the prior (constant velocity) and
+                    conditions the predictor on the M best plus the emergency stop, the only ones
+                    that can then be chosen
     """
 
     lattice: LatticeConfig = field(default_factory=LatticeConfig)
@@ -40,12 +51,23 @@ class PlanConfig:
     obstacle_top_k: int = 2
     obstacle_min_probability: float = 0.05  # [-]
     deadline_ms: float | None = None  # [ms]
+    refined_candidates: int = 3
+    conditioned_candidates: int | None = None
 
     def __post_init__(self):
         if self.refine not in REFINERS:
             raise ConfigError(f"PlanConfig.refine must be one of {REFINERS}, got {self.refine!r}")
-        if self.deadline_ms is not None and self.deadline_ms <= 0:
-            raise ConfigError(f"PlanConfig.deadline_ms must be positive, got {self.deadline_ms}")
+        if self.deadline_ms is not None and not (isinstance(self.deadline_ms, (int, float))
+                                                 and math.isfinite(self.deadline_ms) and self.deadline_ms > 0):
+            raise ConfigError(f"PlanConfig.deadline_ms must be a finite number > 0 [ms] or None, got {self.deadline_ms!r}")
+        if isinstance(self.refined_candidates, bool) or not isinstance(self.refined_candidates, int) \
+                or self.refined_candidates < 0:
+            raise ConfigError(f"PlanConfig.refined_candidates must be an int >= 0, got {self.refined_candidates!r}")
+        if self.conditioned_candidates is not None and (isinstance(self.conditioned_candidates, bool) or not
+                                                        isinstance(self.conditioned_candidates, int)
+                                                        or self.conditioned_candidates < 1):
+            raise ConfigError(f"PlanConfig.conditioned_candidates must be None or an int >= 1, "
+                              f"got {self.conditioned_candidates!r}")
         if self.obstacle_top_k < 1:
             raise ConfigError(f"PlanConfig.obstacle_top_k must be >= 1, got {self.obstacle_top_k}")
         if not 0.0 <= self.obstacle_min_probability <= 1.0:

@@ -3,7 +3,8 @@
 0. ``validate``: the scene check at entry;
 1. ``route``: the ego's route through the lane graph (``coplan.route.ego_route``);
 2. ``candidates``: the quintic/quartic Frenet lattice (``coplan.candidates.generate_candidates``);
-3. ``prediction``: one batched predictor call conditioned on every candidate (``predict_conditioned``);
+3. ``prediction``: the others under the candidates, in one batched predictor call (drafted then the
+   best few in full, two-stage, or degraded to the deadline: ``coplan.planning.prediction``);
 4. ``scoring``: gates x weighted average (``planners.scoring``);
 5. ``refinement``: OSQP QP or CasADi NLP of the best candidate against its predicted agents
    (``refine_problem`` -> ``refiner_for(config).refine``), given the lattice's own Frenet
@@ -24,8 +25,9 @@ import numpy as np
 from coplan.candidates import CandidateSet, generate_candidates
 from coplan.errors import ConfigError, ShapeError
 from coplan.planning.config import PlanConfig
+from coplan.planning.prediction import predict_and_score
 from coplan.route import Route, ego_route
-from coplan.types import AgentState, PlanResult, PlanState, Prediction, Scene, SolverInfo, Trajectory
+from coplan.types import AgentState, PlanResult, PlanState, Prediction, PredictionInfo, Scene, SolverInfo, Trajectory
 from planners.refine.casadi import NLPRefiner
 from planners.refine.osqp import QPRefiner
 from planners.refine.problem import RefineProblem, obstacles_from_prediction, select_obstacle_modes
@@ -47,31 +49,6 @@ def refiner_for(config: PlanConfig, kind: str | None = None):
     if key not in _REFINERS:
         _REFINERS[key] = NLPRefiner(key[1]) if kind == "casadi" else QPRefiner(key[1])
     return _REFINERS[key]
-
-
-def default_predictor() -> Predictor:
-    """The predictor ``plan`` uses when none is given: constant velocity with 6 modes."""
-    from predictors.baselines import ConstantVelocity
-
-    return ConstantVelocity(num_modes=6)
-
-
-def predict_conditioned(scene: Scene, plans: Trajectory | np.ndarray, predictor: Predictor | None = None) -> Prediction:
-    """The others' futures conditioned on each ego plan: ``Prediction`` [C,A,K,F,2].
-
-    ``plans`` is a Trajectory with states [C,F,k] (or a bare array); all C are predicted in
-    one batched call. NaN predictions are rejected with ``ShapeError``.
-    """
-    predictor = predictor or default_predictor()
-    states = plans.states if isinstance(plans, Trajectory) else np.asarray(plans, dtype=np.float64)
-    if states.ndim != 3:
-        raise ShapeError(f"plans must be [C,F,k], got shape {states.shape}")
-    prediction = predictor.predict(scene, states)
-    if not isinstance(prediction, Prediction):
-        raise ShapeError(f"the predictor must return a coplan.types.Prediction, got {type(prediction).__name__}")
-    if prediction.batch_shape != (states.shape[0],):
-        raise ShapeError(f"the predictor returned batch {prediction.batch_shape} for {states.shape[0]} plans")
-    return prediction.validate("predict_conditioned")
 
 
 def current_plan_state(scene: Scene) -> np.ndarray:
@@ -103,6 +80,7 @@ class Stages:
     reference: Trajectory
     timings: dict[str, float]
     t_start: float
+    info: PredictionInfo | None = None
 
 
 def run_stages(scene: Scene, predictor: Predictor | None, config: PlanConfig, goal_xy,
@@ -133,19 +111,23 @@ def run_stages(scene: Scene, predictor: Predictor | None, config: PlanConfig, go
     # 2. candidates
     candidates = generate_candidates(scene, route, config.lattice)
     t = lap("candidates", t)
-    # 3. prediction
+    info = None
     if predict is None:
-        prediction = predict_conditioned(scene, candidates.trajectory, predictor)
+        # 3. prediction and 4. scoring (drafted, two-stage or degraded to the deadline: prediction.py)
+        deadline_at = None if config.deadline_ms is None else t_start + config.deadline_ms / 1000.0
+        staged = predict_and_score(scene, route, candidates, predictor, config, deadline_at=deadline_at, lap=lap)
+        prediction, table, info = staged.prediction, staged.table, staged.info
     else:
+        # 3. prediction
         prediction = predict(scene, candidates.trajectory)
-    t = lap("prediction", t)
-    # 4. scoring; the prediction was validated (finite) right above: scoring skips its own NaN scan
-    table = score_candidates(candidates, scene, route, prediction, config.scoring, validated=True)
-    lap("scoring", t)
+        t = lap("prediction", t)
+        # 4. scoring; the prediction was validated (finite) right above: scoring skips its own NaN scan
+        table = score_candidates(candidates, scene, route, prediction, config.scoring, validated=True)
+        lap("scoring", t)
     best = int(table.best_index)
     traj = candidates.trajectory
     reference = Trajectory(states=traj.states[best], dt=traj.dt, t0=traj.t0, columns=traj.columns)
-    return Stages(route, candidates, prediction, table, best, reference, timings, t_start)
+    return Stages(route, candidates, prediction, table, best, reference, timings, t_start, info)
 
 
 def skip_reason(stages: Stages, config: PlanConfig) -> SolverInfo | None:
@@ -213,7 +195,8 @@ def assemble_result(stages: Stages, trajectory: Trajectory, solver: SolverInfo) 
     table = stages.table
     result = PlanResult(trajectory=trajectory, candidates=stages.candidates.trajectory,
                         predictions=stages.prediction, scores=table.table, metric_names=tuple(table.metric_names),
-                        total=table.total, chosen_index=stages.best, solver=solver, timings=stages.timings)
+                        total=table.total, chosen_index=stages.best, solver=solver, timings=stages.timings,
+                        prediction_info=stages.info)
     # The exit boundary: the refined trajectory is checked; the candidates and the prediction were
     # validated where they were made (lattice, predict_conditioned) and nothing changed them since,
     # so their O(C A K F) finiteness scans are not repeated.

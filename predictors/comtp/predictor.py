@@ -127,6 +127,7 @@ class CoMTPPredictor:
         self.num_modes = self.config.num_modes
         self.future_steps = self.config.future_steps
         self.others_future = others_future if others_future is not None else scene_future_source()
+        self._last_shared: SharedScene | None = None
 
     @classmethod
     def from_config(cls, config: CoMTPConfig, seed: int = 0, **kwargs) -> "CoMTPPredictor":
@@ -135,7 +136,18 @@ class CoMTPPredictor:
         return cls(CoMTPModel(config), **kwargs)
 
     def encode_shared(self, scene: Scene) -> SharedScene:
-        """Graph (no plan), encoders and candidate-independent fusion of ``scene``, once."""
+        """Graph (no plan), encoders and candidate-independent fusion of ``scene``, once.
+
+        The last scene's encoding is kept: asking again for the same ``Scene`` object (a planner's
+        draft, then its best candidates) returns it without recomputing.
+        """
+        if self._last_shared is not None and self._last_shared.scene is scene:
+            return self._last_shared
+        shared = self._encode_shared(scene)
+        self._last_shared = shared
+        return shared
+
+    def _encode_shared(self, scene: Scene) -> SharedScene:
         cfg = self.config
         agents = predicted_agents(scene)
         others = self.others_future(scene) if cfg.use_others_future else None
@@ -144,17 +156,21 @@ class CoMTPPredictor:
             encoding = self.model.encode_shared(graph)
         return SharedScene(scene, agents, graph, encoding)
 
-    def decode_conditioned(self, shared: SharedScene, ego_plans: Trajectory | np.ndarray | None = None
-                           ) -> Prediction:
-        """Predictions conditioned on ``ego_plans`` [C,F,k] (or unconditioned for None), one batched pass."""
+    def decode_conditioned(self, shared: SharedScene, ego_plans: Trajectory | np.ndarray | None = None, *,
+                           refine: bool | None = None) -> Prediction:
+        """Predictions conditioned on ``ego_plans`` [C,F,k] (or unconditioned for None), one batched pass.
+
+        ``refine``: run the refinement stages (default ``self.refine``).
+        """
         cfg, scene = self.config, shared.scene
+        refine = self.refine if refine is None else refine
         plans = plan_states(ego_plans, self.future_steps)
         plan = None
         if plans is not None and cfg.use_ego_plan:
             plan = attach_plans(shared.graph, [plans], cfg).plan
             plan = None if plan is None else plan.to(self.device)
         with torch.inference_mode():
-            out = self.model.decode_conditioned(shared.encoding, plan, self.refine)
+            out = self.model.decode_conditioned(shared.encoding, plan, refine)
         traj, prob = output_to_global(out, shared.graph)
         if plans is None:
             traj, prob = traj[0], prob[0]
@@ -172,3 +188,12 @@ class CoMTPPredictor:
             raise ShapeError(f"predict expects a Scene, received {type(scene).__name__}")
         plan_states(ego_plans, self.future_steps)  # fail fast on bad plans, before any encoding
         return self.decode_conditioned(self.encode_shared(scene), ego_plans)
+
+    def predict_draft(self, scene: Scene, ego_plans: Trajectory | np.ndarray) -> Prediction:
+        """``DraftPredictor.predict_draft``: ``predict`` without the refinement stages (the decoder's
+        initial regression, which the loss trains too); the scene's encoding is kept for the
+        ``predict`` of the best candidates that follows."""
+        if not isinstance(scene, Scene):
+            raise ShapeError(f"predict_draft expects a Scene, received {type(scene).__name__}")
+        plan_states(ego_plans, self.future_steps)
+        return self.decode_conditioned(self.encode_shared(scene), ego_plans, refine=False)

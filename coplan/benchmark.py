@@ -67,14 +67,17 @@ class Unconditioned:
 
 class ClosedLoopPlanFn:
     """``(scene, goal_xy) -> Trajectory``: ``plan`` with a fixed predictor and config (the
-    ``coplan.sim.closed_loop.PlannerFn`` of a benchmark row)."""
+    ``coplan.sim.closed_loop.PlannerFn`` of a benchmark row). It keeps its last ``PlanResult``
+    (``previous``, None when fresh) for the planner's hysteresis: use one instance per episode."""
 
     def __init__(self, predictor: Predictor | None, config: PlanConfig):
         self.predictor = predictor
         self.config = config
+        self.previous = None
 
     def __call__(self, scene: Scene, goal_xy: np.ndarray) -> Trajectory:
-        return plan(scene, self.predictor, self.config, goal_xy=goal_xy).trajectory
+        self.previous = plan(scene, self.predictor, self.config, goal_xy=goal_xy, previous=self.previous)
+        return self.previous.trajectory
 
 
 def closed_loop_planner(row: str, predictor: Predictor | None = None, config: PlanConfig = PlanConfig()):

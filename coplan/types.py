@@ -633,6 +633,33 @@ class PredictionInfo:
 
 
 @dataclass(frozen=True)
+class SafetyInfo:
+    """What the safety layer, the creep and the hysteresis of ``coplan.plan`` did (``planners.safety``,
+    ``coplan.planning.creep``).
+
+    Fields:
+        envelope_gated   [C] bool: the kinematic envelope gated the candidate
+        occlusion_gated  [C] bool: an occluded conflict zone's phantoms gated it
+        lead_ids         ids of the agents treated as leads (ahead in the route's lane, heading its way)
+        occluded_zones   conflict zones ahead whose approach the ego cannot see
+        phantoms         phantom cars placed on them
+        infrastructure_clear  fresh infrastructure data covered the conflict zones (no phantom)
+        crept            every candidate was gated and the plan creeps (``solver.fallback_reason`` says so)
+        kept_previous    True: the previous plan's choice was kept over a better-scored one (hysteresis);
+                         False: the best was taken; None: no usable previous plan
+    """
+
+    envelope_gated: np.ndarray
+    occlusion_gated: np.ndarray
+    lead_ids: tuple[str, ...] = ()
+    occluded_zones: int = 0
+    phantoms: int = 0
+    infrastructure_clear: bool = False
+    crept: bool = False
+    kept_previous: bool | None = None
+
+
+@dataclass(frozen=True)
 class PlanResult:
     """Output of ``coplan.plan``.
 
@@ -648,6 +675,7 @@ class PlanResult:
         timings         dict stage name -> seconds
         prediction_info PredictionInfo: which rows of ``predictions`` are conditioned, full or drafted,
                         and whether the deadline made the planner condition fewer (None: not recorded)
+        safety          SafetyInfo: the safety layer's gates, creeping, hysteresis (None: not recorded)
     """
 
     trajectory: Trajectory
@@ -660,6 +688,7 @@ class PlanResult:
     solver: SolverInfo
     timings: dict[str, float] = field(default_factory=dict)
     prediction_info: PredictionInfo | None = None
+    safety: SafetyInfo | None = None
 
     def validate(self, where: str = "PlanResult") -> "PlanResult":
         self.trajectory.validate(f"{where}.trajectory")

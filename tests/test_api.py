@@ -257,8 +257,13 @@ def test_refined_plan_keeps_the_stop_of_a_stopping_candidate_in_the_demo_scene(r
     from coplan.candidates import LatticeConfig
     from coplan.resources import demo_scene
 
+    from planners.scoring import ScoringConfig
+
     scene = demo_scene()
-    cfg = coplan.PlanConfig(refine=refine, lattice=LatticeConfig(terminal_speeds=(0.0,)))
+    # the plain predicted-mode gate (following=None) keeps the choice this test was written for: with the
+    # following rule a stop 3 m closer to the lead wins, and its refinement reaches the same rest point
+    cfg = coplan.PlanConfig(refine=refine, lattice=LatticeConfig(terminal_speeds=(0.0,)),
+                            scoring=ScoringConfig(following=None))
     result = coplan.plan(scene, config=cfg)
     i = result.chosen_index
     cand = result.candidates.states[i]

@@ -8,9 +8,37 @@ from coplan.candidates import LatticeConfig
 from coplan.errors import ConfigError
 from planners.refine.casadi import NLPConfig
 from planners.refine.problem import RefineConfig
+from planners.safety import SafetyConfig
 from planners.scoring import ScoringConfig
 
 REFINERS = ("osqp", "casadi", "none")
+
+
+@dataclass(frozen=True)
+class CreepConfig:
+    """Creeping instead of holding when every candidate is gated (``coplan.planning.creep``).
+
+    enabled:  creep on (False: the emergency stop or the standstill holds the ego, as before)
+    speed:    [m/s] top speed of a creep (about: the quintic stops peak at it from rest)
+    distance: [m] a creep plan advances at most this far (towards its target), then stops
+    trigger_progress: [m] an ego slower than ``speed`` whose chosen candidate gains less than this
+              along the route (it would stand) is offered creeps too, as is the emergency fallback
+    """
+
+    enabled: bool = True
+    speed: float = 2.0  # [m/s]
+    distance: float = 10.0  # [m]
+    trigger_progress: float = 0.5  # [m]
+
+    def __post_init__(self):
+        if not isinstance(self.enabled, bool):
+            raise ConfigError(f"CreepConfig.enabled must be a bool, got {self.enabled!r}")
+        if not (isinstance(self.speed, (int, float)) and 0.0 < self.speed <= 3.0):
+            raise ConfigError(f"CreepConfig.speed must be in (0, 3] m/s (a creep is slow), got {self.speed!r}")
+        for name in ("distance", "trigger_progress"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"CreepConfig.{name} must be a finite number > 0 [m], got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -40,6 +68,16 @@ class PlanConfig:
                     every candidate; M ranks every candidate on the prior (constant velocity) and
                     conditions the predictor on the M best plus the emergency stop, the only ones
                     that can then be chosen
+    safety:         the safety layer (``planners.safety``): kinematic envelope and occluded conflict
+                    zones, default on; ``SafetyConfig.off()``: the prediction alone gates (the
+                    following rule of ``ScoringConfig.following`` stays)
+    creep:          ``CreepConfig``: when every candidate is gated, creep slowly towards the stop
+                    line / the edge of the conflict instead of holding (``coplan.planning.creep``)
+    hysteresis_margin: [-] with ``plan(..., previous=...)`` the candidate closest to the previous
+                    plan's continuation is kept unless another's total score is higher by more than
+                    this (totals are in [0, 1]); 0 always takes the best
+    hysteresis_max_offset: [m] a previous plan whose position now is farther than this from the ego
+                    (another episode, a jump) is ignored
     """
 
     lattice: LatticeConfig = field(default_factory=LatticeConfig)
@@ -53,6 +91,10 @@ class PlanConfig:
     deadline_ms: float | None = None  # [ms]
     refined_candidates: int = 3
     conditioned_candidates: int | None = None
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    creep: CreepConfig = field(default_factory=CreepConfig)
+    hysteresis_margin: float = 0.05  # [-]
+    hysteresis_max_offset: float = 2.0  # [m]
 
     def __post_init__(self):
         if self.refine not in REFINERS:
@@ -73,8 +115,12 @@ class PlanConfig:
         if not 0.0 <= self.obstacle_min_probability <= 1.0:
             raise ConfigError(f"PlanConfig.obstacle_min_probability must be in [0, 1], "
                               f"got {self.obstacle_min_probability}")
+        for name in ("hysteresis_margin", "hysteresis_max_offset"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ConfigError(f"PlanConfig.{name} must be a finite number >= 0, got {value!r}")
         for name, cls in (("lattice", LatticeConfig), ("scoring", ScoringConfig), ("refine_config", RefineConfig),
-                          ("nlp_config", NLPConfig)):
+                          ("nlp_config", NLPConfig), ("safety", SafetyConfig), ("creep", CreepConfig)):
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"PlanConfig.{name} must be a {cls.__name__}, "
                                   f"got {type(getattr(self, name)).__name__}")

@@ -7,7 +7,8 @@ from typing import TYPE_CHECKING, Literal, overload
 import numpy as np
 
 from coplan.planning.config import PlanConfig
-from coplan.planning.stages import assemble_result, refine_problem, refiner_for, run_stages, skip_reason
+from coplan.planning.stages import (assemble_result, check_drivable, refine_problem, refiner_for, run_stages,
+                                    skip_reason)
 from coplan.types import PlanResult, Scene
 from predictors.base import Predictor
 
@@ -17,16 +18,18 @@ if TYPE_CHECKING:  # torch is imported by the differentiable path only
 
 @overload
 def plan(scene: Scene, predictor: Predictor | None = ..., config: PlanConfig = ..., *,
-         goal_xy: np.ndarray | None = ..., differentiable: Literal[False] = ...) -> PlanResult: ...
+         goal_xy: np.ndarray | None = ..., previous: PlanResult | None = ...,
+         differentiable: Literal[False] = ...) -> PlanResult: ...
 
 
 @overload
 def plan(scene: Scene, predictor: Predictor | None = ..., config: PlanConfig = ..., *,
-         goal_xy: np.ndarray | None = ..., differentiable: Literal[True]) -> "DifferentiablePlan": ...
+         goal_xy: np.ndarray | None = ..., previous: PlanResult | None = ...,
+         differentiable: Literal[True]) -> "DifferentiablePlan": ...
 
 
 def plan(scene: Scene, predictor: Predictor | None = None, config: PlanConfig = PlanConfig(), *,
-         goal_xy: np.ndarray | None = None, differentiable: bool = False):
+         goal_xy: np.ndarray | None = None, previous: PlanResult | None = None, differentiable: bool = False):
     """Plan the ego's next 5 s in ``scene`` (the stages: ``coplan.planning.stages``).
 
     Args:
@@ -35,12 +38,18 @@ def plan(scene: Scene, predictor: Predictor | None = None, config: PlanConfig = 
         config: ``PlanConfig``.
         goal_xy: [2] a point to route towards (chooses the branch at forks); default: keep
             the lane, straight ahead where it can.
+        previous: the ``PlanResult`` of the previous call (replanning): the candidate closest to
+            its continuation is kept unless another is better by more than
+            ``config.hysteresis_margin`` (``coplan.planning.stages.keep_previous``;
+            ``result.safety.kept_previous``). None: the best is taken.
         differentiable: True returns :func:`plan_differentiable`'s ``DifferentiablePlan``
             (torch tensors of the QP-refined plan with gradients; its ``.result`` is the
-            ``PlanResult``) instead of the ``PlanResult``.
+            ``PlanResult``) instead of the ``PlanResult``; it ignores ``previous``.
     Returns:
-        ``PlanResult``. No feasible candidate: the emergency stop is chosen and
-        ``solver.fallback_reason`` says so.
+        ``PlanResult``. Every candidate gated: a slow creep when one is safe
+        (``coplan.planning.creep``), else the emergency stop; ``solver.fallback_reason`` says which.
+        A refined plan that leaves the map's drivable area is replaced by its candidate
+        (``solver.fallback_reason`` says so). ``result.safety`` holds what the safety layer did.
     Raises:
         RouteError: the ego is off the map or has no route.
         ShapeError: a malformed scene or NaN predictions.
@@ -49,13 +58,14 @@ def plan(scene: Scene, predictor: Predictor | None = None, config: PlanConfig = 
         from coplan.planning.differentiable import plan_differentiable
 
         return plan_differentiable(scene, predictor, config, goal_xy=goal_xy)
-    stages = run_stages(scene, predictor, config, goal_xy)
+    stages = run_stages(scene, predictor, config, goal_xy, previous=previous)
     # 5. refinement
     t = time.perf_counter()
     solver = skip_reason(stages, config)
     if solver is None:
         # RefineProblem.create validated the problem: the refiner does not check it again
         trajectory, solver = refiner_for(config).refine(refine_problem(scene, stages, config), validate=False)
+        trajectory, solver = check_drivable(scene, stages, trajectory, solver, config)
     else:
         trajectory = stages.reference
     stages.timings["refinement"] = time.perf_counter() - t

@@ -34,7 +34,8 @@ from coplan.errors import ShapeError
 from coplan.planning.config import PlanConfig
 from coplan.route import Route
 from coplan.types import Prediction, PredictionInfo, Scene, Trajectory
-from planners.scoring import ScoreTable, score_candidates
+from planners.safety import SafetyGates
+from planners.scoring import ScoreTable, candidate_safety, score_candidates
 from predictors.base import DraftPredictor, Predictor
 from predictors.baselines import ConstantVelocity
 
@@ -118,11 +119,13 @@ def _timed(predictor: Predictor, kind: str, scene: Scene, plans: Trajectory, dra
 # ------------------------------------------------------------------ the stage
 @dataclass
 class PredictionStage:
-    """What stage 3 (and its scoring) produced: the prediction [C,...], the score table, and how."""
+    """What stage 3 (and its scoring) produced: the prediction [C,...], the score table, how, and the
+    safety layer's gates of the candidates."""
 
     prediction: Prediction
     table: ScoreTable
     info: PredictionInfo
+    gates: SafetyGates
 
 
 def _subset(traj: Trajectory, rows: np.ndarray) -> Trajectory:
@@ -139,7 +142,8 @@ def _merge(base: Prediction, rows: np.ndarray, part: Prediction) -> Prediction:
 
 
 def predict_and_score(scene: Scene, route: Route, candidates: CandidateSet, predictor: Predictor | None,
-                      config: PlanConfig, *, deadline_at: float | None = None, lap=None) -> PredictionStage:
+                      config: PlanConfig, *, deadline_at: float | None = None, lap=None,
+                      gates: SafetyGates | None = None) -> PredictionStage:
     """Stages 3 and 4: the conditioned prediction (as the module docstring says) and the score table.
 
     Args:
@@ -147,8 +151,14 @@ def predict_and_score(scene: Scene, route: Route, candidates: CandidateSet, pred
             no deadline).
         lap: ``(stage name, since) -> now`` timer of the caller (timings of "prediction", "scoring",
             and, when drafting, "prediction_best" / "rescoring").
+        gates: the safety layer's gates of ``candidates`` (``planners.scoring.candidate_safety``); None:
+            computed here from ``config.safety`` (timed as "safety").
     """
     lap = lap or (lambda name, since: time.perf_counter())
+    if gates is None:
+        t = time.perf_counter()
+        gates = candidate_safety(candidates, scene, route, config.scoring, config.safety)
+        lap("safety", t)
     traj, c = candidates.trajectory, candidates.num_candidates
     predictor = predictor or default_predictor()
     emergency = candidates.emergency_index
@@ -189,7 +199,8 @@ def predict_and_score(scene: Scene, route: Route, candidates: CandidateSet, pred
         if m == 0:
             prior_rows[:] = True
         else:
-            first = score_candidates(candidates, scene, route, prediction, config.scoring, validated=True)
+            first = score_candidates(candidates, scene, route, prediction, config.scoring, validated=True,
+                                     safety=gates)
             order = [int(i) for i in np.lexsort((np.arange(c), -first.total)) if i != emergency]
             rows = np.sort(np.array(order[:m - 1] + [emergency]))  # the M best by the prior, and the emergency stop
             prediction = _merge(prediction, rows, _timed(predictor, kind, scene, _subset(traj, rows), draft=drafting))
@@ -197,7 +208,8 @@ def predict_and_score(scene: Scene, route: Route, candidates: CandidateSet, pred
             prior_rows[rows] = False
         t = lap("prediction", t)
     eligible = ~prior_rows if prior_rows.any() and not prior_rows.all() else None
-    table = score_candidates(candidates, scene, route, prediction, config.scoring, validated=True, eligible=eligible)
+    table = score_candidates(candidates, scene, route, prediction, config.scoring, validated=True, eligible=eligible,
+                             safety=gates)
     t = lap("scoring", t)
     refined = np.zeros(c, dtype=bool) if drafting else ~prior_rows
     refined[prior_rows] = False
@@ -213,10 +225,10 @@ def predict_and_score(scene: Scene, route: Route, candidates: CandidateSet, pred
             prediction = _merge(prediction, todo, _timed(predictor, "full", scene, _subset(traj, todo)))
             refined[todo] = True
             table = score_candidates(candidates, scene, route, prediction, config.scoring, validated=True,
-                                     eligible=eligible)
+                                     eligible=eligible, safety=gates)
             if refined[table.best_index] or prior_rows[table.best_index]:
                 break
         t = lap("prediction_best", t)
     info = PredictionInfo(conditioned=~prior_rows, refined=refined,
                           prior=type(default_predictor()).__name__ if prior_rows.any() else None, degraded=degraded)
-    return PredictionStage(prediction, table, info)
+    return PredictionStage(prediction, table, info, gates)

@@ -5,10 +5,20 @@
 2. ``candidates``: the quintic/quartic Frenet lattice (``coplan.candidates.generate_candidates``);
 3. ``prediction``: the others under the candidates, in one batched predictor call (drafted then the
    best few in full, two-stage, or degraded to the deadline: ``coplan.planning.prediction``);
-4. ``scoring``: gates x weighted average (``planners.scoring``);
+   before it, ``safety``: the safety layer's gates of the candidates (``planners.safety``: kinematic
+   envelope, occluded conflict zones; they do not depend on the prediction);
+4. ``scoring``: gates x weighted average (``planners.scoring``); when every candidate is gated,
+   ``creep``: slow creep candidates are scored too (``coplan.planning.creep``); with a previous plan,
+   the hysteresis keeps its choice unless another candidate is clearly better (``keep_previous``);
 5. ``refinement``: OSQP QP or CasADi NLP of the best candidate against its predicted agents
    (``refine_problem`` -> ``refiner_for(config).refine``), given the lattice's own Frenet
-   coordinates of the candidate (no re-projection); ``skip_reason`` says when it does not run.
+   coordinates of the candidate (no re-projection); ``skip_reason`` says when it does not run, and
+   ``check_drivable`` rejects a refined plan that leaves the map's drivable area (lanes and junction
+   polygons) farther than the candidate does.
+
+The emergency stop is in every candidate set (``generate_candidates`` appends it; two-stage scoring
+conditions it; the deadline's prior-only path scores it; a creep set is added to it, never instead):
+``run_stages`` checks that exactly one is there.
 
 ``run_stages`` runs 0-4; ``coplan.planning.plan`` and ``plan_differentiable`` run stage 5 their
 own way and close with ``assemble_result``.
@@ -22,16 +32,20 @@ from typing import Callable
 
 import numpy as np
 
-from coplan.candidates import CandidateSet, generate_candidates
-from coplan.errors import ConfigError, ShapeError
+from coplan.candidates import CandidateKind, CandidateSet, generate_candidates
+from coplan.errors import CoplanError, ConfigError, ShapeError
+from coplan.planning import creep
 from coplan.planning.config import PlanConfig
 from coplan.planning.prediction import predict_and_score
 from coplan.route import Route, ego_route
-from coplan.types import AgentState, PlanResult, PlanState, Prediction, PredictionInfo, Scene, SolverInfo, Trajectory
+from coplan.types import (AgentState, PlanResult, PlanState, Prediction, PredictionInfo, SafetyInfo, Scene,
+                          SolverInfo, Trajectory)
+from planners.metrics import drivable_area_compliance
 from planners.refine.casadi import NLPRefiner
 from planners.refine.osqp import QPRefiner
 from planners.refine.problem import RefineProblem, obstacles_from_prediction, select_obstacle_modes
-from planners.scoring import ScoreTable, score_candidates
+from planners.safety import SafetyGates
+from planners.scoring import ScoreTable, candidate_safety, score_candidates
 from predictors.base import Predictor
 
 # One refiner per (kind, config) per process, so warm starts carry across calls.
@@ -70,7 +84,9 @@ def current_plan_state(scene: Scene) -> np.ndarray:
 @dataclass
 class Stages:
     """What stages 0-4 produced: the route, the candidates, their prediction and score table, the
-    best candidate (``best``, its ``reference`` trajectory), the timings so far and the start time."""
+    best candidate (``best``, its ``reference`` trajectory), the timings so far and the start time;
+    the safety layer's ``gates``, why the plan creeps (``crept``, None when it does not) and whether
+    the hysteresis kept the previous choice (``kept_previous``, None without a previous plan)."""
 
     route: Route
     candidates: CandidateSet
@@ -81,14 +97,32 @@ class Stages:
     timings: dict[str, float]
     t_start: float
     info: PredictionInfo | None = None
+    gates: SafetyGates | None = None
+    crept: str | None = None
+    kept_previous: bool | None = None
+
+    def choose(self, index: int) -> None:
+        """Make candidate ``index`` the chosen one (``best`` and its ``reference``)."""
+        traj = self.candidates.trajectory
+        self.best = int(index)
+        self.reference = Trajectory(states=traj.states[self.best], dt=traj.dt, t0=traj.t0, columns=traj.columns)
+
+
+def _check_emergency(candidates: CandidateSet, scene: Scene) -> None:
+    n = int((candidates.labels.kind == CandidateKind.EMERGENCY).sum())
+    if n != 1:
+        raise CoplanError(f"scene {scene.scene_id}: the candidate set holds {n} emergency stops, expected exactly 1 "
+                          f"(the planner's last resort must always be there)")
 
 
 def run_stages(scene: Scene, predictor: Predictor | None, config: PlanConfig, goal_xy,
-                 predict: Callable[[Scene, Trajectory], Prediction] | None = None) -> Stages:
-    """Stages 0-4 (validate, route, candidates, prediction, scoring), each timed.
+               predict: Callable[[Scene, Trajectory], Prediction] | None = None,
+               previous: PlanResult | None = None) -> Stages:
+    """Stages 0-4 (validate, route, candidates, safety, prediction, scoring, creep, hysteresis), each timed.
 
     ``predict``: ``(scene, candidates) -> Prediction`` instead of ``predict_conditioned`` with
     ``predictor`` (the differentiable path passes its torch predictor's detached output).
+    ``previous``: the previous call's ``PlanResult`` for the hysteresis (``keep_previous``).
     """
     if not isinstance(scene, Scene):
         raise ShapeError(f"plan expects a coplan.types.Scene, got {type(scene).__name__}")
@@ -110,31 +144,141 @@ def run_stages(scene: Scene, predictor: Predictor | None, config: PlanConfig, go
     t = lap("route", t)
     # 2. candidates
     candidates = generate_candidates(scene, route, config.lattice)
+    _check_emergency(candidates, scene)
     t = lap("candidates", t)
+    # 3a. the safety layer's gates (independent of the prediction)
+    gates = candidate_safety(candidates, scene, route, config.scoring, config.safety)
+    t = lap("safety", t)
     info = None
     if predict is None:
         # 3. prediction and 4. scoring (drafted, two-stage or degraded to the deadline: prediction.py)
         deadline_at = None if config.deadline_ms is None else t_start + config.deadline_ms / 1000.0
-        staged = predict_and_score(scene, route, candidates, predictor, config, deadline_at=deadline_at, lap=lap)
+        staged = predict_and_score(scene, route, candidates, predictor, config, deadline_at=deadline_at, lap=lap,
+                                   gates=gates)
         prediction, table, info = staged.prediction, staged.table, staged.info
     else:
         # 3. prediction
         prediction = predict(scene, candidates.trajectory)
         t = lap("prediction", t)
         # 4. scoring; the prediction was validated (finite) right above: scoring skips its own NaN scan
-        table = score_candidates(candidates, scene, route, prediction, config.scoring, validated=True)
+        table = score_candidates(candidates, scene, route, prediction, config.scoring, validated=True, safety=gates)
         lap("scoring", t)
-    best = int(table.best_index)
     traj = candidates.trajectory
-    reference = Trajectory(states=traj.states[best], dt=traj.dt, t0=traj.t0, columns=traj.columns)
-    return Stages(route, candidates, prediction, table, best, reference, timings, t_start, info)
+    best = int(table.best_index)
+    stages = Stages(route, candidates, prediction, table, best,
+                    Trajectory(states=traj.states[best], dt=traj.dt, t0=traj.t0, columns=traj.columns), timings,
+                    t_start, info, gates)
+    if _needs_creep(scene, stages, config):
+        t = time.perf_counter()
+        _creep(scene, stages, config)
+        lap("creep", t)
+    stages.kept_previous = keep_previous(scene, stages, previous, config)
+    return stages
+
+
+def _creep(scene: Scene, stages: Stages, config: PlanConfig) -> None:
+    """Offer creep candidates (``coplan.planning.creep``); one that passes every gate replaces the
+    emergency stop or the standstill, and the result lists the creeps after the lattice."""
+    cands, table = stages.candidates, stages.table
+    following = config.scoring.following
+    targets = creep.creep_targets(scene, stages.route, stages.gates, config.lattice, distance=config.creep.distance,
+                                  standstill_gap=following.standstill_gap if following is not None else 1.0)
+    extra = creep.creep_candidates(scene, stages.route, cands, targets, config.lattice, config.creep.speed)
+    if extra is None:
+        return
+    n, emergency = extra.num_candidates - 1, cands.emergency_index  # the creeps, then their emergency stop
+    rows = np.full(extra.num_candidates, emergency)  # the others as predicted under the emergency stop
+    own = Prediction(trajectories=np.asarray(stages.prediction.trajectories)[rows],
+                     probabilities=np.asarray(stages.prediction.probabilities)[rows],
+                     agent_ids=stages.prediction.agent_ids, dt=stages.prediction.dt, t0=stages.prediction.t0)
+    gates = candidate_safety(extra, scene, stages.route, config.scoring, config.safety)
+    scored = score_candidates(extra, scene, stages.route, own, config.scoring, validated=True, safety=gates)
+    passing = (scored.gates > 0) & (extra.labels.kind != CandidateKind.EMERGENCY)
+    if not passing.any():
+        if table.fallback_reason is not None:
+            stages.table = dataclasses.replace(table, fallback_reason=table.fallback_reason
+                                               + f"; none of the {n} creep candidates is safe either")
+        return
+    pick = int(np.flatnonzero(passing)[np.argmax(scored.total[passing])])
+    why = table.fallback_reason or "the best candidate stands still"
+    stages.candidates = creep.concat_candidates(cands, extra.select(np.arange(n)))
+    stages.prediction = creep.extend_prediction(stages.prediction, n, emergency)
+    stages.info = creep.extend_info(stages.info, n, emergency)
+    stages.table = creep.concat_tables(table, scored, best=cands.num_candidates + pick)
+    stages.gates = stages.table.safety
+    stages.choose(cands.num_candidates + pick)
+    moved = float(extra.s[pick, -1] - extra.start.s)
+    stages.crept = (f"every moving lattice candidate is gated ({why}); crept instead: "
+                    f"{extra.labels.describe(pick)} at <= {config.creep.speed:g} m/s, {moved:.1f} m over the plan")
+
+
+def _needs_creep(scene: Scene, stages: Stages, config: PlanConfig) -> bool:
+    """Creep when the lattice falls back to the emergency stop, or when the ego (slower than a creep) is
+    to stand still: its chosen candidate gains less than ``CreepConfig.trigger_progress``."""
+    if not config.creep.enabled:
+        return False
+    if stages.table.fallback_reason is not None:
+        return True
+    return (stages.candidates.start.s_dot < config.creep.speed
+            and float(stages.table.progress_m[stages.best]) < config.creep.trigger_progress)
+
+
+def keep_previous(scene: Scene, stages: Stages, previous: PlanResult | None, config: PlanConfig) -> bool | None:
+    """The hysteresis: keep the candidate closest to the previous plan's continuation unless the best
+    candidate's total is higher by more than ``config.hysteresis_margin``.
+
+    The previous plan (its refined trajectory) is compared at the new candidates' times it covers:
+    the mean distance of the positions [m]. Only a candidate that could be chosen is kept (all gates
+    passed, not the emergency stop, conditioned, and, when drafting, predicted in full). Returns True
+    when it changed the choice, False when the best stays, None without a usable previous plan
+    (none given, not covering now, or farther than ``hysteresis_max_offset`` from the ego now, or the
+    plan fell back to the emergency stop or a creep).
+    """
+    if previous is None:
+        return None
+    if not isinstance(previous, PlanResult):
+        raise ConfigError(f"previous must be the PlanResult of the previous plan call or None, "
+                          f"got {type(previous).__name__}")
+    table = stages.table
+    if table.fallback_reason is not None or stages.crept is not None:
+        return None
+    prev = previous.trajectory
+    p_times = prev.t0 + prev.dt * np.arange(1, prev.states.shape[0] + 1)
+    now = scene.timestamp
+    traj = stages.candidates.trajectory
+    times = traj.t0 + traj.dt * np.arange(1, traj.states.shape[1] + 1)
+    cover = times <= p_times[-1] + 1e-9
+    if now < prev.t0 - 1e-9 or not cover.any():
+        return None
+    pxy = prev.xy
+
+    def at(t):
+        return np.stack([np.interp(t, p_times, pxy[:, 0]), np.interp(t, p_times, pxy[:, 1])], axis=-1)
+
+    if np.linalg.norm(at(np.array([now]))[0] - scene.ego_state[:2]) > config.hysteresis_max_offset:
+        return None
+    dist = np.linalg.norm(traj.xy[:, cover] - at(times[cover])[None], axis=-1).mean(axis=1)  # [C]
+    ok = (table.gates > 0) & (stages.candidates.labels.kind != CandidateKind.EMERGENCY)
+    if stages.info is not None:
+        ok &= stages.info.conditioned
+        if not stages.info.refined.all() and stages.info.refined.any():  # drafting: full predictions only
+            ok &= stages.info.refined
+    if not ok.any():
+        return None
+    kept = int(np.flatnonzero(ok)[np.argmin(dist[ok])])
+    if kept == stages.best or table.total[kept] < table.total[stages.best] - config.hysteresis_margin:
+        return False
+    stages.choose(kept)
+    return True
 
 
 def skip_reason(stages: Stages, config: PlanConfig) -> SolverInfo | None:
-    """Why refinement does not run (emergency fallback, ``refine="none"``, deadline), or None."""
+    """Why refinement does not run (emergency fallback, a creep, ``refine="none"``, deadline), or None."""
     if stages.table.fallback_reason is not None:
         return SolverInfo(solver="none", status="not_run", converged=False,
                           fallback_reason=stages.table.fallback_reason)
+    if stages.crept is not None:
+        return SolverInfo(solver="none", status="not_run", converged=True, fallback_reason=stages.crept)
     if config.refine == "none":
         return SolverInfo(solver="none", status="not_run", converged=True)
     if config.deadline_ms is not None and time.perf_counter() > stages.t_start + config.deadline_ms / 1000.0:
@@ -165,7 +309,10 @@ def refine_problem(scene: Scene, stages: Stages, config: PlanConfig) -> RefinePr
     collides = np.ones(pred.probabilities.shape[1:], dtype=bool)  # [A,K]; the scorer drops the ego's own id
     scored = np.flatnonzero(np.asarray(pred.agent_ids).astype(str) != str(scene.fused.ids[scene.ego_index]))
     if stages.table.collisions.collides.shape[1] == scored.size:
-        collides[scored] = stages.table.collisions.collides[best]
+        hit = stages.table.collisions.collides[best]
+        if stages.table.following is not None:  # rear-end modes of a lead the ego can stop for (the scorer's rule)
+            hit = hit & ~stages.table.following.avoidable[best]
+        collides[scored] = hit
     # the lattice's own Frenet coordinates: row 0 the start, rows 1..F the candidate (no re-projection)
     frenet = np.empty((cands.s.shape[1] + 1, 2))
     frenet[0] = cands.start.s, cands.start.d
@@ -189,14 +336,39 @@ def refine_problem(scene: Scene, stages: Stages, config: PlanConfig) -> RefinePr
         obstacle_clear=~collides[agent, mode])
 
 
+def check_drivable(scene: Scene, stages: Stages, trajectory: Trajectory, solver: SolverInfo,
+                   config: PlanConfig) -> tuple[Trajectory, SolverInfo]:
+    """Reject a refined plan that leaves the drivable area: the map's lanes and junction polygons
+    (``planners.metrics.drivable_area_compliance`` on ``scene.map``), beyond
+    ``ScoringConfig.drivable_tolerance`` and farther than the unrefined candidate. The candidate is
+    kept then, and ``solver.fallback_reason`` says so."""
+    if solver.fallback_reason is not None or scene.map.num_lanes == 0:
+        return trajectory, solver
+    ego_size = scene.fused.sizes[scene.ego_index, :2]
+    tol = config.scoring.drivable_tolerance
+    both = drivable_area_compliance(np.stack([trajectory.states, stages.reference.states]), ego_size, scene.map,
+                                    tolerance=tol).max_violation
+    refined, candidate = float(both[0]), float(both[1])
+    if refined <= tol or refined <= candidate + 1e-6:
+        return trajectory, solver
+    return stages.reference, dataclasses.replace(
+        solver, fallback_reason=f"the refined plan leaves the drivable area by {refined:.2f} m (tolerance {tol:g} m, "
+                                f"the candidate {candidate:.2f} m): kept the candidate")
+
+
 def assemble_result(stages: Stages, trajectory: Trajectory, solver: SolverInfo) -> PlanResult:
     """The ``PlanResult`` of stages 0-4 and the refined ``trajectory`` (checked at this exit boundary)."""
     stages.timings["total"] = time.perf_counter() - stages.t_start
     table = stages.table
+    gates = stages.gates if stages.gates is not None else SafetyGates.passing(stages.candidates.num_candidates)
+    safety = SafetyInfo(envelope_gated=~gates.envelope, occlusion_gated=~gates.occlusion, lead_ids=gates.lead_ids,
+                        occluded_zones=sum(z.occluded for z in gates.zones), phantoms=gates.phantoms,
+                        infrastructure_clear=gates.infrastructure_clear, crept=stages.crept is not None,
+                        kept_previous=stages.kept_previous)
     result = PlanResult(trajectory=trajectory, candidates=stages.candidates.trajectory,
                         predictions=stages.prediction, scores=table.table, metric_names=tuple(table.metric_names),
                         total=table.total, chosen_index=stages.best, solver=solver, timings=stages.timings,
-                        prediction_info=stages.info)
+                        prediction_info=stages.info, safety=safety)
     # The exit boundary: the refined trajectory is checked; the candidates and the prediction were
     # validated where they were made (lattice, predict_conditioned) and nothing changed them since,
     # so their O(C A K F) finiteness scans are not repeated.

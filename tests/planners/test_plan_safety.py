@@ -1,0 +1,167 @@
+"""coplan.plan with the safety layer: creeping instead of holding, queues that move, the drivable-area
+check of the refined plan, the hysteresis, and the emergency stop in every candidate set."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import coplan
+from coplan.candidates import CandidateKind
+from coplan.planning.config import CreepConfig
+from coplan.planning.stages import check_drivable, run_stages
+from coplan.types import PlanState, SolverInfo, Trajectory
+from planners.scoring import Metric
+from predictors.baselines import ConstantVelocity
+
+
+# ---------------------------------------------------------------------------- creep
+def blocked_corner(roads, speed: float = 0.0):
+    """The ego stands with its front 2 m before a crossing lane (its near edge at x = 60) whose approach a van
+    at the corner hides."""
+    x = roads.CROSS_X
+    ego = roads.Agent.constant("ego", (x - 4.3, 0.0), 0.0, speed)
+    van = roads.Agent.constant("van", (x - 3.0, -5.5), 0.0, 0.0, size=(6.0, 2.5, 3.0))
+    return roads.make_scene(ego, [van], crossing=True)
+
+
+def test_a_gated_scene_creeps_rather_than_holding(roads):
+    scene = blocked_corner(roads)
+    held = coplan.plan(scene, config=coplan.PlanConfig(creep=CreepConfig(enabled=False)))
+    assert held.safety.occluded_zones == 1 and not held.safety.crept
+    assert held.trajectory.states[-1, 0] - scene.ego_state[0] < 0.5  # every moving candidate gated: it holds
+
+    result = coplan.plan(scene)
+    assert result.safety.crept and result.solver.fallback_reason.startswith("every moving lattice candidate is gated")
+    traj = result.trajectory.states
+    # to the crossing lane's near edge less the 1 m stop margin: the front bumper ends at x = 59
+    assert traj[-1, 0] - scene.ego_state[0] > 0.9 and traj[-1, 0] + 2.3 == pytest.approx(59.0, abs=1e-6)
+    assert traj[:, PlanState.SPEED].max() <= 2.0
+    gates = [Metric.NO_AT_FAULT_COLLISION, Metric.DRIVABLE_AREA, Metric.RED_LIGHT, Metric.FEASIBLE, Metric.ENVELOPE,
+             Metric.OCCLUSION]
+    assert np.all(result.scores[result.chosen_index, gates] > 0)  # the creep itself passes every gate
+    assert result.candidates.states.shape[0] > held.candidates.states.shape[0]  # the creeps are listed
+    assert result.solver.status == "not_run"  # a creep is not refined
+
+
+# ---------------------------------------------------------------------------- queue
+def pulling_away(x0: float, accel: float, top: float):
+    def motion(i, t):
+        ta = top / accel
+        x = x0 + (0.5 * accel * t * t if t < ta else 0.5 * accel * ta * ta + top * (t - ta))
+        return (x, 0.0), 0.0, min(accel * t, top)
+
+    return motion
+
+
+@pytest.fixture(scope="module")
+def comtp():
+    torch = pytest.importorskip("torch")
+    torch.set_num_threads(1)
+    from predictors import load_pretrained
+
+    return load_pretrained()
+
+
+@pytest.mark.parametrize("which", ["constant_velocity", "comtp"])
+def test_a_queue_moves_when_the_car_ahead_pulls_away(roads, which, request):
+    predictor = ConstantVelocity(num_modes=6) if which == "constant_velocity" else request.getfixturevalue("comtp")
+    ego = roads.Agent.constant("ego", (0.0, 0.0), 0.0, 0.0)
+    lead = roads.Agent.constant("lead", (6.6, 0.0), 0.0, 0.0)  # 2 m bumper to bumper, both stopped
+    motion = pulling_away(6.6, 2.0, 10.0)  # it pulls away at 2 m/s^2 to 10 m/s
+    config = coplan.PlanConfig(refine="none")
+    ego_xyv, lead_xy, results = roads.rollout(
+        lambda scene, previous: coplan.plan(scene, predictor, config, previous=previous), ego, [lead], motion, 7.0)
+    gap = lead_xy[0, :, 0] - ego_xyv[:, 0] - 4.6
+    assert gap.min() > 0.5  # never closer than that
+    assert all(r.solver.fallback_reason is None or r.safety.crept for r in results)
+    # it follows: 7 s later it has driven 27 m and goes 9 m/s or more (the lead: 45 m, 10 m/s). Measured:
+    # 31 m / 10.7 m/s (constant velocity), 34 m / 11.0 m/s (Co-MTP); with the plain predicted-mode gate
+    # (ScoringConfig(following=None)) constant velocity lags at 21 m / 7.2 m/s
+    assert ego_xyv[-1, 0] > 27.0 and ego_xyv[-1, 2] > 9.0
+
+
+# -------------------------------------------------------------------- drivable area
+def test_a_refined_plan_leaving_the_drivable_area_is_rejected(roads):
+    scene = roads.make_scene(roads.Agent.constant("ego", (0.0, 0.0), 0.0, 8.0))
+    config = coplan.PlanConfig()
+    stages = run_stages(scene, None, config, None)
+    solved = SolverInfo(solver="osqp", status="solved", converged=True, iterations=10)
+    inside = dataclasses.replace(stages.reference, states=stages.reference.states.copy())
+    kept, info = check_drivable(scene, stages, inside, solved, config)
+    assert kept is inside and info.fallback_reason is None
+    # a plan that drifts 3 m to the right, off the only lane (its right edge 1.75 m from the centre)
+    states = stages.reference.states.copy()
+    states[:, PlanState.Y] -= np.linspace(0.0, 3.0, states.shape[0])
+    out, info = check_drivable(scene, stages, Trajectory(states=states, dt=0.2, t0=scene.timestamp), solved, config)
+    assert out is stages.reference and "leaves the drivable area" in info.fallback_reason
+    assert info.solver == "osqp" and info.converged
+
+
+# ---------------------------------------------------------------------- hysteresis
+def test_hysteresis_keeps_the_previous_choice_unless_another_is_clearly_better(roads):
+    scene = roads.make_scene(roads.Agent.constant("ego", (0.0, 0.0), 0.0, 8.0))
+    config = coplan.PlanConfig(refine="none")
+    first = coplan.plan(scene, config=config)
+    best, total = first.chosen_index, first.total
+    kind = run_stages(scene, None, config, None).candidates.labels.kind
+    ok = (total > 0) & (kind != CandidateKind.EMERGENCY)
+    close = np.flatnonzero(ok & (total < total[best]) & (total > total[best] - 0.5 * config.hysteresis_margin))
+    far = np.flatnonzero(ok & (total < total[best] - 2.0 * config.hysteresis_margin))
+    assert close.size and far.size
+
+    def previous(i):
+        return dataclasses.replace(first, trajectory=Trajectory(states=first.candidates.states[i], dt=0.2,
+                                                                t0=scene.timestamp))
+
+    kept = coplan.plan(scene, config=config, previous=previous(close[0]))
+    assert kept.chosen_index == close[0] and kept.safety.kept_previous is True
+    switched = coplan.plan(scene, config=config, previous=previous(far[0]))
+    assert switched.chosen_index == best and switched.safety.kept_previous is False
+    assert coplan.plan(scene, config=dataclasses.replace(config, hysteresis_margin=0.0),
+                       previous=previous(close[0])).chosen_index == best
+    # a previous plan from elsewhere (another episode) is ignored
+    far_away = first.candidates.states[close[0]] + [50.0, 0, 0, 0, 0, 0]
+    moved = dataclasses.replace(first, trajectory=Trajectory(states=far_away, dt=0.2, t0=scene.timestamp))
+    assert coplan.plan(scene, config=config, previous=moved).safety.kept_previous is None
+    with pytest.raises(coplan.errors.ConfigError, match="previous must be the PlanResult"):
+        coplan.plan(scene, config=config, previous=first.trajectory)
+
+
+def test_the_closed_loop_planner_holds_the_previous_result_of_its_episode(roads):
+    from coplan.benchmark import ClosedLoopPlanFn
+
+    scene = roads.make_scene(roads.Agent.constant("ego", (0.0, 0.0), 0.0, 8.0))
+    fn = ClosedLoopPlanFn(None, coplan.PlanConfig(refine="none"))
+    assert fn.previous is None
+    fn(scene, np.array([100.0, 0.0]))
+    first = fn.previous
+    assert first.safety.kept_previous is None
+    fn(scene, np.array([100.0, 0.0]))
+    assert fn.previous is not first and fn.previous.safety.kept_previous is not None
+    assert ClosedLoopPlanFn(None, coplan.PlanConfig()).previous is None  # a fresh one per episode starts clean
+
+
+# --------------------------------------------------------------- emergency stop
+@pytest.mark.parametrize("conditioned", [None, 5])
+def test_the_emergency_stop_is_in_every_candidate_set(roads, conditioned):
+    ego = roads.Agent.constant("ego", (0.0, 0.0), 0.0, 8.0)
+    lead = roads.Agent.constant("lead", (14.0, 0.0), 0.0, 3.0)
+    config = coplan.PlanConfig(conditioned_candidates=conditioned)
+    stages = run_stages(roads.make_scene(ego, [lead]), ConstantVelocity(num_modes=3), config, None)
+    kind = stages.candidates.labels.kind
+    assert (kind == CandidateKind.EMERGENCY).sum() == 1
+    assert stages.info.conditioned[stages.candidates.emergency_index]
+    crept = run_stages(blocked_corner(roads), None, coplan.PlanConfig(conditioned_candidates=conditioned), None)
+    assert crept.crept is not None and (crept.candidates.labels.kind == CandidateKind.EMERGENCY).sum() == 1
+
+
+def test_plan_differentiable_runs_with_the_safety_layer(roads):
+    torch = pytest.importorskip("torch")
+    ego = roads.Agent.constant("ego", (0.0, 0.0), 0.0, 8.0)
+    lead = roads.Agent.constant("lead", (20.0, 0.0), 0.0, 6.0)
+    diff = coplan.plan(roads.make_scene(ego, [lead]), differentiable=True)
+    assert diff.result.safety.lead_ids == ("lead",) and diff.result.scores.shape[1] == len(Metric)
+    diff.xy.sum().backward()
+    assert torch.isfinite(diff.weights.grad).all()

@@ -11,7 +11,10 @@ a simulated dataset instead of simulating one.
 Predictors: constant velocity (6 modes) and Co-MTP small (``predictors.load_pretrained()`` when that
 exists, else ``CoMTPPredictor.from_config(CoMTPConfig.small())`` with seeded random weights: latency
 does not depend on the weights; the bench says which). Candidates: ``LatticeConfig.compact()``
-(C <= 31, "32") and ``LatticeConfig.standard()`` (C <= 127, "128"). Refinement: none, osqp, casadi.
+(C <= 31, "32"), ``LatticeConfig.standard()`` (C <= 127, "128") and the default lattice (~230).
+Refinement: none, osqp, casadi; "osqp-nolayer": osqp with the safety layer off and the plain
+predicted-mode gate (``SafetyConfig.off()``, ``ScoringConfig(following=None)``, no creep), so that
+the layer's added time per call reads off the two rows.
 
 Printed per configuration (never asserted): wall-clock p50 / p95 of the whole ``plan()`` call, its
 process CPU time p50 (steadier on a shared machine), the p50 of every stage of
@@ -23,6 +26,7 @@ are upper bounds.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import tempfile
@@ -33,7 +37,7 @@ import numpy as np
 
 from coplan.cli import add_threads_option, set_threads
 
-STAGES = ("validate", "route", "candidates", "prediction", "scoring", "refinement")
+STAGES = ("validate", "route", "candidates", "safety", "prediction", "scoring", "refinement")
 
 
 def load_average() -> str:
@@ -162,6 +166,8 @@ def main() -> None:
 
     import coplan
     from coplan.candidates import LatticeConfig
+    from coplan.planning import CreepConfig, SafetyConfig
+    from planners.scoring import ScoringConfig
     from predictors.baselines import ConstantVelocity
 
     print(f"bench_plan: {platform.processor() or platform.machine()}, {len(os.sched_getaffinity(0))} of "
@@ -188,7 +194,8 @@ def main() -> None:
         comtp, how = comtp_predictor()
         print(f"  Co-MTP: {how}")
         predictors.append(("Co-MTP small", comtp, args.comtp_calls))
-    lattices = [("compact", LatticeConfig.compact()), ("standard", LatticeConfig.standard())]
+    lattices = [("compact", LatticeConfig.compact()), ("standard", LatticeConfig.standard()),
+                ("default", LatticeConfig())]
     print("\n  wall p50/p95 of plan() [ms]; cpu = process CPU time p50; stage columns: p50 of PlanResult.timings [ms]")
     head = "".join(f"{k[:10]:>11s}" for k in STAGES)
     print("  osqp / casadi: warm-started from the previous call's solution (same scene, same route); *-cold: the "
@@ -199,11 +206,16 @@ def main() -> None:
     results = {}
     for pname, predictor, calls in predictors:
         for lname, lattice in lattices:
-            for refine in ("none", "osqp", "osqp-cold", "casadi", "casadi-cold"):
+            for refine in ("none", "osqp", "osqp-nolayer", "osqp-cold", "casadi", "casadi-cold"):
                 if refine.endswith("cold") and pname != "const-vel K=6":
                     continue
-                r = run_config(scene, predictor, coplan.PlanConfig(lattice=lattice, refine=refine.split("-")[0]), calls,
-                               cold=refine.endswith("cold"))
+                if lname == "default" and refine not in ("osqp", "osqp-nolayer"):
+                    continue
+                config = coplan.PlanConfig(lattice=lattice, refine=refine.split("-")[0])
+                if refine.endswith("nolayer"):
+                    config = dataclasses.replace(config, safety=SafetyConfig.off(), creep=CreepConfig(enabled=False),
+                                                 scoring=ScoringConfig(following=None))
+                r = run_config(scene, predictor, config, calls, cold=refine.endswith("cold"))
                 results[(pname, lname, refine)] = r
                 cols = "".join(f"{r['stages'][k]:11.2f}" for k in STAGES)
                 print(f"  {pname:<14s} {r['C']:>4d} {refine:<11s} {r['calls']:>3d} {r['p50']:8.1f} {r['p95']:8.1f} "
@@ -238,6 +250,13 @@ def main() -> None:
         r = results[("Co-MTP small", "compact", "osqp")]
         print(f"    of which Co-MTP prediction {r['stages']['prediction']:.1f} ms; the rest of plan() "
               f"{r['p50'] - r['stages']['prediction']:.1f} ms")
+    print("\n  the safety layer's added time per call (osqp minus osqp-nolayer, wall p50 / p95 [ms]):")
+    for pname, _, _ in predictors:
+        for lname, _ in lattices:
+            on, off = results.get((pname, lname, "osqp")), results.get((pname, lname, "osqp-nolayer"))
+            if on and off:
+                print(f"    {pname:<14s} {lname:<9s} C={on['C']:>3d}: {on['p50'] - off['p50']:+7.1f} / "
+                      f"{on['p95'] - off['p95']:+7.1f}  (safety stage p50 {on['stages']['safety']:.1f} ms)")
     print(f"  ({load_average()} (end))")
 
 

@@ -938,19 +938,23 @@ def _map_corner_violation(map_data: MapData, corners: np.ndarray) -> np.ndarray:
     """Distance [m] of each corner [...,2] outside every lane segment polygon and junction polygon."""
     shape = corners.shape[:-1]
     q = corners.reshape(-1, 2)
-    lanes = np.concatenate([map_data.lane_left, map_data.lane_right[:, ::-1]], axis=1)  # [L,2W,2]
-    junction = map_data.polygons[map_data.polygon_type == PolygonType.JUNCTION]
-    polys = list(lanes) + list(junction)
     out = np.full(q.shape[0], np.inf)
-    if not polys:
+    junction = map_data.polygon_type == PolygonType.JUNCTION
+    if map_data.num_lanes == 0 and not junction.any():
         return out.reshape(shape)
     lo, hi = q.min(axis=0) - 1.0, q.max(axis=0) + 1.0
+    # only the polygons whose bounding box meets the points' (one vectorised test, not one per polygon)
+    lane_lo = np.minimum(map_data.lane_left.min(axis=1), map_data.lane_right.min(axis=1))
+    lane_hi = np.maximum(map_data.lane_left.max(axis=1), map_data.lane_right.max(axis=1))
+    lane_near = np.flatnonzero(np.all(lane_hi >= lo, axis=1) & np.all(lane_lo <= hi, axis=1))
+    junction_near = np.flatnonzero(junction & np.all(map_data.polygons.max(axis=1) >= lo, axis=1)
+                                   & np.all(map_data.polygons.min(axis=1) <= hi, axis=1))
+    near = [np.concatenate([map_data.lane_left[i], map_data.lane_right[i, ::-1]]) for i in lane_near.tolist()] \
+        + [map_data.polygons[i] for i in junction_near.tolist()]
+    polys = near or [np.concatenate([map_data.lane_left[i], map_data.lane_right[i, ::-1]])
+                     for i in range(map_data.num_lanes)] + list(map_data.polygons[junction])
     inside = np.zeros(q.shape[0], dtype=bool)
-    near = []
-    for poly in polys:
-        if np.any(poly.max(axis=0) < lo) or np.any(poly.min(axis=0) > hi):
-            continue
-        near.append(poly)
+    for poly in near:
         inside |= points_in_polygon(q, poly)
     out[inside] = 0.0
     rest = ~inside

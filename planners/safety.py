@@ -73,7 +73,7 @@ import numpy as np
 
 from coplan.errors import ConfigError, ShapeError
 from coplan.geometry import box_corners, polyline_lengths, relative_heading
-from coplan.route import Route, _crossings
+from coplan.route import Route, _crossings, _lane_graph
 from coplan.sim.sensors import VehicleSensorConfig, visible_fraction
 from coplan.types import AgentState, AgentType, LaneRelation, PlanState, Prediction, Scene, Tag
 from planners.metrics import CollisionType, collision_probability
@@ -349,19 +349,11 @@ class ConflictZone:
         return bool(np.isfinite(self.unseen_from))
 
 
-def _lane_links(scene: Scene) -> tuple[dict, dict]:
-    """(predecessors, successors): lane segment -> list of lane segments, from the map's lane edges."""
-    m = scene.map
-    pred: dict[int, list[int]] = {}
-    succ: dict[int, list[int]] = {}
-    for (src, dst), kind in zip(m.lane_edges.tolist(), m.lane_edge_type.tolist()):
-        if kind == LaneRelation.SUCCESSOR:
-            succ.setdefault(src, []).append(dst)
-            pred.setdefault(dst, []).append(src)
-        elif kind == LaneRelation.PREDECESSOR:
-            pred.setdefault(src, []).append(dst)
-            succ.setdefault(dst, []).append(src)
-    return pred, succ
+def _lane_links(scene: Scene) -> tuple[list, list, np.ndarray]:
+    """(predecessors, successors, lengths [L] [m]): per lane segment, its neighbours along the lane graph
+    and its length (``coplan.route``'s graph of the map, cached per map object)."""
+    graph, lengths = _lane_graph(scene.map)
+    return graph.pred, graph.succ, lengths
 
 
 def _foot_arc(lane: np.ndarray, point: np.ndarray) -> float:
@@ -374,44 +366,44 @@ def _foot_arc(lane: np.ndarray, point: np.ndarray) -> float:
     return float(polyline_lengths(lane)[i] + t[i] * np.sqrt(ab2[i]))
 
 
-def _lane_path(scene: Scene, lane: int, meet_arc: float, reach: float, links: tuple[dict, dict],
+def _lane_path(scene: Scene, lane: int, meet_arc: float, reach: float, links: tuple,
                on_route: set) -> tuple[np.ndarray, np.ndarray, float]:
     """The centreline of ``lane`` with ``reach`` metres of predecessors before and successors after the
     meeting point (arc ``meet_arc`` on the lane), extended straight where the graph ends.
 
     Returns (path [N,2], path_s [N], meet_s)."""
-    pred, succ = links
+    pred, succ, seg_len = links
     lanes = scene.map.lane_segments
     before, length, cur, seen = [], meet_arc, lane, {lane}
     while length < reach:
-        nxt = [p for p in pred.get(cur, []) if p not in seen and p not in on_route]
+        nxt = [p for p in pred[cur] if p not in seen and p not in on_route]
         if not nxt:
             break
         cur = nxt[0]
         seen.add(cur)
-        before.append(lanes[cur])
-        length += float(polyline_lengths(lanes[cur])[-1])
-    after, length, cur = [], float(polyline_lengths(lanes[lane])[-1]) - meet_arc, lane
+        before.append(cur)
+        length += float(seg_len[cur])
+    meet_s = length
+    after, length, cur = [], float(seg_len[lane]) - meet_arc, lane
     while length < reach:
-        nxt = [s for s in succ.get(cur, []) if s not in seen]
+        nxt = [s for s in succ[cur] if s not in seen]
         if not nxt:
             break
         cur = nxt[0]
         seen.add(cur)
-        after.append(lanes[cur])
-        length += float(polyline_lengths(lanes[cur])[-1])
-    parts = before[::-1] + [lanes[lane]] + after
-    pts = np.concatenate([parts[0]] + [p[1:] if np.linalg.norm(p[0] - q[-1]) < 0.05 else p
-                                       for q, p in zip(parts[:-1], parts[1:])])
-    pts = pts[np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])]
-    meet_s = float(sum(polyline_lengths(b)[-1] for b in before)) + meet_arc
+        after.append(cur)
+        length += float(seg_len[cur])
+    pts = np.concatenate(lanes[before[::-1] + [lane] + after])  # joints twice: dropped below
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])
+    start = int(np.cumsum(keep)[lanes.shape[1] * len(before)]) - 1  # where ``lane`` starts in the joined path
+    pts = pts[keep]
     # straight extensions where the lane graph ends, so that every phantom position within reach lies on it
-    head_len = max(reach - meet_s, 0.0) + 1.0
-    tail_len = max(reach - (float(polyline_lengths(pts)[-1]) - meet_s), 0.0) + 1.0
+    head_len, tail_len = max(reach - meet_s, 0.0) + 1.0, max(reach - length, 0.0) + 1.0
     u0 = (pts[1] - pts[0]) / max(float(np.linalg.norm(pts[1] - pts[0])), 1e-9)
     u1 = (pts[-1] - pts[-2]) / max(float(np.linalg.norm(pts[-1] - pts[-2])), 1e-9)
     pts = np.concatenate([[pts[0] - head_len * u0], pts, [pts[-1] + tail_len * u1]])
-    return pts, polyline_lengths(pts), meet_s + head_len
+    path_s = polyline_lengths(pts)
+    return pts, path_s, float(path_s[start + 1]) + meet_arc
 
 
 def conflict_lanes(scene: Scene, route: Route, config: SafetyConfig) -> list[tuple[int, str, float, float]]:
@@ -456,18 +448,18 @@ def conflict_lanes(scene: Scene, route: Route, config: SafetyConfig) -> list[tup
             if config.min_crossing_angle <= angle <= math.pi - config.min_crossing_angle:
                 found[lane] = (lane, "crossing", s_x, arc)
     # merges: another lane whose successor is a route segment ahead (it ends where that segment starts)
-    pred, _ = _lane_links(scene)
+    pred = _lane_links(scene)[0]
     for seg_idx, (start, _) in zip(route.lane_segment_indices.tolist(), route.lane_segment_s.tolist()):
         if not s_lo < start <= s_hi:
             continue
-        for p in pred.get(seg_idx, []):
+        for p in pred[seg_idx]:
             if p in on_route or p in found or str(m.lane_ids[p]) in route_ids:
                 continue
             found[p] = (p, "merge", float(start), float(polyline_lengths(m.lane_segments[p])[-1]))
     # a lane cut into pieces meets the route once: keep the upstream piece of two linked ones at one point
     out = []
     for lane, kind, s_x, arc in sorted(found.values(), key=lambda z: z[2]):
-        if any(abs(s_x - o[2]) < 1.0 and (o[0] in pred.get(lane, []) or lane in pred.get(o[0], [])) for o in out):
+        if any(abs(s_x - o[2]) < 1.0 and (o[0] in pred[lane] or lane in pred[o[0]]) for o in out):
             continue
         out.append((lane, kind, s_x, arc))
     return out
@@ -498,26 +490,30 @@ def occluded_zones(scene: Scene, route: Route, config: SafetyConfig, horizon: fl
         else np.zeros((0, 4, 2))
     heights = z + 0.5 * sizes[:, 2]
     sensor = config.sensor
-    zones = []
-    for lane, kind, route_s, arc in lanes:
+    x = np.arange(0.0, reach + 1e-9, config.approach_step)  # sight points upstream of each meeting point [m]
+    paths, points, headings = [], [], []
+    for lane, _, _, arc in lanes:
         path, path_s, meet_s = _lane_path(scene, lane, arc, reach, links, on_route)
-        x = np.arange(0.0, reach + 1e-9, config.approach_step)  # upstream of the meeting point [m]
         at = meet_s - x
-        pxy = np.stack([np.interp(at, path_s, path[:, 0]), np.interp(at, path_s, path[:, 1])], axis=-1)
+        points.append(np.stack([np.interp(at, path_s, path[:, 0]), np.interp(at, path_s, path[:, 1])], axis=-1))
         seg = np.clip(np.searchsorted(path_s, at, side="right") - 1, 0, path.shape[0] - 2)
         step = path[seg + 1] - path[seg]
-        hdg = np.arctan2(step[:, 1], step[:, 0])
-        in_range = np.hypot(pxy[:, 0] - ego_xy[0], pxy[:, 1] - ego_xy[1]) <= sensor.max_range
-        seen = in_range.copy()
-        if occluders.shape[0] and in_range.any():
-            corners = box_corners(pxy[in_range], hdg[in_range], PHANTOM_SIZE[0], PHANTOM_SIZE[1])
-            frac = visible_fraction(ego_xy, corners, occluders, occluder_owner=np.full(occluders.shape[0], -1),
-                                    observer_height=sensor.mount_height,
-                                    target_heights=np.full(corners.shape[0],
-                                                           sensor.target_height_fraction * PHANTOM_SIZE[2]),
-                                    occluder_heights=heights, samples_per_edge=sensor.samples_per_edge)
-            seen[in_range] = frac >= sensor.min_visible_fraction
-        unseen = np.flatnonzero(~seen)
+        headings.append(np.arctan2(step[:, 1], step[:, 0]))
+        paths.append((path, path_s, meet_s))
+    pxy, hdg = np.concatenate(points), np.concatenate(headings)  # [Z*N,2], [Z*N]
+    seen = np.hypot(pxy[:, 0] - ego_xy[0], pxy[:, 1] - ego_xy[1]) <= sensor.max_range
+    if occluders.shape[0] and seen.any():  # one sight test for every zone's points
+        corners = box_corners(pxy[seen], hdg[seen], PHANTOM_SIZE[0], PHANTOM_SIZE[1])
+        frac = visible_fraction(ego_xy, corners, occluders, occluder_owner=np.full(occluders.shape[0], -1),
+                                observer_height=sensor.mount_height,
+                                target_heights=np.full(corners.shape[0], sensor.target_height_fraction
+                                                       * PHANTOM_SIZE[2]),
+                                occluder_heights=heights, samples_per_edge=sensor.samples_per_edge)
+        seen[seen] = frac >= sensor.min_visible_fraction
+    seen = seen.reshape(len(lanes), x.size)
+    zones = []
+    for (lane, kind, route_s, _), (path, path_s, meet_s), row in zip(lanes, paths, seen):
+        unseen = np.flatnonzero(~row)
         zones.append(ConflictZone(lane=int(lane), kind=kind, route_s=float(route_s),
                                   unseen_from=float(x[unseen[0]]) if unseen.size else math.inf,
                                   path=path, path_s=path_s, meet_s=float(meet_s)))
@@ -527,25 +523,24 @@ def occluded_zones(scene: Scene, route: Route, config: SafetyConfig, horizon: fl
 def phantom_forecast(zones: list[ConflictZone], config: SafetyConfig, steps: int, dt: float):
     """Trains of phantom cars from where each occluded zone's approach is unseen: (xy [P,1,steps,2],
     headings now [P], xy now [P,2], zone index [P])."""
-    t = dt * np.arange(1, steps + 1)
-    xy, h0, xy0, owner = [], [], [], []
+    t = dt * np.arange(0, steps + 1)  # now, then the plan's steps
     reach = config.phantom_speed * steps * dt  # a phantom farther upstream does not arrive within the horizon
+    xy, h0, owner = [], [], []
     for z_i, zone in enumerate(zones):
         if not zone.occluded:
             continue
-        for start in np.arange(zone.unseen_from, reach + config.phantom_spacing, config.phantom_spacing):
-            at = zone.meet_s - start + config.phantom_speed * np.concatenate([[0.0], t])
-            p = np.stack([np.interp(at, zone.path_s, zone.path[:, 0]), np.interp(at, zone.path_s, zone.path[:, 1])],
-                         axis=-1)
-            seg = min(int(np.searchsorted(zone.path_s, at[0], side="right")) - 1, zone.path.shape[0] - 2)
-            d = zone.path[max(seg, 0) + 1] - zone.path[max(seg, 0)]
-            xy.append(p[1:])
-            xy0.append(p[0])
-            h0.append(float(np.arctan2(d[1], d[0])))
-            owner.append(z_i)
+        start = np.arange(zone.unseen_from, reach + config.phantom_spacing, config.phantom_spacing)  # [P]
+        at = zone.meet_s - start[:, None] + config.phantom_speed * t[None, :]  # [P,steps+1] arc on the path
+        xy.append(np.stack([np.interp(at, zone.path_s, zone.path[:, 0]),
+                            np.interp(at, zone.path_s, zone.path[:, 1])], axis=-1))
+        seg = np.clip(np.searchsorted(zone.path_s, at[:, 0], side="right") - 1, 0, zone.path.shape[0] - 2)
+        d = zone.path[seg + 1] - zone.path[seg]
+        h0.append(np.arctan2(d[:, 1], d[:, 0]))
+        owner.append(np.full(start.size, z_i))
     if not xy:
         return np.zeros((0, 1, steps, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros(0, np.int64)
-    return np.asarray(xy)[:, None], np.asarray(h0), np.asarray(xy0), np.asarray(owner, np.int64)
+    xy = np.concatenate(xy)
+    return xy[:, None, 1:], np.concatenate(h0), xy[:, 0], np.concatenate(owner).astype(np.int64)
 
 
 # ------------------------------------------------------------------------------ the gates

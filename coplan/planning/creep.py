@@ -39,8 +39,8 @@ import numpy as np
 
 from coplan.candidates import CandidateKind, CandidateSet, LatticeConfig, generate_candidates
 from coplan.route import Route
-from coplan.types import Prediction, PredictionInfo, Scene, Trajectory
-from planners.safety import SafetyGates
+from coplan.types import AgentState, Prediction, PredictionInfo, Scene, Trajectory
+from planners.safety import FollowingConfig, SafetyGates, lead_mask
 from planners.scoring import ScoreTable
 
 QUINTIC_PEAK = 1.875  # peak speed / mean speed of a rest-to-rest quintic
@@ -51,8 +51,11 @@ _MIN_ADVANCE = 0.1  # [m] targets nearer than this ahead of the front bumper are
 
 
 def creep_targets(scene: Scene, route: Route, gates: SafetyGates, lattice: LatticeConfig, *, distance: float,
-                  standstill_gap: float) -> np.ndarray:
-    """[N] route arc lengths [m] where a creep's FRONT BUMPER stops (sorted, at most ``distance`` ahead)."""
+                  following: FollowingConfig) -> np.ndarray:
+    """[N] route arc lengths [m] where a creep's FRONT BUMPER stops (sorted, at most ``distance`` ahead).
+
+    The leads are found here (``planners.safety.lead_mask`` on the agents seen now), so that the lead's
+    rear is a target with the safety layer on or off; the occluded lanes come from ``gates``."""
     front = route.ego_s + 0.5 * route.ego_length
     targets = [front + distance]
     if route.stop_s is not None:
@@ -65,12 +68,14 @@ def creep_targets(scene: Scene, route: Route, gates: SafetyGates, lattice: Latti
         seg = m.lane_segments[zone.lane]
         half = float(np.median(np.linalg.norm(m.lane_left[zone.lane] - seg, axis=-1)))
         targets.append(zone.route_s - half - lattice.stop_margin)
-    if gates.lead_ids:
-        rows = [i for i, agent in enumerate(scene.fused.ids.astype(str)) if agent in set(gates.lead_ids)]
-        xy = scene.fused.states[rows, -1, :2]
-        s, _ = route.frenet.project(xy)
+    fused = scene.fused
+    rows = np.flatnonzero(fused.valid[:, -1] & (np.arange(fused.num_agents) != scene.ego_index))
+    now = fused.states[rows, -1]
+    lead = rows[lead_mask(route, now[:, :2], now[:, AgentState.HEADING], fused.types[rows], following)]
+    if lead.size:
+        s, _ = route.frenet.project(fused.states[lead, -1, :2])
         k = int(np.argmin(s))
-        targets.append(float(s[k]) - 0.5 * float(scene.fused.sizes[rows[k], 0]) - standstill_gap)
+        targets.append(float(s[k]) - 0.5 * float(fused.sizes[lead[k], 0]) - following.standstill_gap)
     t = np.minimum(np.asarray(targets, dtype=np.float64), front + distance)
     t = np.sort(t[t > front + _MIN_ADVANCE])
     if t.size > 1:

@@ -155,9 +155,12 @@ def plan_differentiable(scene: Scene, predictor: Predictor | None = None, config
                         goal_xy: np.ndarray | None = None) -> DifferentiablePlan:
     """``plan`` with the QP refinement as a differentiable layer: torch gradients of the refined plan.
 
-    Stages 1-4 run as in :func:`plan`; the chosen candidate is refined with the OSQP QP of
-    ``planners.refine.osqp`` (``config.refine`` must be "osqp") through
-    ``planners.differentiable.refine_differentiable`` (implicit KKT gradients).
+    Stages 1-4 run as in :func:`plan` (the safety layer and the creep included); the chosen candidate
+    is refined with the OSQP QP of ``planners.refine.osqp`` (``config.refine`` must be "osqp") through
+    ``planners.differentiable.refine_differentiable`` (implicit KKT gradients). Two parts of
+    :func:`plan` do not apply here: the hysteresis (there is no ``previous``), and the rejection of a
+    refined plan that leaves the map's drivable area (the gradients are those of the QP solution,
+    which is returned as it is).
 
     Args:
         scene, predictor, config, goal_xy: as :func:`plan` (``predictor`` is ignored when
@@ -202,8 +205,10 @@ def plan_differentiable(scene: Scene, predictor: Predictor | None = None, config
                          f"{type(weights).__name__} {list(getattr(weights, 'shape', []))}")
     dtype, best = weights.dtype, stages.best
     if torch_pred:
-        trajectories = torch_pred[0].trajectories[best]
-        probabilities = torch_pred[0].probabilities[best]
+        # a creep (appended after the lattice) carries the emergency stop's prediction (coplan.planning.creep)
+        row = best if best < torch_pred[0].trajectories.shape[0] else stages.candidates.emergency_index
+        trajectories = torch_pred[0].trajectories[row]
+        probabilities = torch_pred[0].probabilities[row]
     else:
         trajectories = torch.tensor(stages.prediction.trajectories[best], dtype=dtype, requires_grad=True)
         probabilities = torch.tensor(stages.prediction.probabilities[best], dtype=dtype, requires_grad=True)

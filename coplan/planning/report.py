@@ -46,7 +46,7 @@ def format_score_table(result: PlanResult, top: int = 5) -> str:
     length, v_end = _candidate_facts(result.candidates.states)
     short = {"no_at_fault_collision": "no_coll", "drivable_area": "drivable", "red_light": "red_light",
              "feasible": "feasible", "progress": "progress", "ttc": "ttc", "comfort": "comfort",
-             "lane_centring": "centring"}
+             "lane_centring": "centring", "envelope": "envelope", "occlusion": "occluded"}
     names = [short.get(n, n[:9]) for n in result.metric_names]
     head = f" {'rank':>4} {'cand':>4} {'len[m]':>6} {'v_end':>5} " + " ".join(f"{n:>9}" for n in names) + \
            f" {'total':>6}"

@@ -10,6 +10,7 @@
 4. ``scoring``: gates x weighted average (``planners.scoring``); when every candidate is gated,
    ``creep``: slow creep candidates are scored too (``coplan.planning.creep``); with a previous plan,
    the hysteresis keeps its choice unless another candidate is clearly better (``keep_previous``);
+   ``map_check``: the chosen candidate is confirmed inside the map's drivable area (``confirm_on_map``);
 5. ``refinement``: OSQP QP or CasADi NLP of the best candidate against its predicted agents
    (``refine_problem`` -> ``refiner_for(config).refine``), given the lattice's own Frenet
    coordinates of the candidate (no re-projection); ``skip_reason`` says when it does not run, and
@@ -26,6 +27,7 @@ own way and close with ``assemble_result``.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -44,9 +46,11 @@ from planners.metrics import drivable_area_compliance
 from planners.refine.casadi import NLPRefiner
 from planners.refine.osqp import QPRefiner
 from planners.refine.problem import RefineProblem, obstacles_from_prediction, select_obstacle_modes
-from planners.safety import SafetyGates
-from planners.scoring import ScoreTable, candidate_safety, score_candidates
+from planners.safety import FollowingConfig, SafetyGates
+from planners.scoring import GATE_METRICS, Metric, ScoreTable, candidate_safety, score_candidates
 from predictors.base import Predictor
+
+log = logging.getLogger(__name__)
 
 # One refiner per (kind, config) per process, so warm starts carry across calls.
 _REFINERS: dict[tuple, object] = {}
@@ -173,16 +177,59 @@ def run_stages(scene: Scene, predictor: Predictor | None, config: PlanConfig, go
         _creep(scene, stages, config)
         lap("creep", t)
     stages.kept_previous = keep_previous(scene, stages, previous, config)
+    t = time.perf_counter()
+    confirm_on_map(scene, stages, config)
+    lap("map_check", t)
     return stages
+
+
+MAP_CHECKS = 8  # candidates (the chosen one, then the next best) checked against the map at once
+
+
+def confirm_on_map(scene: Scene, stages: Stages, config: PlanConfig) -> None:
+    """Confirm the chosen candidate inside the map's drivable area (lanes and junction polygons,
+    ``planners.metrics.drivable_area_compliance`` on ``scene.map``), where the scorer's gate reads the
+    route's corridor (an approximation of it: smoothed reference, arc-approximated corners, the straight
+    extension past the map's end). The chosen candidate and the next best ones (``MAP_CHECKS`` in all)
+    are checked: every corner within ``ScoringConfig.drivable_tolerance`` of the area, or no farther
+    out than the ego already is. Those that fail get their DRIVABLE_AREA column set to 0 (and their
+    total with it) and the first that passes is chosen; when none passes, the least violating one.
+    Not for the emergency stop or a creep (their own gates decided), nor without map lanes."""
+    table = stages.table
+    if scene.map.num_lanes == 0 or table.fallback_reason is not None or stages.crept is not None:
+        return
+    cands = stages.candidates
+    ok = (table.gates > 0) & (cands.labels.kind != CandidateKind.EMERGENCY)
+    if stages.info is not None:
+        ok &= stages.info.conditioned
+    order = [i for i in np.lexsort((np.arange(cands.num_candidates), -table.total)).tolist()
+             if ok[i] and i != stages.best]
+    rows = np.array([stages.best] + order[:MAP_CHECKS - 1])
+    ego_size = scene.fused.sizes[scene.ego_index, :2]
+    tol = config.scoring.drivable_tolerance
+    now = drivable_area_compliance(current_plan_state(scene)[None], ego_size, scene.map, tolerance=tol)  # [1,6]: F=1
+    limit = max(tol, float(now.max_violation))
+    viol = drivable_area_compliance(cands.states[rows], ego_size, scene.map, tolerance=tol).max_violation
+    passing = viol <= limit + 1e-9
+    if passing[0]:
+        return
+    bad = rows[~passing]
+    column = table.table.copy()
+    column[bad, Metric.DRIVABLE_AREA] = 0.0
+    gates = column[:, list(GATE_METRICS)].prod(axis=1)
+    stages.table = dataclasses.replace(table, table=column, gates=gates, total=gates * table.weighted)
+    pick = int(rows[np.flatnonzero(passing)[0]]) if passing.any() else int(rows[np.argmin(viol)])
+    log.info("scene %s: candidate %d leaves the map's drivable area by %.2f m (limit %.2f m): candidate %d "
+             "instead", scene.scene_id, int(rows[0]), float(viol[0]), limit, pick)
+    stages.choose(pick)
 
 
 def _creep(scene: Scene, stages: Stages, config: PlanConfig) -> None:
     """Offer creep candidates (``coplan.planning.creep``); one that passes every gate replaces the
     emergency stop or the standstill, and the result lists the creeps after the lattice."""
     cands, table = stages.candidates, stages.table
-    following = config.scoring.following
     targets = creep.creep_targets(scene, stages.route, stages.gates, config.lattice, distance=config.creep.distance,
-                                  standstill_gap=following.standstill_gap if following is not None else 1.0)
+                                  following=config.scoring.following or FollowingConfig())
     extra = creep.creep_candidates(scene, stages.route, cands, targets, config.lattice, config.creep.speed)
     if extra is None:
         return

@@ -165,3 +165,21 @@ def test_plan_differentiable_runs_with_the_safety_layer(roads):
     assert diff.result.safety.lead_ids == ("lead",) and diff.result.scores.shape[1] == len(Metric)
     diff.xy.sum().backward()
     assert torch.isfinite(diff.weights.grad).all()
+
+
+def test_plan_differentiable_creeps_with_a_torch_predictor(roads):
+    torch = pytest.importorskip("torch")
+    from coplan.planning.differentiable import TorchPrediction, plan_differentiable
+
+    cv = ConstantVelocity(num_modes=3)
+
+    def torch_predictor(scene, plans):
+        pred = cv.predict(scene, plans)
+        return TorchPrediction(trajectories=torch.tensor(pred.trajectories, requires_grad=True),
+                               probabilities=torch.tensor(pred.probabilities), agent_ids=pred.agent_ids,
+                               dt=pred.dt, t0=pred.t0)
+
+    diff = plan_differentiable(blocked_corner(roads), torch_predictor=torch_predictor)
+    assert diff.result.safety.crept and diff.problem is None  # a creep is not refined
+    assert diff.result.solver.fallback_reason.startswith("every moving lattice candidate is gated")
+    assert diff.trajectories.shape[-2:] == (25, 2)  # the creep's row: the emergency stop's prediction

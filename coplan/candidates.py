@@ -431,18 +431,29 @@ class LatticeConfig:
     With the defaults a moving ego gets 14 terminal speeds x 5 offsets x 3 horizons = 210
     keep candidates, 15 stops per stop point and the emergency stop.
 
+    **Lane changes.** On a route that changes lanes (``Route.lane_change``: the reference is
+    the target lane, the ego's own lane lies ``LaneChange.offset`` to its side) the keep
+    candidates end at ``change_offsets`` around the target lane ("change" candidates,
+    ``CandidateLabels.lane_change`` True, as are the stops on the target lane) and "stay"
+    candidates are added that end at ``LaneChange.offset + stay_offsets`` (in the ego's
+    lane): speeds x stay offsets x horizons keep candidates and stop points x stay offsets x
+    stop times stops. The presets trade lateral offsets for the stay row, so that a lane
+    change does not raise their bound.
+
     Presets by candidate count (the count C drives the cost of conditioned prediction and
-    scoring; :attr:`max_candidates` is the exact upper bound, reached when the current speed
-    is off the speed grid and there are ``max_stop_points`` stop points ahead):
+    scoring; :attr:`max_candidates` is the exact upper bound over both kinds of route, reached
+    when the current speed is off the speed grid and there are ``max_stop_points`` stop points
+    ahead):
 
-    ============================  ======================================================  =========
-    preset                        keep (speeds x offsets x horizons) + stops + emergency  C <=
-    ============================  ======================================================  =========
-    ``LatticeConfig.compact()``   8 x 3 x 1 + 2 points x 1 offset x 3 times + 1           31
-    ``LatticeConfig.standard()``  12 x 5 x 2 + 2 points x 1 offset x 3 times + 1          127
-    ``LatticeConfig()``           14 x 5 x 3 + every point x 5 offsets x 3 times + 1      unbounded
-    ============================  ======================================================  =========
+    ============================  ==================================================  =================================================  =========
+    preset                        keep + stops + emergency (one lane)                 on a lane-change route (change + stay offsets)     C <=
+    ============================  ==================================================  =================================================  =========
+    ``LatticeConfig.compact()``   8 x 3 x 1 + 2 points x 1 offset x 3 times + 1 = 31  8 x (1+1) x 1 + 2 x (1+1) x 3 + 1 = 29             31
+    ``LatticeConfig.standard()``  12 x 5 x 2 + 2 x 1 x 3 + 1 = 127                    12 x (3+1) x 2 + 2 x (1+1) x 3 + 1 = 109           127
+    ``LatticeConfig()``           14 x 5 x 3 + every point x 5 x 3 + 1                14 x (3+1) x 3 + every point x (5+1) x 3 + 1       unbounded
+    ============================  ==================================================  =================================================  =========
 
+    (the default: 226 with one stop point, 241 with two; on a lane-change route 187 / 205).
     e.g. ``coplan.PlanConfig(lattice=LatticeConfig.compact())`` plans with about 32 candidates.
     The emergency stop is in every lattice.
     """
@@ -481,6 +492,9 @@ class LatticeConfig:
     # the curvature budget is left to the route's bends), and at least min_lateral_distance
     lateral_curvature_fraction: float = 0.5  # [-]
     min_lateral_distance: float = 2.0  # [m]
+    # lane changes (a route with a ``Route.lane_change``; see the class docstring)
+    change_offsets: tuple[float, ...] | None = (-0.5, 0.0, 0.5)  # [m] keep offsets around the target lane; None: lateral_offsets
+    stay_offsets: tuple[float, ...] = (0.0,)  # [m] offsets around the ego's own lane; (): no stay candidate
 
     def __post_init__(self):
         def positive(name):
@@ -519,36 +533,58 @@ class LatticeConfig:
                               f"got {self.max_stop_points!r}")
         if self.stop_lateral_offsets is not None and not self.stop_lateral_offsets:
             raise ConfigError("LatticeConfig.stop_lateral_offsets must be None or non-empty")
+        if self.change_offsets is not None and not self.change_offsets:
+            raise ConfigError("LatticeConfig.change_offsets must be None or non-empty")
+        for name in ("lateral_offsets", "stop_lateral_offsets", "change_offsets", "stay_offsets"):
+            values = getattr(self, name)
+            if values is not None and not all(np.isfinite(v) for v in values):
+                raise ConfigError(f"LatticeConfig.{name} must be finite, got {values}")
 
     # ---------------------------------------------------------------- presets
     @classmethod
     def compact(cls, **overrides) -> "LatticeConfig":
         """At most 31 candidates (about 32): 7 grid speeds + the current one, 3 offsets, one 4 s horizon;
         stops before the 2 nearest stop points on the lane centre at 3 stop times; the emergency stop.
+        On a lane-change route (29): the offsets become one on the target lane and one on the ego's lane.
 
         For a predictor whose cost grows with C (Co-MTP decodes every candidate). ``overrides``
         replace fields, e.g. ``LatticeConfig.compact(max_decel=5.0)``.
         """
         base = dict(lateral_offsets=(-0.5, 0.0, 0.5), num_speeds=7, horizons=(4.0,), stop_lateral_offsets=(0.0,),
-                    max_stop_points=2)
+                    max_stop_points=2, change_offsets=(0.0,))
         return cls(**{**base, **overrides})
 
     @classmethod
     def standard(cls, **overrides) -> "LatticeConfig":
         """At most 127 candidates (about 128): 11 grid speeds + the current one, 5 offsets, 3 s and 5 s
-        horizons; stops before the 2 nearest stop points on the lane centre at 3 stop times; the emergency stop."""
+        horizons; stops before the 2 nearest stop points on the lane centre at 3 stop times; the emergency stop.
+        On a lane-change route (109): 3 offsets around the target lane and one on the ego's lane."""
         base = dict(num_speeds=11, horizons=(3.0, 5.0), stop_lateral_offsets=(0.0,), max_stop_points=2)
         return cls(**{**base, **overrides})
 
     @property
     def max_candidates(self) -> int | None:
-        """Upper bound of the candidate count C (None when the stop points are not capped)."""
+        """Upper bound of the candidate count C, on routes with and without a lane change (None when the
+        stop points are not capped)."""
         if self.max_stop_points is None:
             return None
         speeds = len(self.terminal_speeds) if self.terminal_speeds is not None else self.num_speeds + 1
-        stop_offsets = self.stop_lateral_offsets if self.stop_lateral_offsets is not None else self.lateral_offsets
-        keep = speeds * len(self.lateral_offsets) * len(self.horizons)
-        return keep + int(self.max_stop_points) * len(stop_offsets) * len(self.stop_time_factors) + 1
+        stops = int(self.max_stop_points) * len(self.stop_time_factors)
+        one_lane = speeds * len(self.lateral_offsets) * len(self.horizons) + stops * len(self.stop_offsets) + 1
+        stay = len(self.stay_offsets)
+        changing = (speeds * (len(self.keep_change_offsets) + stay) * len(self.horizons)
+                    + stops * (len(self.stop_offsets) + stay) + 1)
+        return max(one_lane, changing)
+
+    @property
+    def stop_offsets(self) -> tuple[float, ...]:
+        """[m] terminal offsets of the stop candidates (``stop_lateral_offsets``, else ``lateral_offsets``)."""
+        return self.lateral_offsets if self.stop_lateral_offsets is None else self.stop_lateral_offsets
+
+    @property
+    def keep_change_offsets(self) -> tuple[float, ...]:
+        """[m] terminal offsets of the keep candidates around the target lane of a lane change."""
+        return self.lateral_offsets if self.change_offsets is None else self.change_offsets
 
     @property
     def times(self) -> np.ndarray:
@@ -640,6 +676,8 @@ class CandidateLabels:
     horizon         [s] time the terminal state is reached
     stop_s          [m] route arc length where a STOP candidate's centre comes to rest
                     (its front bumper ``stop_margin`` before the line); NaN otherwise
+    lane_change     bool: the candidate ends in the route's target lane, not the ego's own
+                    (only on a route with a ``Route.lane_change``; None given: all False)
     """
 
     kind: np.ndarray
@@ -647,15 +685,21 @@ class CandidateLabels:
     terminal_offset: np.ndarray
     horizon: np.ndarray
     stop_s: np.ndarray
+    lane_change: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.lane_change is None:
+            object.__setattr__(self, "lane_change", np.zeros(np.shape(self.kind), dtype=bool))
 
     def describe(self, i: int) -> str:
-        """A short readable name of candidate i, e.g. ``"keep v=8.0 d=+0.5 T=4.0"``."""
+        """A short readable name of candidate i, e.g. ``"keep v=8.0 d=+0.5 T=4.0"`` (``+ lane change`` for one)."""
         kind = CandidateKind(int(self.kind[i]))
+        change = " + lane change" if self.lane_change[i] else ""
         if kind == CandidateKind.EMERGENCY:
             return f"emergency T={self.horizon[i]:.2f}"
         if kind == CandidateKind.STOP:
-            return f"stop s={self.stop_s[i]:.1f} d={self.terminal_offset[i]:+.1f} T={self.horizon[i]:.2f}"
-        return f"keep v={self.terminal_speed[i]:.1f} d={self.terminal_offset[i]:+.1f} T={self.horizon[i]:.1f}"
+            return f"stop s={self.stop_s[i]:.1f} d={self.terminal_offset[i]:+.1f} T={self.horizon[i]:.2f}{change}"
+        return f"keep v={self.terminal_speed[i]:.1f} d={self.terminal_offset[i]:+.1f} T={self.horizon[i]:.1f}{change}"
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -664,8 +708,10 @@ class CandidateLabels:
 
     @property
     def kinds(self) -> tuple[str, ...]:
-        """[C] ``"keep"``, ``"stop"`` or ``"emergency"``."""
-        return tuple(CandidateKind(int(k)).name.lower() for k in self.kind)
+        """[C] ``"keep"``, ``"stop"`` or ``"emergency"``; ``"keep+lane_change"`` / ``"stop+lane_change"``
+        for the candidates that change lanes."""
+        return tuple(CandidateKind(int(k)).name.lower() + ("+lane_change" if c else "")
+                     for k, c in zip(self.kind, self.lane_change))
 
 
 @dataclass(frozen=True)
@@ -722,7 +768,7 @@ class CandidateSet:
             trajectory=Trajectory(self.trajectory.states[index], dt=self.trajectory.dt, t0=self.trajectory.t0,
                                   columns=self.trajectory.columns),
             labels=CandidateLabels(lab.kind[index], lab.terminal_speed[index], lab.terminal_offset[index],
-                                   lab.horizon[index], lab.stop_s[index]),
+                                   lab.horizon[index], lab.stop_s[index], lab.lane_change[index]),
             feasible=self.feasible[index], violations=self.violations[index], start=self.start,
             lon_coefficients=self.lon_coefficients[index], lat_coefficients=self.lat_coefficients[index],
             lat_length=self.lat_length[index], s=self.s[index], d=self.d[index], s_dot=self.s_dot[index],
@@ -816,7 +862,9 @@ def generate_candidates(scene: Scene, route: Route, config: LatticeConfig = Latt
                 pass the previous plan's state here).
     Returns:
         ``CandidateSet``: keep candidates (terminal speed x offset x horizon), stop
-        candidates (stop point x offset x stop time) and, last, the emergency stop.
+        candidates (stop point x offset x stop time) and, last, the emergency stop. On a
+        route with a ``lane_change`` the offsets are the change offsets then the stay offsets
+        (class docstring of ``LatticeConfig``), ``labels.lane_change`` says which.
 
     Example:
         >>> route = ego_route(scene)
@@ -834,11 +882,22 @@ def generate_candidates(scene: Scene, route: Route, config: LatticeConfig = Latt
     t = cfg.times
     half_length = 0.5 * route.ego_length
 
+    # ---- lateral targets: around the reference; on a lane change, around the target lane (the
+    # reference) and around the ego's own lane ("stay"), flagged by whether they change lanes
+    offsets = np.asarray(cfg.lateral_offsets, dtype=np.float64)
+    stop_offsets = np.asarray(cfg.stop_offsets, dtype=np.float64)
+    keep_changes = stop_changes = 0  # the first this many offsets change lanes
+    change = route.lane_change
+    if change is not None:
+        stay = change.offset + np.asarray(cfg.stay_offsets, dtype=np.float64)
+        offsets = np.concatenate([np.asarray(cfg.keep_change_offsets, dtype=np.float64), stay])
+        stop_offsets = np.concatenate([stop_offsets, stay])
+        keep_changes, stop_changes = offsets.size - stay.size, stop_offsets.size - stay.size
     # ---- keep: terminal speed x offset x horizon
     speeds = cfg.speed_grid(max(st.s_dot, 0.0))
-    offsets = np.asarray(cfg.lateral_offsets, dtype=np.float64)
     horizons = np.asarray(cfg.horizons, dtype=np.float64)
-    kv, kd, kt = (g.ravel() for g in np.meshgrid(speeds, offsets, horizons, indexing="ij"))
+    kv, ki, kt = (g.ravel() for g in np.meshgrid(speeds, np.arange(offsets.size), horizons, indexing="ij"))
+    kd, k_change = offsets[ki], ki < keep_changes
     keep_lon = _pad6(quartic_coefficients(st.s, st.s_dot, st.s_ddot, kv, 0.0, kt))
     keep_lat_t = np.where(kv < cfg.slow_speed, cfg.slow_lateral_fraction * kt, kt)
 
@@ -856,10 +915,9 @@ def generate_candidates(scene: Scene, route: Route, config: LatticeConfig = Latt
         # cap keeps the line and then the nearest conflicts (what a plan must be able to stop for next)
         centre = centre[:int(cfg.max_stop_points)]
     centre = np.unique(centre)
-    stop_offsets = np.asarray(cfg.lateral_offsets if cfg.stop_lateral_offsets is None else cfg.stop_lateral_offsets,
-                              dtype=np.float64)
     factors = np.asarray(cfg.stop_time_factors, dtype=np.float64)
-    sc, sd, sf = (g.ravel() for g in np.meshgrid(centre, stop_offsets, factors, indexing="ij"))
+    sc, si, sf = (g.ravel() for g in np.meshgrid(centre, np.arange(stop_offsets.size), factors, indexing="ij"))
+    sd, s_change = stop_offsets[si], si < stop_changes
     nominal = np.clip(2.0 * (sc - st.s) / max(st.s_dot, 1e-3), cfg.min_stop_horizon, cfg.max_stop_horizon)
     st_t = sf * nominal
     stop_lat_t = cfg.slow_lateral_fraction * st_t
@@ -939,6 +997,7 @@ def generate_candidates(scene: Scene, route: Route, config: LatticeConfig = Latt
         terminal_offset=np.concatenate([kd, sd, [st.d + slope0 * e_len]]),
         horizon=horizon,
         stop_s=np.concatenate([np.full(n_keep, np.nan), sc, [np.nan]]),
+        lane_change=np.concatenate([k_change, s_change, [False]]),
     )
     traj = Trajectory(states=states, dt=cfg.dt, t0=scene.timestamp, columns=PlanState)
     return CandidateSet(trajectory=traj, labels=labels, feasible=feasible, violations=violations, start=st,

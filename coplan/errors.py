@@ -1,7 +1,10 @@
-"""Exception types raised by coplan.
+"""Exception and warning types raised by coplan.
 
 Every error names what was expected and what was received, and where the input came
 from (file, row, field) when it came from a file. Catch ``CoplanError`` to catch them all.
+Warnings of a documented fallback (the library went on with a substitute, and says which)
+are ``CoplanWarning`` subclasses, so that a caller can filter them or turn them into errors
+(``warnings.simplefilter("error", CoplanWarning)``).
 """
 from __future__ import annotations
 
@@ -91,3 +94,12 @@ class SolverError(CoplanError):
     for checks, with no candidate to keep) raises it when its solve fails or returns a point
     that violates the QP's constraints.
     """
+
+
+class CoplanWarning(UserWarning):
+    """Base class of the warnings coplan issues when it falls back to a documented substitute."""
+
+
+class RouteWarning(CoplanWarning):
+    """The route went on with a substitute: e.g. a goal off the lane graph was projected onto the
+    nearest lane point the ego can reach (``coplan.route.ego_route``)."""

@@ -14,18 +14,31 @@ Construction (all choices documented here, once):
    Segments pointing more than ``max_heading_error`` away are not candidates.
    No segment within 5 m -> ``RouteError`` ("off the map"); segments near but all
    pointing the wrong way -> ``RouteError`` ("no route").
-2. **Successors.** From the start segment the route follows SUCCESSOR edges.
-   * With ``goal_xy``: a shortest path (Dijkstra on segment lengths) from the start
-     segment to one of the segments nearest the goal (within ``goal_radius``, and within
-     ``goal_tie`` of the nearest one, so that a goal on a lane is not "reached" on the
-     opposing lane next to it); beyond the goal the route
-     continues as without one. A goal that no reachable segment comes near ->
-     ``RouteError``. Among nearly tied start segments (within ``start_tie`` of the best cost) the
-     one with the least (length still to drive from the ego's foot on it + its start cost) wins.
+2. **Successors and lane changes.** From the start segment the route follows SUCCESSOR edges.
+   * With ``goal_xy`` (one point [2], or a set of points [G,2]: any of them will do): a
+     shortest path (Dijkstra on the lengths of the segments entered) from the start segment
+     to one of the segments matched to a goal point: those within ``goal_radius`` of it that
+     it lies inside (its lane polygon, from the lane boundaries: a goal on the ego's lane is
+     matched to that lane even where a crossing lane's centreline passes nearer), or that
+     are within ``goal_tie`` of the nearest segment (so that a goal on a lane is not "reached"
+     on the opposing lane next to it). With ``lane_changes`` (default) the path may also
+     step from a segment to a neighbour that the map names its LEFT / RIGHT lane
+     (``MapData.lane_edges``: V2X-Seq's neighbour ids, CommonRoad's same-direction
+     adjacency), at ``lane_change_cost`` metres on top of the length driven, where both are
+     of one lane type and neither is an intersection lane. Beyond the goal the route
+     continues as without one. Among nearly tied start segments (within ``start_tie`` of the
+     best cost) the one with the least (length still to drive from the ego's foot on it +
+     its start cost + path cost) wins.
+   * **A goal the lane graph does not reach.** When no segment is matched (the goal is more
+     than ``goal_radius`` from every lane: off the graph) or none of the matched ones can be
+     reached, the goal is replaced by the lane point nearest to it that the ego can reach
+     (of the start segments only the part ahead of the ego), with a
+     ``coplan.errors.RouteWarning`` naming both points; when that point is farther than
+     ``goal_projection_radius`` from the goal -> ``RouteError`` ("no route").
    * Without a goal, at a fork: the branch with ``TurnDirection.NONE`` first, then the
-     smallest heading change across the branch (heading continuity). The ego's
-     ground-truth future is never consulted (it does not exist at run time); a turn
-     therefore needs ``goal_xy``.
+     smallest heading change across the branch (heading continuity); no lane change. The
+     ego's ground-truth future is never consulted (it does not exist at run time); a turn
+     or a lane change therefore needs ``goal_xy``.
 3. **Polyline.** The segments' 21-point centrelines are concatenated (the shared joint
    point is kept once), ``RouteConfig.behind`` metres of predecessors are prepended
    (so that the rear of the ego and the agents just behind it project inside the frame),
@@ -54,6 +67,24 @@ Construction (all choices documented here, once):
    arc fractions by ``segment_map``), measured from the smoothed reference (the raw
    half-widths minus / plus the smoothing offset ``centre_offset``); extension vertices
    copy the last width.
+   **Lane changes** (``Route.lane_change``, a ``LaneChange``). A path that changes lanes is
+   cut into lanes at each change; the reference is the LAST one (the target lane), reaching
+   back along predecessors beside the lane before it to ``behind`` metres behind the ego,
+   so the ego starts ``LaneChange.offset`` (about one lane width) to its side. Where the
+   target lane begins ahead of that (a lane added beside the ego's, or a change after a
+   turn), the reference before it is the ego's lane shifted sideways to the target lane's
+   first point (a parallel of the ego's lane: a "stay" candidate at constant d follows the
+   ego's lane exactly; straight back along the target lane's first direction instead where
+   the parallel would fold, on the inside of a bend tighter than twice the shift).
+   The lanes changed from continue along successors as long as those run beside the next
+   lane (a LEFT / RIGHT edge either way), and the corridor is the union of all of them
+   (their boundaries projected onto the reference): it covers the ego's lane and the
+   target lane up to ``LaneChange.end_s``, the target lane alone beyond. So the lattice can
+   offer both "change" candidates (ending on the reference) and "stay" candidates (ending
+   at ``LaneChange.offset``), and the drivable-area gate and the refiner's bounds accept
+   both while the ego's lane lasts. Where the reference has no lane of its own (the part
+   before the target lane begins), the corridor is the other lanes' alone (its left or
+   right width is negative there: the reference lies outside it).
 5. **Events.** Arc lengths are those of :attr:`Route.frenet` (0 at the first vertex).
    * ``stop_s``: the first stop line crossing the route ahead of the ego's front bumper
      (``ego_s + length/2``) whose signal is RED or YELLOW at the current step. The signal
@@ -65,11 +96,13 @@ Construction (all choices documented here, once):
      every [enter, exit] arc-length interval along the route (a route starting inside a
      polygon starts its interval at the first vertex).
 
-Errors are ``coplan.errors.RouteError`` (ego off the map, no lane fits, goal unreachable).
+Errors are ``coplan.errors.RouteError`` (ego off the map, no lane fits, no reachable lane point
+near the goal); a projected goal warns ``coplan.errors.RouteWarning``.
 """
 from __future__ import annotations
 
 import logging
+import warnings
 import weakref
 from dataclasses import dataclass, field
 
@@ -78,13 +111,13 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import dijkstra
 
-from coplan.errors import ConfigError, RouteError, ShapeError
+from coplan.errors import ConfigError, RouteError, RouteWarning, ShapeError
 from coplan.geometry import FrenetFrame, points_in_polygon, polyline_lengths, relative_heading
 from coplan.types import AgentState, LaneRelation, LaneType, LightColor, MapData, PolygonType, Scene, TurnDirection
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RouteError", "RouteConfig", "Route", "ego_route", "smooth_reference"]
+__all__ = ["RouteError", "RouteWarning", "RouteConfig", "LaneChange", "Route", "ego_route", "smooth_reference"]
 
 _JOINT_TOL = 0.05  # [m] consecutive segments whose end/start points are closer than this share the joint
 _EPS = 1e-9
@@ -100,8 +133,11 @@ class RouteConfig:
     turn_penalty: float = 0.5  # [m] start-cost penalty of turn lanes (prefer TurnDirection.NONE)
     bike_penalty: float = 5.0  # [m] start-cost penalty of bike lanes
     start_tie: float = 1.0  # [m] start segments within this cost of the best are tried against the goal
-    goal_radius: float = 5.0  # [m] a segment this close to goal_xy can reach the goal ...
-    goal_tie: float = 1.0  # [m] ... if it is also within this of the segment nearest the goal
+    goal_radius: float = 5.0  # [m] a segment this close to goal_xy can reach the goal (farther: off the graph) ...
+    goal_tie: float = 1.0  # [m] ... if the goal lies inside its lane, or it is within this of the segment nearest the goal
+    goal_projection_radius: float = 50.0  # [m] a goal off the graph / unreachable goes to the nearest reachable lane point within this
+    lane_changes: bool = True  # a route to a goal may change to the left / right neighbour lanes the map allows
+    lane_change_cost: float = 20.0  # [m] path cost of one lane change, on top of the length driven
     behind: float = 10.0  # [m] of predecessor lane prepended behind the start segment
     extension_step: float = 1.0  # [m] vertex spacing of the straight extension past the map's end
     # smoothing of the reference (module docstring, step 3)
@@ -110,13 +146,41 @@ class RouteConfig:
     max_smoothing_offset: float = 0.5  # [m] the smoothed reference stays this close to the lane centreline
 
     def __post_init__(self):
-        for name in ("max_lane_distance", "heading_weight", "goal_radius", "extension_step", "resample_step"):
+        for name in ("max_lane_distance", "heading_weight", "goal_radius", "extension_step", "resample_step",
+                     "goal_projection_radius"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"RouteConfig.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("turn_penalty", "bike_penalty", "start_tie", "behind", "goal_tie", "smoothing_length",
-                     "max_smoothing_offset"):
+                     "max_smoothing_offset", "lane_change_cost"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"RouteConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class LaneChange:
+    """How a route changes lanes (``Route.lane_change``; module docstring, step 4).
+
+    The route's reference follows the lane it changes TO (the target lane) from beside the ego
+    on; the ego is still in its own lane, ``offset`` metres to the side, and the corridor covers
+    both lanes as far as the ego's lane runs beside the target lane (``end_s``).
+
+    Fields:
+        lanes            signed number of lanes from the ego's lane to the reference lane: +1 one
+                         lane to the left, -2 two lanes to the right
+        offset           [m] d of the ego's lane centre on the route at the ego (about -3.5 for a
+                         change one 3.5 m lane to the left): where "stay" candidates end
+        end_s            [m] route arc length where the ego's lane stops running beside the
+                         route (the change must be over by then: beyond it the corridor is the
+                         target lane's)
+        lane_ids         HD-map lane ids of the ego's lane, in order
+        segment_indices  [K] int64 its map lane segments
+    """
+
+    lanes: int
+    offset: float
+    end_s: float
+    lane_ids: tuple[str, ...]
+    segment_indices: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,6 +205,8 @@ class Route:
         lane_ids              M str, HD-map lane id of each of ``lane_segment_indices``
         centre_offset         [N] float64 [m] signed offset (left > 0) of each vertex from the lane
                               centreline it smooths (0 on the straight extension; None: not recorded)
+        lane_change           LaneChange, or None when the route stays in the ego's lane
+                              (``lane_segment_indices`` / ``lane_ids`` are then the target lane's)
     """
 
     polyline: np.ndarray
@@ -161,6 +227,7 @@ class Route:
     map_end_s: float
     lane_ids: tuple[str, ...] = field(default=())
     centre_offset: np.ndarray | None = None
+    lane_change: LaneChange | None = None
 
     @property
     def length(self) -> float:
@@ -366,13 +433,26 @@ def smooth_reference(points: np.ndarray, left: np.ndarray, right: np.ndarray, *,
 
 
 class _LaneGraph:
-    """Successor / predecessor lists of a MapData's lane segments, and the successor edges as a
-    sparse graph for ``scipy.sparse.csgraph`` (an edge a -> b weighs the length of b [m])."""
+    """Successor / predecessor lists of a MapData's lane segments, its lane changes, and the
+    successor edges as a sparse graph for ``scipy.sparse.csgraph`` (an edge a -> b weighs the
+    length of b [m]).
+
+    ``left[a]`` / ``right[a]``: the segments the map names as a's left / right neighbour
+    (``LaneRelation.LEFT`` / ``RIGHT`` edges, as given: a map that names b the left neighbour of a
+    but not a the right neighbour of b permits the change from a to b only), where a change
+    is allowed: both segments are of one lane type and neither is an intersection lane.
+    ``lateral[a]``: every segment beside a in either direction (for "runs alongside").
+    """
 
     def __init__(self, map_data: MapData, lengths: np.ndarray):
         n = map_data.num_lanes
+        self.lengths = lengths
         self.succ: list[list[int]] = [[] for _ in range(n)]
         self.pred: list[list[int]] = [[] for _ in range(n)]
+        self.left: list[list[int]] = [[] for _ in range(n)]
+        self.right: list[list[int]] = [[] for _ in range(n)]
+        self.lateral: list[set[int]] = [set() for _ in range(n)]
+        changeable = ~np.asarray(map_data.is_intersection, dtype=bool)
         for (a, b), rel in zip(map_data.lane_edges.tolist(), map_data.lane_edge_type.tolist()):
             if rel == LaneRelation.SUCCESSOR:
                 if b not in self.succ[a]:
@@ -384,10 +464,49 @@ class _LaneGraph:
                     self.pred[a].append(b)
                 if a not in self.succ[b]:
                     self.succ[b].append(a)
+            elif rel in (LaneRelation.LEFT, LaneRelation.RIGHT) and a != b:
+                self.lateral[a].add(b)
+                self.lateral[b].add(a)
+                side = self.left if rel == LaneRelation.LEFT else self.right
+                if changeable[a] and changeable[b] and map_data.lane_type[a] == map_data.lane_type[b] \
+                        and b not in side[a]:
+                    side[a].append(b)
         rows = np.array([a for a in range(n) for _ in self.succ[a]], dtype=np.int64)
         cols = np.array([b for a in range(n) for b in self.succ[a]], dtype=np.int64)
         # csgraph reads a stored zero as "no edge": a degenerate segment still costs a hair
         self.successor_graph = sp.csr_matrix((np.maximum(lengths[cols], 1e-9), (rows, cols)), shape=(n, n))
+        self._with_changes: dict[float, sp.csr_matrix] = {}
+
+    def route_graph(self, change_cost: float | None) -> sp.csr_matrix:
+        """The successor graph, plus (``change_cost`` not None) an edge a -> b for every allowed lane
+        change, weighing the length of b plus ``change_cost`` [m] (cached per cost)."""
+        if change_cost is None:
+            return self.successor_graph
+        hit = self._with_changes.get(change_cost)
+        if hit is None:
+            n = len(self.succ)
+            weight: dict[tuple[int, int], float] = {}
+            for a in range(n):
+                for b in self.succ[a]:
+                    weight[(a, b)] = max(float(self.lengths[b]), 1e-9)
+                for b in self.left[a] + self.right[a]:
+                    # a pair that is both successor and neighbour keeps the cheaper (successor) edge
+                    weight.setdefault((a, b), max(float(self.lengths[b]) + change_cost, 1e-9))
+            keys = np.array(list(weight), dtype=np.int64).reshape(-1, 2)
+            hit = sp.csr_matrix((np.fromiter(weight.values(), float, len(weight)), (keys[:, 0], keys[:, 1])),
+                                shape=(n, n))
+            self._with_changes[change_cost] = hit
+        return hit
+
+    def side(self, a: int, b: int) -> int:
+        """How the route steps from a to b: 0 successor, +1 a change to the left, -1 to the right."""
+        if b in self.succ[a]:
+            return 0
+        if b in self.left[a]:
+            return 1
+        if b in self.right[a]:
+            return -1
+        raise RouteError(f"internal: lane segments {a} and {b} are not linked")  # pragma: no cover
 
 
 # The lane graph and segment lengths of the last few maps: a planner calls ego_route on the same
@@ -398,7 +517,7 @@ _GRAPH_CACHE_SIZE = 8
 
 
 def _lane_graph(map_data: MapData) -> tuple[_LaneGraph, np.ndarray]:
-    """(successor / predecessor lists, segment lengths [L] [m]) of ``map_data``, cached per map object."""
+    """(successor / predecessor / neighbour lists, segment lengths [L] [m]) of ``map_data``, cached per map object."""
     hit = _GRAPH_CACHE.get(id(map_data))
     if hit is not None and hit[0]() is map_data:
         return hit[1], hit[2]
@@ -420,25 +539,6 @@ def _branch_key(map_data: MapData, current: int, nxt: int, forward: bool) -> tup
     return (int(map_data.turn_direction[nxt] != TurnDirection.NONE), abs(float(turn)))
 
 
-def _shortest_paths(graph: _LaneGraph, starts: np.ndarray, targets: set[int]) -> list[list[int] | None]:
-    """For each of ``starts``, the shortest successor path (cost: the lengths of the segments
-    entered) to the nearest of ``targets`` (ties: the lowest index), or None when none is reachable."""
-    dist, pred = dijkstra(graph.successor_graph, directed=True, indices=np.asarray(starts, dtype=np.int64),
-                          return_predecessors=True)
-    goal = np.array(sorted(targets), dtype=np.int64)
-    paths: list[list[int] | None] = []
-    for i, start in enumerate(np.asarray(starts).tolist()):
-        k = int(np.argmin(dist[i, goal]))
-        if not np.isfinite(dist[i, goal[k]]):
-            paths.append(None)
-            continue
-        path = [int(goal[k])]
-        while path[-1] != start:
-            path.append(int(pred[i, path[-1]]))
-        paths.append(path[::-1])
-    return paths
-
-
 def _signal_color(scene: Scene, lane_id: str) -> LightColor | None:
     lights = scene.traffic_lights
     rows = np.flatnonzero(lights.lane_ids == lane_id)
@@ -452,6 +552,235 @@ def _signal_color(scene: Scene, lane_id: str) -> LightColor | None:
     return LightColor(int(known.min()))
 
 
+# ------------------------------------------------------------------------------ goals
+def _goal_points(goal_xy) -> np.ndarray:
+    """[G,2] goal points [m] from ``goal_xy`` [2] or [G,2] (ShapeError otherwise)."""
+    goal = np.asarray(goal_xy, dtype=np.float64)
+    if goal.shape == (2,):
+        goal = goal[None]
+    if goal.ndim != 2 or goal.shape[1] != 2 or goal.shape[0] < 1 or not np.all(np.isfinite(goal)):
+        raise ShapeError(f"goal_xy must be 2 finite numbers [m] (or [G,2] for a set of goals), got shape "
+                         f"{goal.shape}: {np.ravel(goal)[:6].tolist()}")
+    return goal
+
+
+def _goal_fit(point: np.ndarray, map_data: MapData) -> tuple[np.ndarray, np.ndarray]:
+    """Distance [L] [m] from a point to each lane centreline, and [L] bool: the point lies inside the lane
+    (its foot is on the centreline, not past an end, and it is no farther than the lane's half-width on
+    that side, from ``lane_left`` / ``lane_right``)."""
+    lanes = map_data.lane_segments
+    a = lanes[:, :-1] - point  # [L,S,2] (relative to the point: keeps UTM magnitudes out)
+    ab = np.diff(lanes, axis=1)
+    ab2 = np.einsum("lsk,lsk->ls", ab, ab)
+    raw = np.where(ab2 > _EPS, -np.einsum("lsk,lsk->ls", a, ab) / np.where(ab2 > _EPS, ab2, 1.0), 0.0)
+    t = np.clip(raw, 0.0, 1.0)
+    foot = a + t[..., None] * ab  # foot - point
+    dist = np.where(ab2 > _EPS, np.hypot(foot[..., 0], foot[..., 1]), np.inf)
+    best = np.argmin(dist, axis=1)
+    rows = np.arange(lanes.shape[0])
+    tb, fb, abb = t[rows, best], foot[rows, best], ab[rows, best]
+    left_side = abb[:, 0] * -fb[:, 1] - abb[:, 1] * -fb[:, 0] > 0.0
+    side = np.where(left_side[:, None], np.linalg.norm(map_data.lane_left - lanes, axis=-1),
+                    np.linalg.norm(map_data.lane_right - lanes, axis=-1))  # [L,W]
+    half = side[rows, best] * (1.0 - tb) + side[rows, best + 1] * tb
+    past_end = ((best == 0) & (raw[rows, best] < 0.0)) | ((best == ab.shape[1] - 1) & (raw[rows, best] > 1.0))
+    d = dist[rows, best]
+    return d, (d <= half + 1e-9) & ~past_end
+
+
+def _nearest_ahead(point: np.ndarray, seg: np.ndarray, s_from: float) -> tuple[float, np.ndarray]:
+    """(distance [m], nearest point [2]) from a point to the part of polyline ``seg`` [W,2] beyond arc length s_from."""
+    cum = polyline_lengths(seg)
+    k = int(np.searchsorted(cum, s_from, side="right"))
+    if k >= seg.shape[0]:
+        return float(np.linalg.norm(seg[-1] - point)), seg[-1].copy()
+    frac = (s_from - cum[k - 1]) / max(cum[k] - cum[k - 1], _EPS) if k > 0 else 0.0
+    first = seg[k - 1] + frac * (seg[k] - seg[k - 1]) if k > 0 else seg[0]
+    poly = np.concatenate([first[None], seg[k:]])
+    a, ab = poly[:-1] - point, np.diff(poly, axis=0)
+    ab2 = np.einsum("sk,sk->s", ab, ab)
+    t = np.clip(-np.einsum("sk,sk->s", a, ab) / np.where(ab2 > _EPS, ab2, 1.0), 0.0, 1.0)
+    foot = a + t[:, None] * ab
+    dist = np.hypot(foot[:, 0], foot[:, 1])
+    if dist.size == 0:
+        return float(np.linalg.norm(poly[0] - point)), poly[0].copy()
+    j = int(np.argmin(dist))
+    return float(dist[j]), foot[j] + point
+
+
+def _goal_path(scene: Scene, graph: _LaneGraph, seg_len: np.ndarray, xy: np.ndarray, order: np.ndarray,
+               cost: np.ndarray, goals: np.ndarray, config: RouteConfig) -> tuple[list[int], list[int]]:
+    """The segment path to the goal(s) and how it steps (0 successor, +1 / -1 a change left / right).
+
+    Module docstring, step 2. Warns ``RouteWarning`` and routes to the nearest reachable lane point
+    when no lane matched to a goal can be reached; RouteError when none comes within
+    ``config.goal_projection_radius``.
+    """
+    m = scene.map
+    starts = order[: int(np.sum(cost <= cost[order[0]] + config.start_tie))]
+    weights = graph.route_graph(config.lane_change_cost if config.lane_changes else None)
+    dist, pred = dijkstra(weights, directed=True, indices=starts, return_predecessors=True)  # [S,L]
+    dist = dist.reshape(starts.size, -1)
+    pred = pred.reshape(starts.size, -1)
+    # the length still to drive: from the ego's foot on the start segment (not the whole start
+    # segment: overlapping junction lanes of other movements end where the ego's does, and a
+    # short turn lane the ego is merely near the end of must not win for being short), plus
+    # the start cost, so that a tie goes to the lane that fits the ego's pose best
+    foot = np.array([_arc_position(xy, m.lane_segments[s]) for s in starts])
+    start_key = seg_len[starts] - foot + cost[starts]
+    fits = [_goal_fit(g, m) for g in goals]
+    matched: set[int] = set()
+    for gd, inside in fits:
+        # a goal inside a lane matches it (the ego's own lane next to a crossing one); otherwise the
+        # lanes within goal_tie of the nearest (not the opposing lane 3.5 m away)
+        matched |= set(np.flatnonzero((gd <= config.goal_radius)
+                                      & (inside | (gd <= gd.min() + config.goal_tie))).tolist())
+    targets = np.array(sorted(matched), dtype=np.int64)
+    if targets.size == 0 or not np.isfinite(dist[:, targets]).any():
+        targets = np.array([_project_goal(scene, goals, fits, targets, dist, starts, foot, config)], dtype=np.int64)
+    total = start_key[:, None] + dist[:, targets]
+    i, k = np.unravel_index(int(np.argmin(total)), total.shape)
+    start, path = int(starts[i]), [int(targets[k])]
+    while path[-1] != start:
+        path.append(int(pred[i, path[-1]]))
+    path.reverse()
+    return path, [0] + [graph.side(a, b) for a, b in zip(path[:-1], path[1:])]
+
+
+def _project_goal(scene: Scene, goals: np.ndarray, fits, matched: np.ndarray, dist: np.ndarray, starts: np.ndarray,
+                  foot: np.ndarray, config: RouteConfig) -> int:
+    """The segment holding the lane point nearest the goal(s) that the ego can reach (warns RouteWarning)."""
+    m = scene.map
+    reachable = np.isfinite(dist).any(axis=0)
+    best_d, best_seg, best_goal, best_pt = np.inf, -1, 0, None
+    for g, (gd, _) in enumerate(fits):
+        d = np.where(reachable, gd, np.inf)
+        ahead = {}
+        for s, f in zip(starts.tolist(), foot.tolist()):  # of a start segment, only the part ahead of the ego
+            ahead[s] = _nearest_ahead(goals[g], m.lane_segments[s], f)
+            d[s] = ahead[s][0]
+        j = int(np.argmin(d))
+        if d[j] < best_d:
+            if j in ahead:
+                pt = ahead[j][1]
+            else:
+                pt = _nearest_ahead(goals[g], m.lane_segments[j], 0.0)[1]
+            best_d, best_seg, best_goal, best_pt = float(d[j]), j, g, pt
+    goal = goals[best_goal]
+    nearest = float(min(f[0].min() for f in fits))
+    what = f"goal ({goal[0]:.2f}, {goal[1]:.2f})" if len(goals) == 1 else \
+        f"none of the {len(goals)} goals (nearest ({goal[0]:.2f}, {goal[1]:.2f}))"
+    if matched.size == 0:
+        reason = (f"{what} is {nearest:.1f} m from the nearest lane (off the lane graph: more than "
+                  f"RouteConfig.goal_radius = {config.goal_radius:g} m)")
+    else:
+        lanes = sorted({str(m.lane_ids[t]) for t in matched.tolist()})
+        reason = (f"{what} lies on lane(s) {', '.join(lanes)}, which cannot be reached along the lane graph "
+                  f"from lane segment {int(starts[0])} ({m.lane_ids[starts[0]]})")
+    if not best_d <= config.goal_projection_radius:
+        raise RouteError(f"scene {scene.scene_id}: no route: {reason}, and no lane point the ego can reach is "
+                         f"within RouteConfig.goal_projection_radius = {config.goal_projection_radius:g} m of it "
+                         f"(the nearest is {best_d:.1f} m away)")
+    warnings.warn(RouteWarning(
+        f"scene {scene.scene_id}: {reason}; routing to the nearest lane point the ego can reach instead: "
+        f"({best_pt[0]:.2f}, {best_pt[1]:.2f}) on lane {m.lane_ids[best_seg]}, {best_d:.1f} m from the goal"),
+        stacklevel=4)
+    return best_seg
+
+
+# ---------------------------------------------------------------------- lane chains
+def _prepend(graph: _LaneGraph, m: MapData, chain: list[int], visited: set[int], need: float,
+             beside: set[int] | None = None) -> tuple[list[int], float]:
+    """``chain`` with predecessors prepended until ``need`` metres are covered or none is left, and the
+    metres covered. Without ``beside``: the predecessor by ``_branch_key``; with it, only predecessors
+    that run beside a segment of ``beside`` (a LEFT / RIGHT edge either way)."""
+    out: list[int] = []
+    covered = 0.0
+    first = chain[0]
+    while covered < need:
+        pred = [p for p in graph.pred[first] if p not in visited and (beside is None or graph.lateral[p] & beside)]
+        if not pred:
+            break
+        first = min(pred, key=lambda p: _branch_key(m, first, p, forward=False))
+        out.append(first)
+        visited.add(first)
+        covered += float(graph.lengths[first])
+    return out[::-1] + chain, covered
+
+
+def _extend_beside(graph: _LaneGraph, m: MapData, chain: list[int], visited: set[int], beside: set[int]) -> list[int]:
+    """``chain`` continued along successors as long as one runs beside a segment of ``beside``."""
+    chain = list(chain)
+    while True:
+        nxt = [s for s in graph.succ[chain[-1]] if s not in visited and graph.lateral[s] & beside]
+        if not nxt:
+            return chain
+        pick = min(nxt, key=lambda s: _branch_key(m, chain[-1], s, forward=True))
+        chain.append(pick)
+        visited.add(pick)
+
+
+def _reference_before(m: MapData, ego_lane: list[int], first: int, xy: np.ndarray,
+                      config: RouteConfig) -> np.ndarray | None:
+    """[P,2] the reference before its lane begins (a lane change whose target lane begins ahead of
+    ``behind`` metres behind the ego), or None when it reaches back far enough.
+
+    The ego's lane offset sideways to the target lane's first point (a parallel of the ego's lane,
+    so that a "stay" candidate at constant d follows it exactly, through a turn as well), every
+    ``extension_step`` metres from ``behind`` metres behind the ego; where that parallel would fold
+    (the inner side of a bend tighter than twice the offset) the target lane's first direction,
+    straight back, instead.
+    """
+    centre = _chain_polylines(m, ego_lane)[0]
+    own = FrenetFrame(centre)
+    start_xy = m.lane_segments[first, 0]
+    (s_first, d_first), s_ego = (float(v) for v in own.project(start_xy)), float(own.project(xy)[0])
+    s0 = s_ego - config.behind
+    if s_first - s0 <= config.extension_step:
+        return None
+    s = np.arange(s0, s_first - 0.5 * config.extension_step, config.extension_step)
+    if np.all(d_first * own.curvature_at(s) < 0.5):
+        return own.to_cartesian(s, np.full(s.size, d_first))[0]
+    c0 = m.lane_segments[first]
+    direction = (c0[1] - c0[0]) / max(float(np.linalg.norm(c0[1] - c0[0])), _EPS)
+    return start_xy - (s_first - s)[:, None] * direction
+
+
+def _chain_polylines(m: MapData, chain: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centreline [P,2] of a chain of segments (a shared joint point kept once) and the half-widths [P] [m]
+    to its left and right boundary at each of its points."""
+    pts, left, right = [], [], []
+    for seg in chain:
+        c = m.lane_segments[seg]
+        first = 1 if pts and np.linalg.norm(pts[-1][-1] - c[0]) < _JOINT_TOL else 0
+        pts.append(c[first:])
+        left.append(np.linalg.norm(m.lane_left[seg] - c, axis=1)[first:])
+        right.append(np.linalg.norm(m.lane_right[seg] - c, axis=1)[first:])
+    return np.concatenate(pts), np.concatenate(left), np.concatenate(right)
+
+
+def _beside_extent(frame: FrenetFrame, m: MapData, chain: list[int]):
+    """A lane chain beside the reference, at the reference's vertices [N]: (covered bool: the chain is
+    there; left, right: d [m] of its left / right boundary; centre: d of its centreline).
+
+    The reference vertices are projected onto the chain's centreline (not the chain onto the
+    reference: N points against the chain's ~P segments, instead of 3 P points against N);
+    lanes that run beside each other are parallel, so the chain's lateral offsets carry over
+    with their sign flipped.
+    """
+    centre, half_left, half_right = _chain_polylines(m, chain)
+    own = FrenetFrame(centre)
+    # only the vertices near the chain can be beside it (the rest need no projection)
+    reach = float(max(half_left.max(), half_right.max())) + 10.0
+    near = np.all((frame.points >= centre.min(axis=0) - reach) & (frame.points <= centre.max(axis=0) + reach), axis=1)
+    s, d = np.full(frame.points.shape[0], -np.inf), np.zeros(frame.points.shape[0])
+    if near.any():
+        s[near], d[near] = own.project(frame.points[near])
+    covered = (s >= 0.0) & (s <= own.length)
+    cum = polyline_lengths(centre)
+    return covered, np.interp(s, cum, half_left) - d, -np.interp(s, cum, half_right) - d, -d
+
+
 # -------------------------------------------------------------------------------- main
 def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: float = 100.0,
               config: RouteConfig = RouteConfig()) -> Route:
@@ -460,20 +789,27 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
     Args:
         scene:     the scene; its ego (``scene.ego_state``, ``scene.fused.sizes[ego_index]``),
                    map and traffic lights (current step) are used, never its future.
-        goal_xy:   [2] optional global goal position [m]; forks are taken toward it.
+        goal_xy:   [2] optional global goal position [m], or [G,2] a set of goal points (e.g. one per
+                   goal lanelet of a CommonRoad goal region): the route goes to the one it reaches
+                   at least cost. Forks, and lane changes, are taken toward it. A goal off the lane
+                   graph, or on lanes the ego cannot reach, is replaced by the nearest lane point the
+                   ego can reach (``RouteWarning``; module docstring, step 2).
         lookahead: [m] route length ahead of the ego (> 0).
         config:    ``RouteConfig``.
     Returns:
-        ``Route``.
+        ``Route``; ``Route.lane_change`` says whether (and how) it changes lanes.
     Raises:
         RouteError: the ego is farther than ``config.max_lane_distance`` from every lane
-            ("off the map"), no nearby lane points the ego's way, or ``goal_xy`` cannot be
-            reached along the lane graph ("no route").
+            ("off the map"), no nearby lane points the ego's way, or no lane point the ego can
+            reach is within ``config.goal_projection_radius`` of ``goal_xy`` ("no route").
+    Warns:
+        RouteWarning: ``goal_xy`` is off the lane graph or unreachable and was projected.
 
     Example:
         >>> route = ego_route(scene)
         >>> s, d = route.frenet.project(scene.ego_state[:2])   # == route.ego_s, route.ego_d
         >>> route.stop_s                                        # None unless a red light is ahead
+        >>> ego_route(scene, goal_xy=goal).lane_change          # LaneChange(lanes=1, ...) if the goal is a lane left
     """
     if not (np.isfinite(lookahead) and lookahead > 0):
         raise ConfigError(f"lookahead must be a positive number of metres, got {lookahead!r}")
@@ -485,6 +821,7 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
     length, width = (float(v) for v in scene.fused.sizes[scene.ego_index, :2])
     if m.num_lanes == 0:
         raise RouteError(f"scene {scene.scene_id}: ego off the map: the map has no lane segments")
+    goals = None if goal_xy is None else _goal_points(goal_xy)
 
     # 1. start segment
     dist, tangent = _nearest_on_segments(xy, m.lane_segments)
@@ -505,72 +842,50 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
     order = np.argsort(cost)
     graph, seg_len = _lane_graph(m)
 
-    # 2. segment sequence
-    if goal_xy is not None:
-        goal = np.asarray(goal_xy, dtype=np.float64)
-        if goal.shape != (2,) or not np.all(np.isfinite(goal)):
-            raise ShapeError(f"goal_xy must be 2 finite numbers [m], got {np.ravel(goal).tolist()}")
-        goal_dist, _ = _nearest_on_segments(goal, m.lane_segments)
-        # the segments nearest the goal (within goal_tie of the nearest): a goal on one lane's
-        # centre must not be "reached" on the opposing lane 3.5 m away
-        targets = set(np.flatnonzero((goal_dist <= config.goal_radius)
-                                     & (goal_dist <= goal_dist.min() + config.goal_tie)).tolist())
-        if not targets:
-            raise RouteError(f"scene {scene.scene_id}: no route: goal ({goal[0]:.2f}, {goal[1]:.2f}) is "
-                             f"{float(goal_dist.min()):.1f} m from the nearest lane (limit {config.goal_radius} m)")
-        best_path, best_key = None, np.inf
-        starts = order[: int(np.sum(cost <= cost[order[0]] + config.start_tie))]
-        for start, path in zip(starts.tolist(), _shortest_paths(graph, starts, targets)):
-            if path is None:
-                continue
-            # the length still to drive: from the ego's foot on the start segment (not the whole start
-            # segment: overlapping junction lanes of other movements end where the ego's does, and a
-            # short turn lane the ego is merely near the end of must not win for being short), plus
-            # the start cost, so that a tie goes to the lane that fits the ego's pose best
-            ahead = float(seg_len[start]) - _arc_position(xy, m.lane_segments[start]) + float(seg_len[path[1:]].sum())
-            key = ahead + float(cost[start])
-            if key < best_key:
-                best_path, best_key = path, key
-        if best_path is None:
-            raise RouteError(f"scene {scene.scene_id}: no route: goal ({goal[0]:.2f}, {goal[1]:.2f}) cannot be "
-                             f"reached along the lane graph from lane segment {int(order[0])} "
-                             f"({m.lane_ids[order[0]]})")
-        segments = best_path
+    # 2. segment sequence, split into lanes at the lane changes: runs[-1] is the reference lane
+    if goals is not None:
+        path, sides = _goal_path(scene, graph, seg_len, xy, order, cost, goals, config)
     else:
-        segments = [int(order[0])]
-
-    # continue without a goal until the lookahead is covered (from the ego's position on the start segment)
-    def ahead_length(segs):
-        return float(seg_len[segs].sum())
-
-    start_seg = segments[0]
-    ego_offset_in_start = float(polyline_lengths(m.lane_segments[start_seg])[
-        int(np.argmin(np.linalg.norm(m.lane_segments[start_seg] - xy, axis=1)))])
-    visited = set(segments)
-    while ahead_length(segments) - ego_offset_in_start < lookahead:
-        succ = [s for s in graph.succ[segments[-1]] if s not in visited]
+        path, sides = [int(order[0])], [0]
+    runs: list[list[int]] = [[path[0]]]
+    for seg, side in zip(path[1:], sides[1:]):
+        if side:
+            runs.append([seg])
+        else:
+            runs[-1].append(seg)
+    ref = runs[-1]
+    visited = set(path)
+    # continue without a goal until the lookahead is covered (from the ego's position on the first segment)
+    ego_offset = float(polyline_lengths(m.lane_segments[ref[0]])[
+        int(np.argmin(np.linalg.norm(m.lane_segments[ref[0]] - xy, axis=1)))])
+    while float(seg_len[ref].sum()) - ego_offset < lookahead:
+        succ = [s for s in graph.succ[ref[-1]] if s not in visited]
         if not succ:
             break
-        nxt = min(succ, key=lambda s: _branch_key(m, segments[-1], s, forward=True))
-        segments.append(nxt)
+        nxt = min(succ, key=lambda s: _branch_key(m, ref[-1], s, forward=True))
+        ref.append(nxt)
         visited.add(nxt)
-    # predecessors behind the start
-    behind: list[int] = []
-    covered = 0.0
-    first = segments[0]
-    while covered < config.behind:
-        pred = [p for p in graph.pred[first] if p not in visited]
-        if not pred:
-            break
-        first = min(pred, key=lambda p: _branch_key(m, first, p, forward=False))
-        behind.append(first)
-        visited.add(first)
-        covered += float(seg_len[first])
-    segments = behind[::-1] + segments
+    # predecessors behind the start (the ego's lane); on a lane change each later lane reaches back
+    # along predecessors beside the lane before it, and the lanes left behind run on beside the next
+    runs[0], _ = _prepend(graph, m, runs[0], visited, config.behind)
+    for k in range(1, len(runs)):
+        need = config.behind - float(FrenetFrame(m.lane_segments[runs[k][0]]).project(xy)[0])
+        runs[k], _ = _prepend(graph, m, runs[k], visited, need, beside=set(runs[k - 1]))
+    for k in range(len(runs) - 2, -1, -1):
+        runs[k] = _extend_beside(graph, m, runs[k], visited, set(runs[k + 1]))
+    segments = runs[-1]
 
     # 3. polyline and widths
     pts, lw, rw, seg_ranges = [], [], [], []
     count = 0
+    if len(runs) > 1:
+        back = _reference_before(m, runs[0], segments[0], xy, config)
+        if back is not None:
+            pts.append(back)
+            lw.append(np.full(back.shape[0], np.linalg.norm(m.lane_left[segments[0], 0] - m.lane_segments[segments[0], 0])))
+            rw.append(np.full(back.shape[0], np.linalg.norm(m.lane_right[segments[0], 0] - m.lane_segments[segments[0], 0])))
+            count = back.shape[0]
+    prefix = count
     for seg in segments:
         c = m.lane_segments[seg]
         left = np.linalg.norm(m.lane_left[seg] - c, axis=1)
@@ -591,14 +906,17 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
     index_map = np.cumsum(keep) - 1
     poly, left_w, right_w = poly[keep], left_w[keep], right_w[keep]
     cum = polyline_lengths(poly)
+    real_s = float(cum[index_map[prefix]])  # where the reference lane itself begins
     seg_s = np.array([[cum[index_map[a]], cum[index_map[b]]] for a, b in seg_ranges])
     offset = np.zeros(poly.shape[0])
+    virtual = cum < real_s - 1e-9  # the straight extension back (no lane of the reference there)
     if config.smoothing_length > 0 and poly.shape[0] > 2:
         poly, left_w, right_w, raw_s, offset = smooth_reference(
             poly, left_w, right_w, half_width=0.5 * width, step=config.resample_step,
             length=config.smoothing_length, max_offset=config.max_smoothing_offset)
         cum = polyline_lengths(poly)
         seg_s = np.interp(seg_s, raw_s, cum)  # segment ranges on the smoothed reference
+        virtual = raw_s < real_s - 1e-9
     frame = FrenetFrame(poly)
     ego_s, ego_d = (float(v) for v in frame.project(xy))
     map_end = float(cum[-1])
@@ -613,6 +931,7 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
         left_w = np.concatenate([left_w, np.full(steps.size, left_w[-1])])
         right_w = np.concatenate([right_w, np.full(steps.size, right_w[-1])])
         offset = np.concatenate([offset, np.zeros(steps.size)])
+        virtual = np.concatenate([virtual, np.zeros(steps.size, dtype=bool)])
         log.debug("scene %s: lane graph ends %.1f m ahead of the ego; route extended %.1f m straight",
                   scene.scene_id, map_end - ego_s, deficit)
     cum = polyline_lengths(poly)
@@ -629,8 +948,10 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
             left_w = np.concatenate([left_w[:cut], [lw_end]])
             right_w = np.concatenate([right_w[:cut], [rw_end]])
             offset = np.concatenate([offset[:cut], [off_end]])
+            virtual = np.concatenate([virtual[:cut], [bool(virtual[cut])]])
         else:
             poly, left_w, right_w, offset = poly[:cut], left_w[:cut], right_w[:cut], offset[:cut]
+            virtual = virtual[:cut]
         cum = polyline_lengths(poly)
         map_end = min(map_end, float(cum[-1]))
     if poly.shape[0] < 2:
@@ -639,6 +960,25 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
     keep_segs = seg_s[:, 0] < cum[-1]
     segments_arr = np.asarray(segments, dtype=np.int64)[keep_segs]
     seg_s = np.minimum(seg_s[keep_segs], cum[-1])
+
+    # 4. lane change: the corridor also covers the lanes the route changes from, where they run beside it
+    lane_change = None
+    if len(runs) > 1:
+        ego_s, ego_d = (float(v) for v in frame.project(xy))
+        left_acc = np.where(virtual, -np.inf, left_w)
+        right_acc = np.where(virtual, -np.inf, right_w)
+        for k, chain in enumerate(runs[:-1]):
+            covered, d_left, d_right, d_centre = _beside_extent(frame, m, chain)
+            left_acc = np.where(covered, np.maximum(left_acc, d_left), left_acc)
+            right_acc = np.where(covered, np.maximum(right_acc, -d_right), right_acc)
+            if k == 0 and covered.any():
+                lane_change = LaneChange(
+                    lanes=int(sum(sides)), offset=float(np.interp(ego_s, frame.s[covered], d_centre[covered])),
+                    end_s=float(np.clip(frame.s[covered].max(), ego_s, frame.length)),
+                    lane_ids=tuple(dict.fromkeys(str(m.lane_ids[i]) for i in chain)),
+                    segment_indices=np.asarray(chain, dtype=np.int64))
+        left_w = np.where(np.isfinite(left_acc), left_acc, left_w)
+        right_w = np.where(np.isfinite(right_acc), right_acc, right_w)
 
     # 5. events
     front_s = ego_s + 0.5 * length
@@ -690,5 +1030,5 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
         junction_intervals=junction_iv[np.argsort(junction_iv[:, 0])],
         crosswalk_intervals=crosswalk_iv[np.argsort(crosswalk_iv[:, 0])],
         ego_s=ego_s, ego_d=ego_d, ego_length=length, ego_width=width, map_end_s=map_end,
-        lane_ids=tuple(str(m.lane_ids[i]) for i in segments_arr), centre_offset=offset,
+        lane_ids=tuple(str(m.lane_ids[i]) for i in segments_arr), centre_offset=offset, lane_change=lane_change,
     )

@@ -95,7 +95,7 @@ from coplan.data.mapfeatures import element_distances, segment_map
 from coplan.data.samples import index_in
 from coplan.data.tfd import as_trajectory_table
 from coplan.errors import ConfigError, DataFormatError, MapError, RouteError, ShapeError
-from coplan.geometry import wrap_angle
+from coplan.geometry import polyline_lengths, wrap_angle
 from coplan.types import (AgentState, AgentTracks, AgentType, LaneType, LightColor, MapData, PlanResult, PlanState,
                           SubType, Tag, Trajectory, TurnDirection)
 
@@ -227,15 +227,84 @@ def ego_size(vehicle_type: str = EGO_VEHICLE) -> tuple[float, float, float]:
     return float(p.l), float(p.w), float(p.a + p.b)
 
 
-def goal_position(planning_problem) -> np.ndarray | None:
-    """[2] centre [m] of the planning problem's first goal state's position (a shape, or the goal
-    lanelets' outline); None when no goal state constrains the position."""
-    for state in planning_problem.goal.state_list:
+_GOAL_STEP = 0.25  # [m] spacing at which a goal lanelet's centreline is sampled against the goal region
+_NOT_DRIVEN = frozenset({"sidewalk", "crosswalk"})  # lanelet types a goal point is never put on
+
+
+def goal_position(planning_problem, lanelet_network=None) -> np.ndarray | None:
+    """[G,2] goal points [m] of the planning problem: inside its goal region, on its goal lanelets.
+
+    The region is the position of the first goal state that has one (a shape, or the goal
+    lanelets' outline). The goal lanelets are the planning problem's own
+    (``GoalRegion.lanelets_of_goal_position``), else those of ``lanelet_network`` the region
+    overlaps (largest overlap first; sidewalks and crosswalks left out). Each gives one point: the
+    middle of the longest stretch of its centreline inside the region, or, where its centreline
+    misses the region, a point of the region's overlap with the lanelet (shapely's
+    ``representative_point``, which lies inside it). Without ``lanelet_network`` (or when no
+    lanelet overlaps) the one point is a point inside the region. Never the centroid of a union of
+    lanelets, which can lie outside it (an L-shaped goal, or two lanelets apart).
+
+    Pass all G points as ``goal_xy`` to ``coplan.route.ego_route`` / ``coplan.plan``: the route
+    goes to the one it reaches at least cost. Returns None when no goal state constrains the
+    position.
+    """
+    goal = planning_problem.goal
+    for index, state in enumerate(goal.state_list):
         pos = getattr(state, "position", None)
-        if pos is not None and hasattr(pos, "shapely_object"):
-            c = pos.shapely_object.centroid
-            return np.array([c.x, c.y], dtype=np.float64)
+        if pos is None or not hasattr(pos, "shapely_object"):
+            continue
+        region = pos.shapely_object
+        if lanelet_network is None:
+            return _inside_point(region)[None]
+        ids = list((goal.lanelets_of_goal_position or {}).get(index) or ())
+        lanelets = [lanelet_network.find_lanelet_by_id(i) for i in ids]
+        lanelets = [l for l in lanelets if l is not None]
+        if not lanelets:
+            overlap = [(region.intersection(l.polygon.shapely_object).area, l.lanelet_id, l)
+                       for l in lanelet_network.lanelets if not (_lanelet_types(l) & _NOT_DRIVEN)]
+            lanelets = [l for area, _, l in sorted(overlap, key=lambda t: (-t[0], t[1])) if area > 0.0]
+        points = [p for p in (_goal_point(region, l) for l in lanelets) if p is not None]
+        if not points:
+            return _inside_point(region)[None]
+        pts = np.stack(points)
+        first = np.unique(pts, axis=0, return_index=True)[1]
+        return pts[np.sort(first)]  # in lanelet order, each point once
     return None
+
+
+def _inside_point(geometry) -> np.ndarray:
+    """[2] a point inside a shapely geometry: its centroid when that lies inside, else ``representative_point``."""
+    c = geometry.centroid
+    if not geometry.covers(c):
+        c = geometry.representative_point()
+    return np.array([c.x, c.y], dtype=np.float64)
+
+
+def _goal_point(region, lanelet) -> np.ndarray | None:
+    """[2] a point on ``lanelet`` inside ``region`` (``goal_position``), or None when they do not meet."""
+    import shapely
+
+    centre = np.asarray(lanelet.center_vertices, dtype=np.float64)[:, :2]
+    cum = polyline_lengths(centre)
+    if cum[-1] > 0:
+        s = np.linspace(0.0, cum[-1], max(int(np.ceil(cum[-1] / _GOAL_STEP)) + 1, 2))
+        xy = np.stack([np.interp(s, cum, centre[:, 0]), np.interp(s, cum, centre[:, 1])], axis=-1)
+        inside = shapely.contains_xy(region, xy[:, 0], xy[:, 1])
+        if inside.any():
+            # the longest run of consecutive samples inside the region, and its middle
+            edges = np.diff(np.concatenate([[0], inside.astype(np.int8), [0]]))
+            starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+            k = int(np.argmax(s[ends] - s[starts]))
+            mid = 0.5 * (s[starts[k]] + s[ends[k]])
+            point = np.array([np.interp(mid, cum, centre[:, 0]), np.interp(mid, cum, centre[:, 1])])
+            if shapely.contains_xy(region, point[0], point[1]):
+                return point
+            return xy[(starts[k] + ends[k]) // 2]
+    both = region.intersection(lanelet.polygon.shapely_object)
+    if both.is_empty or both.area <= 0.0:
+        return None
+    p = both.representative_point()
+    return np.array([p.x, p.y], dtype=np.float64)
 
 
 def _error(message: str, where: str, field: str | None = None, cls: type[DataFormatError] = DataFormatError):
@@ -812,8 +881,11 @@ class RecordedScenario:
         return out
 
     def goal_xy(self) -> np.ndarray | None:
-        """[2] the planning problem's goal centre [m] (``goal_position``), or None."""
-        return None if self.planning_problem is None else goal_position(self.planning_problem)
+        """[G,2] the planning problem's goal points [m] (``goal_position``: inside the goal region, one
+        per goal lanelet), or None; pass them all as ``goal_xy`` to ``coplan.plan``."""
+        if self.planning_problem is None:
+            return None
+        return goal_position(self.planning_problem, self.scenario.lanelet_network)
 
 
 def recorded_scenario(source, planning_problem_id: int | None = None, *, config: SampleConfig = SampleConfig(),

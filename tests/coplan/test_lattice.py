@@ -325,8 +325,12 @@ def test_stop_point_cap_keeps_the_red_line_then_the_nearest_conflicts(scene):
 def test_preset_overrides_and_unbounded_default():
     assert LatticeConfig.compact(max_decel=5.0).max_decel == 5.0 and LatticeConfig.compact().num_speeds == 7
     assert LatticeConfig().max_candidates is None
-    assert LatticeConfig(terminal_speeds=(4.0, 8.0), lateral_offsets=(0.0,), horizons=(4.0,), stop_time_factors=(1.0,),
-                         max_stop_points=1).max_candidates == 2 * 1 * 1 + 1 * 1 * 1 + 1
+    small = dict(terminal_speeds=(4.0, 8.0), lateral_offsets=(0.0,), horizons=(4.0,), stop_time_factors=(1.0,),
+                 max_stop_points=1)
+    # the bound covers a lane-change route too: change offsets + stay offsets
+    assert LatticeConfig(**small, change_offsets=(0.0,), stay_offsets=()).max_candidates == 2 * 1 * 1 + 1 * 1 * 1 + 1
+    assert LatticeConfig(**small, change_offsets=(0.0,)).max_candidates == 2 * (1 + 1) * 1 + 1 * (1 + 1) * 1 + 1
+    assert LatticeConfig(**small).max_candidates == 2 * (3 + 1) * 1 + 1 * (1 + 1) * 1 + 1
 
 
 @pytest.mark.parametrize("kwargs, match", [

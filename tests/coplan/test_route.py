@@ -10,7 +10,7 @@ import pytest
 from coplan.data import TFDDataset, build_samples, segment_map
 from coplan.errors import ConfigError, CoplanError
 from coplan.geometry import FrenetFrame
-from coplan.errors import RouteError
+from coplan.errors import RouteError, RouteWarning
 from coplan.route import Route, RouteConfig, ego_route
 from coplan.types import LightColor, MapData
 
@@ -97,15 +97,22 @@ def test_goal_takes_the_left_turn_at_the_fork(samples):
     assert "39009_1_-1" in straight.lane_ids  # without a goal: TurnDirection.NONE at the fork
 
 
-def test_goal_against_the_lane_graph_raises_no_route(samples):
+def test_goal_on_a_lane_the_ego_cannot_reach_is_projected_with_a_warning(samples):
     scene = samples["10002"][0].scene
     inbound_north = CENTRE + np.array([-1.75, 50.0])  # N.in1 drives south, towards the junction
-    with pytest.raises(RouteError, match="no route: goal .* cannot be reached"):
-        ego_route(scene, goal_xy=inbound_north)
+    with pytest.warns(RouteWarning, match=r"goal .* lies on lane\(s\) 31001_1_-1, which cannot be reached .* "
+                                          r"routing to the nearest lane point the ego can reach instead: "
+                                          r"\(426001.75, 4736050.00\) on lane 31001_1_1, 3.5 m from the goal"):
+        route = ego_route(scene, goal_xy=inbound_north)
+    assert "31001_1_1" in route.lane_ids  # N.out1, the lane beside it that the ego can drive
+    s, d = route.frenet.project(inbound_north + np.array([3.5, 0.0]))
+    assert abs(float(d)) < 0.05 and float(s) > route.ego_s
 
 
-def test_goal_far_from_every_lane_raises(samples):
-    with pytest.raises(RouteError, match="no route: goal .* from the nearest lane"):
+def test_goal_far_from_every_reachable_lane_raises(samples):
+    with pytest.raises(RouteError, match=r"no route: goal .* is .* m from the nearest lane \(off the lane graph.*"
+                                         r"no lane point the ego can reach is within "
+                                         r"RouteConfig.goal_projection_radius = 50 m of it"):
         ego_route(samples["10002"][0].scene, goal_xy=CENTRE + np.array([500.0, 500.0]))
 
 

@@ -437,23 +437,25 @@ class LatticeConfig:
     ``CandidateLabels.lane_change`` True, as are the stops on the target lane) and "stay"
     candidates are added that end at ``LaneChange.offset + stay_offsets`` (in the ego's
     lane): speeds x stay offsets x horizons keep candidates and stop points x stay offsets x
-    stop times stops. The presets trade lateral offsets for the stay row, so that a lane
-    change does not raise their bound.
+    stop times stops. There are fewer change offsets than lateral offsets (default
+    (-0.5, 0, 0.5), compact (0,)), so that the stay row does not raise the presets' bounds.
 
     Presets by candidate count (the count C drives the cost of conditioned prediction and
     scoring; :attr:`max_candidates` is the exact upper bound over both kinds of route, reached
     when the current speed is off the speed grid and there are ``max_stop_points`` stop points
     ahead):
 
-    ============================  ==================================================  =================================================  =========
-    preset                        keep + stops + emergency (one lane)                 on a lane-change route (change + stay offsets)     C <=
-    ============================  ==================================================  =================================================  =========
-    ``LatticeConfig.compact()``   8 x 3 x 1 + 2 points x 1 offset x 3 times + 1 = 31  8 x (1+1) x 1 + 2 x (1+1) x 3 + 1 = 29             31
-    ``LatticeConfig.standard()``  12 x 5 x 2 + 2 x 1 x 3 + 1 = 127                    12 x (3+1) x 2 + 2 x (1+1) x 3 + 1 = 109           127
-    ``LatticeConfig()``           14 x 5 x 3 + every point x 5 x 3 + 1                14 x (3+1) x 3 + every point x (5+1) x 3 + 1       unbounded
-    ============================  ==================================================  =================================================  =========
+    ============================  ==========================================  ========================================
+    preset                        one lane: keep + stops + emergency          lane change: (change + stay) offsets
+    ============================  ==========================================  ========================================
+    ``LatticeConfig.compact()``   8 x 3 x 1 + 2 x 1 x 3 + 1 = 31              8 x (1+1) x 1 + 2 x (1+1) x 3 + 1 = 29
+    ``LatticeConfig.standard()``  12 x 5 x 2 + 2 x 1 x 3 + 1 = 127            12 x (3+1) x 2 + 2 x (1+1) x 3 + 1 = 109
+    ``LatticeConfig()``           14 x 5 x 3 + P x 5 x 3 + 1                  14 x (3+1) x 3 + P x (5+1) x 3 + 1
+    ============================  ==========================================  ========================================
 
-    (the default: 226 with one stop point, 241 with two; on a lane-change route 187 / 205).
+    (keep: speeds x offsets x horizons; stops: P stop points x offsets x stop times; so C <= 31 for
+    compact, <= 127 for standard; the default is unbounded in P: 226 with one stop point, 241 with
+    two, on a lane-change route 187 / 205).
     e.g. ``coplan.PlanConfig(lattice=LatticeConfig.compact())`` plans with about 32 candidates.
     The emergency stop is in every lattice.
     """
@@ -493,7 +495,7 @@ class LatticeConfig:
     lateral_curvature_fraction: float = 0.5  # [-]
     min_lateral_distance: float = 2.0  # [m]
     # lane changes (a route with a ``Route.lane_change``; see the class docstring)
-    change_offsets: tuple[float, ...] | None = (-0.5, 0.0, 0.5)  # [m] keep offsets around the target lane; None: lateral_offsets
+    change_offsets: tuple[float, ...] | None = (-0.5, 0.0, 0.5)  # [m] around the target lane; None: lateral_offsets
     stay_offsets: tuple[float, ...] = (0.0,)  # [m] offsets around the ego's own lane; (): no stay candidate
 
     def __post_init__(self):

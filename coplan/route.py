@@ -133,9 +133,10 @@ class RouteConfig:
     turn_penalty: float = 0.5  # [m] start-cost penalty of turn lanes (prefer TurnDirection.NONE)
     bike_penalty: float = 5.0  # [m] start-cost penalty of bike lanes
     start_tie: float = 1.0  # [m] start segments within this cost of the best are tried against the goal
-    goal_radius: float = 5.0  # [m] a segment this close to goal_xy can reach the goal (farther: off the graph) ...
-    goal_tie: float = 1.0  # [m] ... if the goal lies inside its lane, or it is within this of the segment nearest the goal
-    goal_projection_radius: float = 50.0  # [m] a goal off the graph / unreachable goes to the nearest reachable lane point within this
+    goal_radius: float = 5.0  # [m] a segment this close to goal_xy can reach the goal (none: off the graph) ...
+    goal_tie: float = 1.0  # [m] ... if the goal is inside its lane, or it is within this of the nearest segment
+    # [m] a goal off the graph (or unreachable) goes to the nearest reachable lane point within this (else RouteError)
+    goal_projection_radius: float = 50.0
     lane_changes: bool = True  # a route to a goal may change to the left / right neighbour lanes the map allows
     lane_change_cost: float = 20.0  # [m] path cost of one lane change, on top of the length driven
     behind: float = 10.0  # [m] of predecessor lane prepended behind the start segment
@@ -447,6 +448,9 @@ class _LaneGraph:
     def __init__(self, map_data: MapData, lengths: np.ndarray):
         n = map_data.num_lanes
         self.lengths = lengths
+        # [L,W] half-widths [m] from each centreline point to the left / right boundary (goal matching)
+        self.half_left = np.linalg.norm(map_data.lane_left - map_data.lane_segments, axis=-1)
+        self.half_right = np.linalg.norm(map_data.lane_right - map_data.lane_segments, axis=-1)
         self.succ: list[list[int]] = [[] for _ in range(n)]
         self.pred: list[list[int]] = [[] for _ in range(n)]
         self.left: list[list[int]] = [[] for _ in range(n)]
@@ -564,7 +568,7 @@ def _goal_points(goal_xy) -> np.ndarray:
     return goal
 
 
-def _goal_fit(point: np.ndarray, map_data: MapData) -> tuple[np.ndarray, np.ndarray]:
+def _goal_fit(point: np.ndarray, map_data: MapData, graph: _LaneGraph) -> tuple[np.ndarray, np.ndarray]:
     """Distance [L] [m] from a point to each lane centreline, and [L] bool: the point lies inside the lane
     (its foot is on the centreline, not past an end, and it is no farther than the lane's half-width on
     that side, from ``lane_left`` / ``lane_right``)."""
@@ -580,8 +584,7 @@ def _goal_fit(point: np.ndarray, map_data: MapData) -> tuple[np.ndarray, np.ndar
     rows = np.arange(lanes.shape[0])
     tb, fb, abb = t[rows, best], foot[rows, best], ab[rows, best]
     left_side = abb[:, 0] * -fb[:, 1] - abb[:, 1] * -fb[:, 0] > 0.0
-    side = np.where(left_side[:, None], np.linalg.norm(map_data.lane_left - lanes, axis=-1),
-                    np.linalg.norm(map_data.lane_right - lanes, axis=-1))  # [L,W]
+    side = np.where(left_side[:, None], graph.half_left, graph.half_right)  # [L,W]
     half = side[rows, best] * (1.0 - tb) + side[rows, best + 1] * tb
     past_end = ((best == 0) & (raw[rows, best] < 0.0)) | ((best == ab.shape[1] - 1) & (raw[rows, best] > 1.0))
     d = dist[rows, best]
@@ -628,7 +631,7 @@ def _goal_path(scene: Scene, graph: _LaneGraph, seg_len: np.ndarray, xy: np.ndar
     # the start cost, so that a tie goes to the lane that fits the ego's pose best
     foot = np.array([_arc_position(xy, m.lane_segments[s]) for s in starts])
     start_key = seg_len[starts] - foot + cost[starts]
-    fits = [_goal_fit(g, m) for g in goals]
+    fits = [_goal_fit(g, m, graph) for g in goals]
     matched: set[int] = set()
     for gd, inside in fits:
         # a goal inside a lane matches it (the ego's own lane next to a crossing one); otherwise the
@@ -720,7 +723,7 @@ def _extend_beside(graph: _LaneGraph, m: MapData, chain: list[int], visited: set
         visited.add(pick)
 
 
-def _reference_before(m: MapData, ego_lane: list[int], first: int, xy: np.ndarray,
+def _reference_before(m: MapData, graph: _LaneGraph, ego_lane: list[int], first: int, xy: np.ndarray,
                       config: RouteConfig) -> np.ndarray | None:
     """[P,2] the reference before its lane begins (a lane change whose target lane begins ahead of
     ``behind`` metres behind the ego), or None when it reaches back far enough.
@@ -731,7 +734,7 @@ def _reference_before(m: MapData, ego_lane: list[int], first: int, xy: np.ndarra
     (the inner side of a bend tighter than twice the offset) the target lane's first direction,
     straight back, instead.
     """
-    centre = _chain_polylines(m, ego_lane)[0]
+    centre = _chain_polylines(m, graph, ego_lane)[0]
     own = FrenetFrame(centre)
     start_xy = m.lane_segments[first, 0]
     (s_first, d_first), s_ego = (float(v) for v in own.project(start_xy)), float(own.project(xy)[0])
@@ -746,7 +749,7 @@ def _reference_before(m: MapData, ego_lane: list[int], first: int, xy: np.ndarra
     return start_xy - (s_first - s)[:, None] * direction
 
 
-def _chain_polylines(m: MapData, chain: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _chain_polylines(m: MapData, graph: _LaneGraph, chain: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Centreline [P,2] of a chain of segments (a shared joint point kept once) and the half-widths [P] [m]
     to its left and right boundary at each of its points."""
     pts, left, right = [], [], []
@@ -754,12 +757,12 @@ def _chain_polylines(m: MapData, chain: list[int]) -> tuple[np.ndarray, np.ndarr
         c = m.lane_segments[seg]
         first = 1 if pts and np.linalg.norm(pts[-1][-1] - c[0]) < _JOINT_TOL else 0
         pts.append(c[first:])
-        left.append(np.linalg.norm(m.lane_left[seg] - c, axis=1)[first:])
-        right.append(np.linalg.norm(m.lane_right[seg] - c, axis=1)[first:])
+        left.append(graph.half_left[seg, first:])
+        right.append(graph.half_right[seg, first:])
     return np.concatenate(pts), np.concatenate(left), np.concatenate(right)
 
 
-def _beside_extent(frame: FrenetFrame, m: MapData, chain: list[int]):
+def _beside_extent(frame: FrenetFrame, m: MapData, graph: _LaneGraph, chain: list[int]):
     """A lane chain beside the reference, at the reference's vertices [N]: (covered bool: the chain is
     there; left, right: d [m] of its left / right boundary; centre: d of its centreline).
 
@@ -768,7 +771,7 @@ def _beside_extent(frame: FrenetFrame, m: MapData, chain: list[int]):
     lanes that run beside each other are parallel, so the chain's lateral offsets carry over
     with their sign flipped.
     """
-    centre, half_left, half_right = _chain_polylines(m, chain)
+    centre, half_left, half_right = _chain_polylines(m, graph, chain)
     own = FrenetFrame(centre)
     # only the vertices near the chain can be beside it (the rest need no projection)
     reach = float(max(half_left.max(), half_right.max())) + 10.0
@@ -879,11 +882,11 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
     pts, lw, rw, seg_ranges = [], [], [], []
     count = 0
     if len(runs) > 1:
-        back = _reference_before(m, runs[0], segments[0], xy, config)
-        if back is not None:
+        back = _reference_before(m, graph, runs[0], segments[0], xy, config)
+        if back is not None:  # its widths are the other lanes' (step 4): these are placeholders
             pts.append(back)
-            lw.append(np.full(back.shape[0], np.linalg.norm(m.lane_left[segments[0], 0] - m.lane_segments[segments[0], 0])))
-            rw.append(np.full(back.shape[0], np.linalg.norm(m.lane_right[segments[0], 0] - m.lane_segments[segments[0], 0])))
+            lw.append(np.full(back.shape[0], graph.half_left[segments[0], 0]))
+            rw.append(np.full(back.shape[0], graph.half_right[segments[0], 0]))
             count = back.shape[0]
     prefix = count
     for seg in segments:
@@ -968,7 +971,7 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
         left_acc = np.where(virtual, -np.inf, left_w)
         right_acc = np.where(virtual, -np.inf, right_w)
         for k, chain in enumerate(runs[:-1]):
-            covered, d_left, d_right, d_centre = _beside_extent(frame, m, chain)
+            covered, d_left, d_right, d_centre = _beside_extent(frame, m, graph, chain)
             left_acc = np.where(covered, np.maximum(left_acc, d_left), left_acc)
             right_acc = np.where(covered, np.maximum(right_acc, -d_right), right_acc)
             if k == 0 and covered.any():

@@ -12,12 +12,12 @@ the ego's sensor model makes the vehicle view, both are fused):
     full_future``: those with a full 5 s future; ``observed``: every one, scored on the future
     steps that were recorded), under two protocols of ``predictors.metrics`` (devkit-windows
     and comtp-paper); the pooled row covers all scenarios;
-(b) planning: ``coplan.plan`` from the planning problem (towards its goal region; when the goal
-    cannot be reached along lane successors, e.g. it needs a lane change, the plan keeps its
-    lane and the table says so), checked in open loop against the recorded traffic (log
+(b) planning: ``coplan.plan`` from the planning problem towards its goal points (inside the goal
+    region, on its lanelets; the route changes lanes where it must, and the table says so),
+    checked in open loop against the recorded traffic (log
     replay: the others drive as recorded, over the part of the 5 s plan the recording covers):
     nuPlan collisions and at-fault collisions (``planners.metrics.collision_probability``),
-    progress along the route, distance to the goal centre and CommonRoad's own goal check
+    progress along the route, distance to the nearest goal point and CommonRoad's own goal check
     (``goal.is_reached``) on the plan, and comfort (``planners.metrics.comfort``). Writes a PNG
     per scenario and a CommonRoad solution file (``CommonRoadSolutionWriter``) to ``--out``.
 
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +35,7 @@ import numpy as np
 import coplan
 from coplan.candidates import LatticeConfig
 from coplan.data.commonroad import plan_result_to_commonroad, write_solution
-from coplan.errors import RouteError
+from coplan.errors import RouteWarning
 from coplan.route import ego_route
 from coplan.sim.commonroad import load_recording
 from coplan.types import PlanState, Prediction
@@ -122,20 +123,23 @@ def print_prediction(rows: list[tuple[str, dict]], targets: str) -> None:
 
 # -------------------------------------------------------------------------------- planning
 def plan_scenario(rec, predictor, refine: str, lattice: str):
-    """Plan from the planning problem; the goal when the lane graph reaches it, else lane following."""
+    """Plan from the planning problem towards its goal points (``rec.goal_xy()``: inside the goal region,
+    one per goal lanelet). The note says how the route gets there: along its lane, with lane changes,
+    or (RouteWarning) to the lane point nearest a goal the lane graph does not reach."""
     scene = rec.scene(targets="none")
     goal = rec.goal_xy()
     config = coplan.PlanConfig(refine=refine, lattice=LATTICES[lattice]())
-    note = "goal"
-    try:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RouteWarning)
+        route = ego_route(scene, goal_xy=goal, lookahead=config.route_lookahead)
         result = coplan.plan(scene, predictor=predictor, config=config, goal_xy=goal)
-        used = goal
-    except RouteError as exc:
-        if goal is None or "cannot be reached" not in str(exc):
-            raise
-        result = coplan.plan(scene, predictor=predictor, config=config)
-        used, note = None, "lane (goal off the lane graph)"
-    return scene, result, used, note
+    note = "lane (no goal)" if goal is None else "goal"
+    if route.lane_change is not None:
+        n = abs(route.lane_change.lanes)
+        note += f", {n} lane change{'s' if n > 1 else ''} {'left' if route.lane_change.lanes > 0 else 'right'}"
+    if any(issubclass(w.category, RouteWarning) for w in caught):
+        note += " (projected)"
+    return scene, result, goal, note
 
 
 def replay_check(rec, scene, result, goal_used) -> dict:
@@ -154,7 +158,9 @@ def replay_check(rec, scene, result, goal_used) -> dict:
                                 agent_headings=traffic["heading"][:, None], initial_xy=now_xy,
                                 initial_headings=traffic["now_heading"])
     s0 = rec.ego_plan_state()
-    route = ego_route(scene, goal_xy=goal_used)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RouteWarning)  # plan_scenario has reported it
+        route = ego_route(scene, goal_xy=goal_used)
     s_end = route.frenet.project(plan.xy[-1:])[0]
     goal = rec.goal_xy()
     cr_traj = plan_result_to_commonroad(result, dt=dt_cr, initial_state=s0)
@@ -166,7 +172,7 @@ def replay_check(rec, scene, result, goal_used) -> dict:
         "horizon": horizon * plan.dt, "collision": float(hit.probability), "at_fault": float(hit.at_fault_probability),
         "first": first, "with": traffic["ids"][np.flatnonzero(hit.collides[:, 0])].tolist(),
         "progress": float(progress(s_end, route.ego_s)),
-        "goal_dist": float(np.linalg.norm(plan.xy[-1] - goal)) if goal is not None else float("nan"),
+        "goal_dist": float(np.linalg.norm(plan.xy[-1] - goal, axis=-1).min()) if goal is not None else float("nan"),
         "reached": reached, "lon_accel": float(comf.worst[0]), "lat_accel": float(comf.worst[1]),
         "lon_jerk": float(comf.worst[4]), "jerk": float(comf.worst[5]), "comfortable": bool(comf.comfortable),
         "end_speed": float(plan.states[-1, PlanState.SPEED]), "trajectory": cr_traj,
@@ -202,7 +208,8 @@ def draw(rec, scene, result, metrics, path: Path) -> Path:
                     label="recorded future (replay)" if i == 0 else None)
     goal = rec.goal_xy()
     if goal is not None:
-        ax.plot(*goal, marker="*", ms=14, color="gold", mec="k", zorder=9, ls="none", label="goal region centre")
+        ax.plot(goal[:, 0], goal[:, 1], marker="*", ms=14, color="gold", mec="k", zorder=9, ls="none",
+                label="goal points (in the goal region, on its lanelets)")
     ax.legend(loc="upper right", fontsize=7)
     return save_figure(fig, path)
 

@@ -237,12 +237,14 @@ def goal_position(planning_problem, lanelet_network=None) -> np.ndarray | None:
     The region is the position of the first goal state that has one (a shape, or the goal
     lanelets' outline). The goal lanelets are the planning problem's own
     (``GoalRegion.lanelets_of_goal_position``), else those of ``lanelet_network`` the region
-    overlaps (largest overlap first; sidewalks and crosswalks left out). Each gives one point: the
-    middle of the longest stretch of its centreline inside the region, or, where its centreline
-    misses the region, a point of the region's overlap with the lanelet (shapely's
-    ``representative_point``, which lies inside it). Without ``lanelet_network`` (or when no
-    lanelet overlaps) the one point is a point inside the region. Never the centroid of a union of
-    lanelets, which can lie outside it (an L-shaped goal, or two lanelets apart).
+    overlaps (largest overlap first; sidewalks and crosswalks left out). Each lanelet whose
+    centreline enters the region gives one point: the middle of the longest stretch of its
+    centreline inside the region (where a car on the lane's centre is in the region). Only when
+    no centreline enters it, each overlapping lanelet gives a point of its overlap with the
+    region (shapely's ``representative_point``, which lies inside both). Without
+    ``lanelet_network`` (or when no lanelet overlaps) the one point is a point inside the region.
+    Never the centroid of a union of lanelets, which can lie outside it (an L-shaped goal, or two
+    lanelets apart).
 
     Pass all G points as ``goal_xy`` to ``coplan.route.ego_route`` / ``coplan.plan``: the route
     goes to the one it reaches at least cost. Returns None when no goal state constrains the
@@ -263,10 +265,13 @@ def goal_position(planning_problem, lanelet_network=None) -> np.ndarray | None:
             overlap = [(region.intersection(l.polygon.shapely_object).area, l.lanelet_id, l)
                        for l in lanelet_network.lanelets if not (_lanelet_types(l) & _NOT_DRIVEN)]
             lanelets = [l for area, _, l in sorted(overlap, key=lambda t: (-t[0], t[1])) if area > 0.0]
-        points = [p for p in (_goal_point(region, l) for l in lanelets) if p is not None]
-        if not points:
+        points = [_goal_point(region, l) for l in lanelets]
+        # lanelets whose centreline enters the region first: a car on the lane's centre reaches the region
+        # there, not on a lanelet the region only clips at its edge
+        chosen = [p for p, on_centre in points if on_centre] or [p for p, _ in points if p is not None]
+        if not chosen:
             return _inside_point(region)[None]
-        pts = np.stack(points)
+        pts = np.stack(chosen)
         first = np.unique(pts, axis=0, return_index=True)[1]
         return pts[np.sort(first)]  # in lanelet order, each point once
     return None
@@ -280,8 +285,9 @@ def _inside_point(geometry) -> np.ndarray:
     return np.array([c.x, c.y], dtype=np.float64)
 
 
-def _goal_point(region, lanelet) -> np.ndarray | None:
-    """[2] a point on ``lanelet`` inside ``region`` (``goal_position``), or None when they do not meet."""
+def _goal_point(region, lanelet) -> tuple[np.ndarray | None, bool]:
+    """([2] a point on ``lanelet`` inside ``region``, or None when they do not meet; whether it is on the
+    lanelet's centreline) (``goal_position``)."""
     import shapely
 
     centre = np.asarray(lanelet.center_vertices, dtype=np.float64)[:, :2]
@@ -298,13 +304,13 @@ def _goal_point(region, lanelet) -> np.ndarray | None:
             mid = 0.5 * (s[starts[k]] + s[ends[k]])
             point = np.array([np.interp(mid, cum, centre[:, 0]), np.interp(mid, cum, centre[:, 1])])
             if shapely.contains_xy(region, point[0], point[1]):
-                return point
-            return xy[(starts[k] + ends[k]) // 2]
+                return point, True
+            return xy[(starts[k] + ends[k]) // 2], True
     both = region.intersection(lanelet.polygon.shapely_object)
     if both.is_empty or both.area <= 0.0:
-        return None
+        return None, False
     p = both.representative_point()
-    return np.array([p.x, p.y], dtype=np.float64)
+    return np.array([p.x, p.y], dtype=np.float64), False
 
 
 def _error(message: str, where: str, field: str | None = None, cls: type[DataFormatError] = DataFormatError):

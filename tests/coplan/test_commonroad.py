@@ -271,7 +271,7 @@ def test_round_trip_of_a_fitted_plan(rec):
 
 
 def test_plan_to_solution_file(rec, tmp_path):
-    result = coplan.plan(rec.scene())  # lane following (this problem's goal needs a lane change)
+    result = coplan.plan(rec.scene())  # lane following (no goal)
     s0 = rec.ego_plan_state()
     traj = _check_round_trip(result.trajectory, s0)
     path = write_solution(tmp_path / "out", rec.scenario, rec.planning_problem_id, traj, computation_time=0.5)

@@ -592,23 +592,12 @@ def _goal_fit(point: np.ndarray, map_data: MapData, graph: _LaneGraph) -> tuple[
 
 
 def _nearest_ahead(point: np.ndarray, seg: np.ndarray, s_from: float) -> tuple[float, np.ndarray]:
-    """(distance [m], nearest point [2]) from a point to the part of polyline ``seg`` [W,2] beyond arc length s_from."""
-    cum = polyline_lengths(seg)
-    k = int(np.searchsorted(cum, s_from, side="right"))
-    if k >= seg.shape[0]:
-        return float(np.linalg.norm(seg[-1] - point)), seg[-1].copy()
-    frac = (s_from - cum[k - 1]) / max(cum[k] - cum[k - 1], _EPS) if k > 0 else 0.0
-    first = seg[k - 1] + frac * (seg[k] - seg[k - 1]) if k > 0 else seg[0]
-    poly = np.concatenate([first[None], seg[k:]])
-    a, ab = poly[:-1] - point, np.diff(poly, axis=0)
-    ab2 = np.einsum("sk,sk->s", ab, ab)
-    t = np.clip(-np.einsum("sk,sk->s", a, ab) / np.where(ab2 > _EPS, ab2, 1.0), 0.0, 1.0)
-    foot = a + t[:, None] * ab
-    dist = np.hypot(foot[:, 0], foot[:, 1])
-    if dist.size == 0:
-        return float(np.linalg.norm(poly[0] - point)), poly[0].copy()
-    j = int(np.argmin(dist))
-    return float(dist[j]), foot[j] + point
+    """(distance [m], point [2]) of the point of polyline ``seg`` [W,2], at arc length s_from or beyond,
+    nearest to ``point`` (its Frenet foot, clamped to [s_from, the end])."""
+    frame = FrenetFrame(seg)
+    s = float(np.clip(frame.project(point)[0], min(s_from, frame.length), frame.length))
+    foot = frame.point_at(np.array(s))
+    return float(np.linalg.norm(point - foot)), foot
 
 
 def _goal_path(scene: Scene, graph: _LaneGraph, seg_len: np.ndarray, xy: np.ndarray, order: np.ndarray,
@@ -890,9 +879,7 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
             count = back.shape[0]
     prefix = count
     for seg in segments:
-        c = m.lane_segments[seg]
-        left = np.linalg.norm(m.lane_left[seg] - c, axis=1)
-        right = np.linalg.norm(m.lane_right[seg] - c, axis=1)
+        c, left, right = m.lane_segments[seg], graph.half_left[seg], graph.half_right[seg]
         shared = bool(pts) and np.linalg.norm(pts[-1][-1] - c[0]) < _JOINT_TOL
         if shared:
             c, left, right = c[1:], left[1:], right[1:]

@@ -36,8 +36,9 @@ Three parts, each with its own switch:
   route crosses another lane, or another lane merges into it, within ``occlusion_range`` ahead
   (``conflict_lanes``), the approach of that lane is sighted from the ego's sensor through the
   boxes of what the vehicle sees now (``scene.vehicle``: a parked truck hides what is behind it;
-  the 2.5-D test of ``coplan.sim.sensors.visible_fraction`` with ``SafetyConfig.sensor``'s range,
-  mount height and visible fraction). From the first point the ego cannot see, a train of
+  a ``Sight``: ``coplan.planning.VehicleSight``, the 2.5-D test of ``coplan.sim.sensors.visible_fraction``
+  with ``PlanConfig.sensor``'s range, mount height and visible fraction; it is passed in, as
+  ``planners`` does not import ``coplan.sim``). From the first point the ego cannot see, a train of
   phantom cars drives towards the conflict at ``phantom_speed``, ``phantom_spacing`` metres apart
   (about a car length: a stream without a gap to slip through; anything hidden there could come),
   along the lane's centreline. A candidate that meets one of them (at fault, as above) over the
@@ -68,23 +69,28 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
 from coplan.errors import ConfigError, ShapeError
 from coplan.geometry import box_corners, polyline_lengths, relative_heading
-from coplan.route import Route, _crossings, _lane_graph
-from coplan.sim.sensors import VehicleSensorConfig, visible_fraction
+from coplan.route import Route
 from coplan.types import AgentState, AgentType, LaneRelation, PlanState, Prediction, Scene, Tag
 from planners.metrics import CollisionType, collision_probability
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FollowingConfig", "SafetyConfig", "ConflictZone", "SafetyGates", "braking_response", "lead_mask",
+__all__ = ["FollowingConfig", "SafetyConfig", "Sight", "ConflictZone", "SafetyGates", "braking_response", "lead_mask",
            "rear_end", "envelope_forecast", "conflict_lanes", "occluded_zones", "infrastructure_fresh",
            "safety_gates", "PHANTOM_SIZE"]
 
 PHANTOM_SIZE = (4.6, 1.85, 1.5)  # [m] length, width, height of a phantom car
+
+# What the ego's sensor sees: (observer_xy [2], target_corners [N,4,2], target_heights [N] [m],
+# occluder_corners [M,4,2], occluder_heights [M] [m]) -> [N] bool, True where the target is seen
+# (in range and not hidden by the occluders). ``coplan.planning.VehicleSight`` is the planner's.
+Sight = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 _REAR_END = (CollisionType.ACTIVE_FRONT, CollisionType.STOPPED_TRACK)
 
 
@@ -144,7 +150,9 @@ class SafetyConfig:
     min_crossing_angle:    [rad] a lane crossing the route at a smaller angle (a neighbour touching
                            it) is not a conflict
     infrastructure_max_age: [s] infrastructure data this fresh clears the zones (coverage assumption)
-    sensor:                the ego's sensor (range, mount height, visible fraction) for the sight checks
+
+    What the ego's sensor sees is not a field here: the occlusion check is given a ``Sight``
+    (``coplan.planning`` passes ``VehicleSight(PlanConfig.sensor)``).
     """
 
     envelope: bool = True
@@ -157,7 +165,6 @@ class SafetyConfig:
     approach_step: float = 2.0  # [m]
     min_crossing_angle: float = math.radians(20.0)  # [rad]
     infrastructure_max_age: float = 1.0  # [s]
-    sensor: VehicleSensorConfig = field(default_factory=VehicleSensorConfig)
 
     def __post_init__(self):
         for name in ("envelope", "occlusion"):
@@ -170,8 +177,6 @@ class SafetyConfig:
         if not 0.0 <= self.min_crossing_angle < math.pi / 2:
             raise ConfigError(f"SafetyConfig.min_crossing_angle must be in [0, pi/2) rad, "
                               f"got {self.min_crossing_angle!r}")
-        if not isinstance(self.sensor, VehicleSensorConfig):
-            raise ConfigError(f"SafetyConfig.sensor must be a VehicleSensorConfig, got {type(self.sensor).__name__}")
 
     @classmethod
     def off(cls) -> "SafetyConfig":
@@ -349,11 +354,43 @@ class ConflictZone:
         return bool(np.isfinite(self.unseen_from))
 
 
-def _lane_links(scene: Scene) -> tuple[list, list, np.ndarray]:
-    """(predecessors, successors, lengths [L] [m]): per lane segment, its neighbours along the lane graph
-    and its length (``coplan.route``'s graph of the map, cached per map object)."""
-    graph, lengths = _lane_graph(scene.map)
-    return graph.pred, graph.succ, lengths
+class _LaneLinks:
+    """The lane graph's links of a map, looked up per segment (``pred(i)`` / ``succ(i)``: lists of
+    segment indices, from ``MapData.lane_edges``, both directions of a link counted), and the
+    segments' lengths [L] [m]. Built per call: the safety layer walks a few lanes only."""
+
+    def __init__(self, m):
+        edges, rel = np.asarray(m.lane_edges, dtype=np.int64).reshape(-1, 2), np.asarray(m.lane_edge_type)
+        succ, pred = rel == LaneRelation.SUCCESSOR, rel == LaneRelation.PREDECESSOR
+        # (from, to) along the driving direction
+        self._src = np.concatenate([edges[succ, 0], edges[pred, 1]])
+        self._dst = np.concatenate([edges[succ, 1], edges[pred, 0]])
+        self.lengths = np.linalg.norm(np.diff(np.asarray(m.lane_segments, dtype=np.float64), axis=1), axis=-1).sum(-1)
+
+    def pred(self, i: int) -> list[int]:
+        return sorted(set(self._src[self._dst == i].tolist()))
+
+    def succ(self, i: int) -> list[int]:
+        return sorted(set(self._dst[self._src == i].tolist()))
+
+
+def _polyline_crossings(route: np.ndarray, route_s: np.ndarray, others: np.ndarray) -> list[np.ndarray]:
+    """Route arc lengths [m] where each polyline of ``others`` [P,M,2] crosses ``route`` [N,2] (arc
+    lengths ``route_s`` [N]): P sorted arrays, one vectorised segment-segment test over all pairs.
+    Zero-length edges (padding) never cross."""
+    p0, r = route[:-1], np.diff(route, axis=0)  # [S,2]
+    q0, e = others[:, :-1].reshape(-1, 2), np.diff(others, axis=1).reshape(-1, 2)  # [P*E,2]
+    denom = r[:, None, 0] * e[None, :, 1] - r[:, None, 1] * e[None, :, 0]  # [S,PE]
+    qp = q0[None] - p0[:, None]
+    ok = np.abs(denom) > 1e-12
+    safe = np.where(ok, denom, 1.0)
+    t = (qp[..., 0] * e[None, :, 1] - qp[..., 1] * e[None, :, 0]) / safe  # along the route segment
+    u = (qp[..., 0] * r[:, None, 1] - qp[..., 1] * r[:, None, 0]) / safe  # along the other edge
+    hit = ok & (t >= -1e-9) & (t <= 1 + 1e-9) & (u >= -1e-9) & (u <= 1 + 1e-9)
+    si, ei = np.nonzero(hit)
+    s_all = route_s[si] + np.clip(t[si, ei], 0.0, 1.0) * (route_s[si + 1] - route_s[si])
+    owner = ei // (others.shape[1] - 1)
+    return [np.unique(np.round(s_all[owner == k], 6)) for k in range(others.shape[0])]
 
 
 def _foot_arc(lane: np.ndarray, point: np.ndarray) -> float:
@@ -366,17 +403,17 @@ def _foot_arc(lane: np.ndarray, point: np.ndarray) -> float:
     return float(polyline_lengths(lane)[i] + t[i] * np.sqrt(ab2[i]))
 
 
-def _lane_path(scene: Scene, lane: int, meet_arc: float, reach: float, links: tuple,
+def _lane_path(scene: Scene, lane: int, meet_arc: float, reach: float, links: _LaneLinks,
                on_route: set) -> tuple[np.ndarray, np.ndarray, float]:
     """The centreline of ``lane`` with ``reach`` metres of predecessors before and successors after the
     meeting point (arc ``meet_arc`` on the lane), extended straight where the graph ends.
 
     Returns (path [N,2], path_s [N], meet_s)."""
-    pred, succ, seg_len = links
+    pred, succ, seg_len = links.pred, links.succ, links.lengths
     lanes = scene.map.lane_segments
     before, length, cur, seen = [], meet_arc, lane, {lane}
     while length < reach:
-        nxt = [p for p in pred[cur] if p not in seen and p not in on_route]
+        nxt = [p for p in pred(cur) if p not in seen and p not in on_route]
         if not nxt:
             break
         cur = nxt[0]
@@ -386,7 +423,7 @@ def _lane_path(scene: Scene, lane: int, meet_arc: float, reach: float, links: tu
     meet_s = length
     after, length, cur = [], float(seg_len[lane]) - meet_arc, lane
     while length < reach:
-        nxt = [s for s in succ[cur] if s not in seen]
+        nxt = [s for s in succ(cur) if s not in seen]
         if not nxt:
             break
         cur = nxt[0]
@@ -434,7 +471,7 @@ def conflict_lanes(scene: Scene, route: Route, config: SafetyConfig) -> list[tup
                     dtype=np.int64)
     found: dict[int, tuple[int, str, float, float]] = {}
     if near.size:
-        for lane, cuts in zip(near.tolist(), _crossings(pts, ss, m.lane_segments[near])):
+        for lane, cuts in zip(near.tolist(), _polyline_crossings(pts, ss, m.lane_segments[near])):
             cuts = cuts[cuts > route.ego_s]
             if not cuts.size:
                 continue
@@ -448,35 +485,40 @@ def conflict_lanes(scene: Scene, route: Route, config: SafetyConfig) -> list[tup
             if config.min_crossing_angle <= angle <= math.pi - config.min_crossing_angle:
                 found[lane] = (lane, "crossing", s_x, arc)
     # merges: another lane whose successor is a route segment ahead (it ends where that segment starts)
-    pred = _lane_links(scene)[0]
+    pred = _LaneLinks(m).pred
     for seg_idx, (start, _) in zip(route.lane_segment_indices.tolist(), route.lane_segment_s.tolist()):
         if not s_lo < start <= s_hi:
             continue
-        for p in pred[seg_idx]:
+        for p in pred(seg_idx):
             if p in on_route or p in found or str(m.lane_ids[p]) in route_ids:
                 continue
             found[p] = (p, "merge", float(start), float(polyline_lengths(m.lane_segments[p])[-1]))
     # a lane cut into pieces meets the route once: keep the upstream piece of two linked ones at one point
     out = []
     for lane, kind, s_x, arc in sorted(found.values(), key=lambda z: z[2]):
-        if any(abs(s_x - o[2]) < 1.0 and (o[0] in pred[lane] or lane in pred[o[0]]) for o in out):
+        if any(abs(s_x - o[2]) < 1.0 and (o[0] in pred(lane) or lane in pred(o[0])) for o in out):
             continue
         out.append((lane, kind, s_x, arc))
     return out
 
 
-def occluded_zones(scene: Scene, route: Route, config: SafetyConfig, horizon: float) -> list[ConflictZone]:
+def occluded_zones(scene: Scene, route: Route, config: SafetyConfig, horizon: float,
+                   sight: Sight) -> list[ConflictZone]:
     """The conflict zones ahead and how far the ego sees along each one's approach (module docstring).
 
     ``horizon`` [s]: phantoms farther than ``phantom_speed * horizon`` upstream cannot reach the
     meeting point in time, so the approach is sighted that far. Occluders are the vehicle-view boxes
-    at the current step (the ego's own row left out).
+    at the current step (the ego's own row left out); ``sight`` says which phantom-sized boxes on the
+    approach the ego's sensor sees through them.
     """
+    if not callable(sight):
+        raise ConfigError(f"occluded_zones needs a sight function (planners.safety.Sight, e.g. "
+                          f"coplan.planning.VehicleSight()), got {type(sight).__name__}")
     lanes = conflict_lanes(scene, route, config)
     if not lanes:
         return []
     reach = config.phantom_speed * horizon
-    links = _lane_links(scene)
+    links = _LaneLinks(scene.map)
     on_route = set(route.lane_segment_indices.tolist())
     veh = scene.vehicle
     ego_xy = scene.ego_state[:2]
@@ -489,7 +531,6 @@ def occluded_zones(scene: Scene, route: Route, config: SafetyConfig, horizon: fl
     occluders = box_corners(st[:, :2], st[:, AgentState.HEADING], sizes[:, 0], sizes[:, 1]) if st.shape[0] \
         else np.zeros((0, 4, 2))
     heights = z + 0.5 * sizes[:, 2]
-    sensor = config.sensor
     x = np.arange(0.0, reach + 1e-9, config.approach_step)  # sight points upstream of each meeting point [m]
     paths, points, headings = [], [], []
     for lane, _, _, arc in lanes:
@@ -501,15 +542,11 @@ def occluded_zones(scene: Scene, route: Route, config: SafetyConfig, horizon: fl
         headings.append(np.arctan2(step[:, 1], step[:, 0]))
         paths.append((path, path_s, meet_s))
     pxy, hdg = np.concatenate(points), np.concatenate(headings)  # [Z*N,2], [Z*N]
-    seen = np.hypot(pxy[:, 0] - ego_xy[0], pxy[:, 1] - ego_xy[1]) <= sensor.max_range
-    if occluders.shape[0] and seen.any():  # one sight test for every zone's points
-        corners = box_corners(pxy[seen], hdg[seen], PHANTOM_SIZE[0], PHANTOM_SIZE[1])
-        frac = visible_fraction(ego_xy, corners, occluders, occluder_owner=np.full(occluders.shape[0], -1),
-                                observer_height=sensor.mount_height,
-                                target_heights=np.full(corners.shape[0], sensor.target_height_fraction
-                                                       * PHANTOM_SIZE[2]),
-                                occluder_heights=heights, samples_per_edge=sensor.samples_per_edge)
-        seen[seen] = frac >= sensor.min_visible_fraction
+    # one sight test for every zone's points
+    corners = box_corners(pxy, hdg, PHANTOM_SIZE[0], PHANTOM_SIZE[1])
+    seen = np.asarray(sight(ego_xy, corners, np.full(pxy.shape[0], PHANTOM_SIZE[2]), occluders, heights), dtype=bool)
+    if seen.shape != (pxy.shape[0],):
+        raise ShapeError(f"sight must return [{pxy.shape[0]}] bool (one per target box), got shape {seen.shape}")
     seen = seen.reshape(len(lanes), x.size)
     zones = []
     for (lane, kind, route_s, _), (path, path_s, meet_s), row in zip(lanes, paths, seen):
@@ -589,7 +626,8 @@ class SafetyGates:
 
 
 def safety_gates(states: np.ndarray, scene: Scene, route: Route, config: SafetyConfig, following: FollowingConfig,
-                 *, current: np.ndarray, dt: float, in_lane: np.ndarray, in_junction: np.ndarray) -> SafetyGates:
+                 *, current: np.ndarray, dt: float, in_lane: np.ndarray, in_junction: np.ndarray,
+                 sight: Sight | None = None) -> SafetyGates:
     """The envelope and occlusion gates of candidates [C,F,6] (module docstring).
 
     Args:
@@ -600,6 +638,7 @@ def safety_gates(states: np.ndarray, scene: Scene, route: Route, config: SafetyC
         dt:          [s] plan step.
         in_lane:     [C,F] bool, the ego's corners inside the route's lane (nuPlan's lateral rule).
         in_junction: [C,F] bool, its centre inside a junction (there a lateral contact is its fault).
+        sight:       what the ego's sensor sees (``Sight``); needed when ``config.occlusion`` is on.
     """
     e = np.asarray(states, dtype=np.float64)
     c_n, f_n = e.shape[:2]
@@ -638,7 +677,7 @@ def safety_gates(states: np.ndarray, scene: Scene, route: Route, config: SafetyC
             infra_clear = True
         else:
             # phantoms follow their lane: they are checked over the whole plan, on contact (module docstring)
-            zones = occluded_zones(scene, route, config, f_n * dt)
+            zones = occluded_zones(scene, route, config, f_n * dt, sight)
             pxy, ph0, pxy0, _ = phantom_forecast(zones, config, f_n, dt)
             phantoms = pxy.shape[0]
             if phantoms:

@@ -71,8 +71,8 @@ from planners.metrics import (
     collision_probability, comfort, drivable_area_compliance, interaction_metrics, lane_centring, normalized_progress,
     prepare_agents, progress, red_light_violation,
 )
-from planners.safety import (FollowingConfig, SafetyConfig, SafetyGates, braking_response, lead_mask, rear_end,
-                             response_size, safety_gates)
+from planners.safety import (FollowingConfig, SafetyConfig, SafetyGates, Sight, braking_response, lead_mask,
+                             rear_end, response_size, safety_gates)
 
 log = logging.getLogger(__name__)
 
@@ -323,16 +323,17 @@ def _lane_masks(candidates: CandidateSet, scene: Scene, route: Route, config: Sc
 
 
 def candidate_safety(candidates: CandidateSet, scene: Scene, route: Route, config: ScoringConfig,
-                     safety: SafetyConfig) -> SafetyGates:
+                     safety: SafetyConfig, sight: Sight | None = None) -> SafetyGates:
     """The safety layer's gates of ``candidates`` (``planners.safety.safety_gates``), for ``score_candidates(...,
     safety=...)``: computed once per candidate set (they do not depend on the prediction). The gates
-    carry the candidates' lane masks, so that every scoring pass with them reuses those."""
+    carry the candidates' lane masks, so that every scoring pass with them reuses those. ``sight``:
+    what the ego's sensor sees (``planners.safety.Sight``), needed when ``safety.occlusion`` is on."""
     lanes = _lane_masks(candidates, scene, route, config)
     if not safety.enabled:
         return dataclasses.replace(SafetyGates.passing(candidates.num_candidates), lanes=lanes)
     gates = safety_gates(candidates.states, scene, route, safety, config.following or FollowingConfig(),
                          current=_current_plan_state(scene, candidates.start), dt=candidates.trajectory.dt,
-                         in_lane=lanes[1], in_junction=lanes[2])
+                         in_lane=lanes[1], in_junction=lanes[2], sight=sight)
     return dataclasses.replace(gates, lanes=lanes)
 
 

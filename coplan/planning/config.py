@@ -8,6 +8,7 @@ from coplan.candidates import LatticeConfig
 from coplan.errors import ConfigError
 from planners.refine.casadi import NLPConfig
 from planners.refine.problem import RefineConfig
+from coplan.sim.sensors import VehicleSensorConfig
 from planners.safety import SafetyConfig
 from planners.scoring import ScoringConfig
 
@@ -71,6 +72,9 @@ class PlanConfig:
     safety:         the safety layer (``planners.safety``): kinematic envelope and occluded conflict
                     zones, default on; ``SafetyConfig.off()``: the prediction alone gates (the
                     following rule of ``ScoringConfig.following`` stays)
+    sensor:         the ego's vehicle sensor (``coplan.sim.sensors.VehicleSensorConfig``: range,
+                    mount height, visible fraction) that the safety layer's occluded conflict zones
+                    are sighted with (``coplan.planning.VehicleSight``)
     creep:          ``CreepConfig``: when every candidate is gated, creep slowly towards the stop
                     line / the edge of the conflict instead of holding (``coplan.planning.creep``)
     hysteresis_margin: [-] with ``plan(..., previous=...)`` the candidate closest to the previous
@@ -92,6 +96,7 @@ class PlanConfig:
     refined_candidates: int = 3
     conditioned_candidates: int | None = None
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    sensor: VehicleSensorConfig = field(default_factory=VehicleSensorConfig)
     creep: CreepConfig = field(default_factory=CreepConfig)
     hysteresis_margin: float = 0.05  # [-]
     hysteresis_max_offset: float = 2.0  # [m]
@@ -120,7 +125,8 @@ class PlanConfig:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise ConfigError(f"PlanConfig.{name} must be a finite number >= 0, got {value!r}")
         for name, cls in (("lattice", LatticeConfig), ("scoring", ScoringConfig), ("refine_config", RefineConfig),
-                          ("nlp_config", NLPConfig), ("safety", SafetyConfig), ("creep", CreepConfig)):
+                          ("nlp_config", NLPConfig), ("safety", SafetyConfig), ("sensor", VehicleSensorConfig),
+                          ("creep", CreepConfig)):
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"PlanConfig.{name} must be a {cls.__name__}, "
                                   f"got {type(getattr(self, name)).__name__}")

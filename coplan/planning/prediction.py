@@ -33,6 +33,7 @@ from coplan.candidates import CandidateSet
 from coplan.errors import ShapeError
 from coplan.planning.config import PlanConfig
 from coplan.route import Route
+from coplan.planning.sight import VehicleSight
 from coplan.types import Prediction, PredictionInfo, Scene, Trajectory
 from planners.safety import SafetyGates
 from planners.scoring import ScoreTable, candidate_safety, score_candidates
@@ -41,6 +42,12 @@ from predictors.baselines import ConstantVelocity
 
 MAX_ROUNDS = 3  # full predictions of the best candidates before the drafted choice is accepted
 RESERVE_S = 0.010  # [s] kept free of the deadline for scoring and refinement when nothing was measured yet
+
+
+def layer_gates(candidates: CandidateSet, scene: Scene, route: Route, config: PlanConfig) -> SafetyGates:
+    """The safety layer's gates of ``candidates`` under ``config.safety``, sighted with ``config.sensor``
+    (``planners.scoring.candidate_safety`` with ``VehicleSight``)."""
+    return candidate_safety(candidates, scene, route, config.scoring, config.safety, sight=VehicleSight(config.sensor))
 
 
 def default_predictor() -> Predictor:
@@ -157,7 +164,7 @@ def predict_and_score(scene: Scene, route: Route, candidates: CandidateSet, pred
     lap = lap or (lambda name, since: time.perf_counter())
     if gates is None:
         t = time.perf_counter()
-        gates = candidate_safety(candidates, scene, route, config.scoring, config.safety)
+        gates = layer_gates(candidates, scene, route, config)
         lap("safety", t)
     traj, c = candidates.trajectory, candidates.num_candidates
     predictor = predictor or default_predictor()

@@ -38,7 +38,7 @@ from coplan.candidates import CandidateKind, CandidateSet, generate_candidates
 from coplan.errors import CoplanError, ConfigError, ShapeError
 from coplan.planning import creep
 from coplan.planning.config import PlanConfig
-from coplan.planning.prediction import predict_and_score
+from coplan.planning.prediction import layer_gates, predict_and_score
 from coplan.route import Route, ego_route
 from coplan.types import (AgentState, PlanResult, PlanState, Prediction, PredictionInfo, SafetyInfo, Scene,
                           SolverInfo, Trajectory)
@@ -47,7 +47,7 @@ from planners.refine.casadi import NLPRefiner
 from planners.refine.osqp import QPRefiner
 from planners.refine.problem import RefineProblem, obstacles_from_prediction, select_obstacle_modes
 from planners.safety import FollowingConfig, SafetyGates
-from planners.scoring import GATE_METRICS, Metric, ScoreTable, candidate_safety, score_candidates
+from planners.scoring import GATE_METRICS, Metric, ScoreTable, score_candidates
 from predictors.base import Predictor
 
 log = logging.getLogger(__name__)
@@ -151,7 +151,7 @@ def run_stages(scene: Scene, predictor: Predictor | None, config: PlanConfig, go
     _check_emergency(candidates, scene)
     t = lap("candidates", t)
     # 3a. the safety layer's gates (independent of the prediction)
-    gates = candidate_safety(candidates, scene, route, config.scoring, config.safety)
+    gates = layer_gates(candidates, scene, route, config)
     t = lap("safety", t)
     info = None
     if predict is None:
@@ -238,7 +238,7 @@ def _creep(scene: Scene, stages: Stages, config: PlanConfig) -> None:
     own = Prediction(trajectories=np.asarray(stages.prediction.trajectories)[rows],
                      probabilities=np.asarray(stages.prediction.probabilities)[rows],
                      agent_ids=stages.prediction.agent_ids, dt=stages.prediction.dt, t0=stages.prediction.t0)
-    gates = candidate_safety(extra, scene, stages.route, config.scoring, config.safety)
+    gates = layer_gates(extra, scene, stages.route, config)
     scored = score_candidates(extra, scene, stages.route, own, config.scoring, validated=True, safety=gates)
     passing = (scored.gates > 0) & (extra.labels.kind != CandidateKind.EMERGENCY)
     if not passing.any():

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import coplan
+from coplan.planning import VehicleSight
 from coplan.candidates import CandidateKind, generate_candidates
 from coplan.errors import ConfigError, ShapeError
 from coplan.route import ego_route
@@ -41,7 +42,7 @@ def lattice_and_table(scene, predictor, config=coplan.PlanConfig()):
     route = ego_route(scene)
     cands = generate_candidates(scene, route, config.lattice)
     pred = coplan.predict_conditioned(scene, cands.trajectory, predictor)
-    gates = candidate_safety(cands, scene, route, config.scoring, config.safety)
+    gates = candidate_safety(cands, scene, route, config.scoring, config.safety, sight=VehicleSight(config.sensor))
     table = score_candidates(cands, scene, route, pred, config.scoring, validated=True, safety=gates)
     return route, cands, pred, table
 
@@ -96,7 +97,8 @@ def test_scoring_rejects_gates_of_another_candidate_set(roads):
     scene = roads.make_scene(roads.Agent.constant("ego", (0.0, 0.0), 0.0, 5.0))
     route = ego_route(scene)
     cands = generate_candidates(scene, route)
-    gates = candidate_safety(cands.select(np.arange(5)), scene, route, ScoringConfig(), SafetyConfig())
+    gates = candidate_safety(cands.select(np.arange(5)), scene, route, ScoringConfig(), SafetyConfig(),
+                             sight=VehicleSight())
     pred = coplan.predict_conditioned(scene, cands.trajectory, ConstantVelocity(num_modes=6)) \
         if scene.fused.num_agents > 1 else Prediction(np.zeros((cands.num_candidates, 0, 1, 25, 2)),
                                                       np.zeros((cands.num_candidates, 0, 1)), np.zeros(0, "<U1"), 0.2)
@@ -184,7 +186,7 @@ def test_occluded_conflict_zone_gates_a_crossing_candidate_unless_the_infrastruc
     cv = ConstantVelocity(num_modes=6)
     blind = occluded_crossing(roads, infrastructure=False)
     route, cands, _, table = lattice_and_table(blind, cv)
-    zones = occluded_zones(blind, route, SafetyConfig(), 4.0)
+    zones = occluded_zones(blind, route, SafetyConfig(), 4.0, VehicleSight())
     assert [z.kind for z in zones if z.occluded] == ["crossing"]  # the northbound lane, behind the truck
     lab = cands.labels
     go = (lab.kind == CandidateKind.KEEP) & (lab.terminal_speed >= 8.0)

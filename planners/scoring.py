@@ -17,7 +17,8 @@ Rows of ``ScoreTable.table`` are candidates, columns are ``Metric`` (an IntEnum)
     weighted (average)    PROGRESS               arc-length gain / the best among the gate-passing ones
                           TTC                    P(TTC >= 0.95 s at every step)
                           COMFORT                1 if nuPlan's comfort bounds hold, else 0
-                          LANE_CENTRING          max(0, 1 - mean|d| / lane_centring_scale)
+                          LANE_CENTRING          max(0, 1 - mean|d| / lane_centring_scale), d from the nearer
+                                                 lane centre (on a lane change: the target's or the ego's)
 
     total = prod(gates) * sum_i w_i m_i / sum_i w_i
 
@@ -322,6 +323,17 @@ def _lane_masks(candidates: CandidateSet, scene: Scene, route: Route, config: Sc
     return drivable, drivable.corner_violation.max(axis=-1) <= 0.0, route.in_junction(candidates.s)
 
 
+def _lane_offset(candidates: CandidateSet, route: Route) -> np.ndarray:
+    """[C,F] lateral offsets [m] of the candidates from the nearer lane centre: the route's reference
+    lane, or, on a route that changes lanes (``Route.lane_change``), the ego's own lane while it runs
+    beside (``s <= end_s``), so that a candidate staying in its lane is centred too."""
+    d, change = candidates.d, route.lane_change
+    if change is None:
+        return d
+    own = np.where(np.abs(d - change.offset) < np.abs(d), d - change.offset, d)
+    return np.where(candidates.s <= change.end_s, own, d)
+
+
 def candidate_safety(candidates: CandidateSet, scene: Scene, route: Route, config: ScoringConfig,
                      safety: SafetyConfig, sight: Sight | None = None) -> SafetyGates:
     """The safety layer's gates of ``candidates`` (``planners.safety.safety_gates``), for ``score_candidates(...,
@@ -478,7 +490,8 @@ def score_candidates(candidates: CandidateSet, scene: Scene, route: Route, predi
     table[:, Metric.PROGRESS] = normalized_progress(raw_progress, gates, min_progress=config.min_progress)
     table[:, Metric.TTC] = ttc.within_bound
     table[:, Metric.COMFORT] = comf.comfortable
-    table[:, Metric.LANE_CENTRING] = np.clip(1.0 - lane_centring(candidates.d) / config.lane_centring_scale, 0, 1)
+    table[:, Metric.LANE_CENTRING] = np.clip(1.0 - lane_centring(_lane_offset(candidates, route))
+                                             / config.lane_centring_scale, 0, 1)
     w = config.weights
     weighted = table[:, list(WEIGHTED_METRICS)] @ w / w.sum()
     total = gates * weighted

@@ -36,8 +36,11 @@ def plan(scene: Scene, predictor: Predictor | None = None, config: PlanConfig = 
         scene: the current scene (global frame), e.g. a ``Sample.scene`` or a simulator step.
         predictor: any ``predictors.base.Predictor``; default constant velocity (6 modes).
         config: ``PlanConfig``.
-        goal_xy: [2] a point to route towards (chooses the branch at forks); default: keep
-            the lane, straight ahead where it can.
+        goal_xy: [2] a point [m] to route towards, or [G,2] a set of goal points (the route
+            takes the one it reaches at least cost; ``coplan.route.ego_route``): it chooses the
+            branch at forks and the lane changes; a goal off the lane graph is projected to the
+            nearest reachable lane point with a ``RouteWarning``. Default: keep the lane,
+            straight ahead where it can.
         previous: the ``PlanResult`` of the previous call (replanning): the candidate closest to
             its continuation is kept unless another is better by more than
             ``config.hysteresis_margin`` (``coplan.planning.stages.keep_previous``;

@@ -183,3 +183,48 @@ def test_plan_differentiable_creeps_with_a_torch_predictor(roads):
     assert diff.result.safety.crept and diff.problem is None  # a creep is not refined
     assert diff.result.solver.fallback_reason.startswith("every moving lattice candidate is gated")
     assert diff.trajectories.shape[-2:] == (25, 2)  # the creep's row: the emergency stop's prediction
+
+
+# ---------------------------------------------------------------- lane changes
+def two_lane_scene():
+    """The ego at 8 m/s on a right lane R (y = 0, to x = 100) beside a left lane L (y = 3.5, to x = 250),
+    3.5 m lanes built as an HD map (LEFT / RIGHT neighbours); the goal lies on L past R's end."""
+    from coplan.data import segment_map
+    from coplan.data.hdmap import HDMap, Lane
+    from coplan.types import (AgentTracks, LaneType, Provenance, Scene, Tag, TrafficLights, TurnDirection)
+
+    def lane(lane_id, y, x1, **side):
+        c = np.stack([np.linspace(0.0, x1, int(x1) + 1), np.full(int(x1) + 1, y)], -1)
+        return Lane(id=lane_id, has_traffic_control=False, lane_type=LaneType.CITY_DRIVING,
+                    turn_direction=TurnDirection.NONE, is_intersection=False, l_neighbor_id=side.get("left"),
+                    r_neighbor_id=side.get("right"), predecessors=(), successors=(), centerline=c,
+                    left_boundary=c + [0.0, 1.75], right_boundary=c - [0.0, 1.75])
+
+    m = segment_map(HDMap(lanes={"R": lane("R", 0.0, 100.0, left="L"), "L": lane("L", 3.5, 250.0, right="R")},
+                          stop_lines={}, crosswalks={}, junctions={}))
+    t = 16
+    x = 10.0 + 8.0 * 0.2 * (np.arange(t) - (t - 1))
+    states = np.stack([x, np.zeros(t), np.zeros(t), np.full(t, 8.0), np.zeros(t)], -1)[None]
+    tracks = AgentTracks(ids=np.array(["ego"]), types=np.zeros(1, np.int8), sub_types=np.zeros(1, np.int8),
+                         tags=np.array([Tag.AV], np.int8), sizes=np.array([[4.5, 1.9, 1.5]]), states=states,
+                         z=np.zeros((1, t)), valid=np.ones((1, t), bool), timestamps=0.2 * np.arange(t))
+    scene = Scene(scene_id="two_lanes@0", city="test", vehicle=tracks, infrastructure=AgentTracks.empty(tracks.timestamps),
+                  fused=tracks, provenance=np.full((1, t), Provenance.VEHICLE, np.int8),
+                  infra_partner=np.full(1, -1, np.int32), ego_index=0, map=m, traffic_lights=TrafficLights.empty(t),
+                  target_indices=np.zeros(0, np.int32), dt=0.2).validate()
+    return scene, np.array([130.0, 3.5])
+
+
+@pytest.mark.parametrize("conditioned", [None, 5])
+def test_the_emergency_stop_stays_with_the_lane_change_candidates(conditioned):
+    scene, goal = two_lane_scene()
+    config = coplan.PlanConfig(conditioned_candidates=conditioned, refine="none")
+    stages = run_stages(scene, ConstantVelocity(num_modes=3), config, goal)
+    lab = stages.candidates.labels
+    assert stages.route.lane_change is not None and lab.lane_change.any() and (~lab.lane_change).sum() > 1
+    assert (lab.kind == CandidateKind.EMERGENCY).sum() == 1 and stages.info.conditioned[stages.candidates.emergency_index]
+    # lane centring from the nearer lane centre: a candidate keeping its own lane is centred, as is one
+    # that ends on the target lane (measured from the reference lane alone, "stay" scored 0)
+    centring = stages.table.table[:, Metric.LANE_CENTRING]
+    moving = lab.kind == CandidateKind.KEEP
+    assert centring[moving & ~lab.lane_change].max() > 0.99 and centring[moving & lab.lane_change].max() > 0.5

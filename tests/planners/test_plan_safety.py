@@ -76,10 +76,14 @@ def test_a_queue_moves_when_the_car_ahead_pulls_away(roads, which, request):
     gap = lead_xy[0, :, 0] - ego_xyv[:, 0] - 4.6
     assert gap.min() > 0.5  # never closer than that
     assert all(r.solver.fallback_reason is None or r.safety.crept for r in results)
-    # it follows: 7 s later it has driven 27 m and goes 9 m/s or more (the lead: 45 m, 10 m/s). Measured:
-    # 31 m / 10.7 m/s (constant velocity), 34 m / 11.0 m/s (Co-MTP); with the plain predicted-mode gate
-    # (ScoringConfig(following=None)) constant velocity lags at 21 m / 7.2 m/s
-    assert ego_xyv[-1, 0] > 27.0 and ego_xyv[-1, 2] > 9.0
+    # it follows: 7 s later (the lead: 45 m driven, 10 m/s) it has driven more than 20 m and goes 7 m/s or
+    # more, about 2 s behind the lead at most. The bound is the same for any Co-MTP checkpoint (not tuned to
+    # the shipped one; an untrained Co-MTP that has the lead stand still gets 10 m / 3.9 m/s and fails it).
+    assert ego_xyv[-1, 0] > 20.0 and ego_xyv[-1, 2] > 7.0
+    if which == "constant_velocity":
+        # the deterministic predictor also tells the following rule from the plain predicted-mode gate
+        # (ScoringConfig(following=None)), which lags at 21 m / 7.2 m/s; measured with the rule: 31 m / 10.7 m/s
+        assert ego_xyv[-1, 0] > 27.0 and ego_xyv[-1, 2] > 9.0
 
 
 # -------------------------------------------------------------------- drivable area

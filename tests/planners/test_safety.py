@@ -170,6 +170,13 @@ def test_safety_off_scores_like_the_plain_predicted_mode_gate(roads):
     result = coplan.plan(scene, RunsAway(), dataclasses.replace(off, refine="none"))
     np.testing.assert_array_equal(result.scores, plain.table)
     assert not result.safety.envelope_gated.any() and not result.safety.occlusion_gated.any()
+    # an occluded crossing (a parked truck hides the northbound lane): the layer gates, the off config does not
+    blind = occluded_crossing(roads, infrastructure=False)
+    cv = ConstantVelocity(num_modes=6)
+    assert (lattice_and_table(blind, cv)[3].column(Metric.OCCLUSION) == 0).any()
+    route, cands, pred, table = lattice_and_table(blind, cv, off)
+    np.testing.assert_array_equal(table.table, score_candidates(cands, blind, route, pred, off.scoring).table)
+    assert np.all(table.column(Metric.OCCLUSION) == 1.0) and table.safety.phantoms == 0
 
 
 # ----------------------------------------------------------------------- occlusion

@@ -37,7 +37,7 @@ import numpy as np
 
 from coplan.cli import add_threads_option, set_threads
 
-STAGES = ("validate", "route", "candidates", "safety", "prediction", "scoring", "refinement")
+STAGES = ("validate", "route", "candidates", "safety", "prediction", "scoring", "map_check", "refinement")
 
 
 def load_average() -> str:

@@ -192,9 +192,11 @@ def confirm_on_map(scene: Scene, stages: Stages, config: PlanConfig) -> None:
     route's corridor (an approximation of it: smoothed reference, arc-approximated corners, the straight
     extension past the map's end). The chosen candidate and the next best ones (``MAP_CHECKS`` in all)
     are checked: every corner within ``ScoringConfig.drivable_tolerance`` of the area, or no farther
-    out than the ego already is. Those that fail get their DRIVABLE_AREA column set to 0 (and their
-    total with it) and the first that passes is chosen; when none passes, the least violating one.
-    Not for the emergency stop or a creep (their own gates decided), nor without map lanes."""
+    out than the ego already is, over the steps before the end of the map's lane graph
+    (``Route.map_end_s``: a cropped map says nothing beyond it). Those that fail get their
+    DRIVABLE_AREA column set to 0 (and their total with it) and the first that passes is chosen;
+    when none passes, the least violating one (the table unchanged). Not for the emergency stop or a creep (their own
+    gates decided), nor without map lanes."""
     table = stages.table
     if scene.map.num_lanes == 0 or table.fallback_reason is not None or stages.crept is not None:
         return
@@ -202,22 +204,33 @@ def confirm_on_map(scene: Scene, stages: Stages, config: PlanConfig) -> None:
     ok = (table.gates > 0) & (cands.labels.kind != CandidateKind.EMERGENCY)
     if stages.info is not None:
         ok &= stages.info.conditioned
+    ego_size = scene.fused.sizes[scene.ego_index, :2]
+    tol = config.scoring.drivable_tolerance
+    # the map says nothing past the end of its lane graph (a cropped map): the steps whose box reaches
+    # beyond ``route.map_end_s`` are the route corridor's to judge (the scorer's gate), not the map's
+    on_map = cands.s <= stages.route.map_end_s - 0.5 * stages.route.ego_length  # [C,F]
+
+    def violation(states: np.ndarray, mask: np.ndarray) -> np.ndarray:  # [R,F,6], [R,F] -> [R] [m]
+        corners = drivable_area_compliance(states, ego_size, scene.map, tolerance=tol).corner_violation  # [R,F,4]
+        return np.where(mask[..., None], corners, 0.0).reshape(states.shape[0], -1).max(axis=1)
+
+    # one map query for the chosen candidate and the ego now (its current box repeated over the plan's steps)
+    now = np.broadcast_to(current_plan_state(scene), cands.states.shape[1:])
+    first = violation(np.stack([cands.states[stages.best], now]), np.stack([on_map[stages.best], np.ones_like(on_map[0])]))
+    limit = max(tol, float(first[1]))
+    if first[0] <= limit + 1e-9:
+        return
     order = [i for i in np.lexsort((np.arange(cands.num_candidates), -table.total)).tolist()
              if ok[i] and i != stages.best]
     rows = np.array([stages.best] + order[:MAP_CHECKS - 1])
-    ego_size = scene.fused.sizes[scene.ego_index, :2]
-    tol = config.scoring.drivable_tolerance
-    now = drivable_area_compliance(current_plan_state(scene)[None], ego_size, scene.map, tolerance=tol)  # [1,6]: F=1
-    limit = max(tol, float(now.max_violation))
-    viol = drivable_area_compliance(cands.states[rows], ego_size, scene.map, tolerance=tol).max_violation
+    more = violation(cands.states[rows[1:]], on_map[rows[1:]]) if rows.size > 1 else np.zeros(0)
+    viol = np.concatenate([first[:1], more])
     passing = viol <= limit + 1e-9
-    if passing[0]:
-        return
-    bad = rows[~passing]
-    column = table.table.copy()
-    column[bad, Metric.DRIVABLE_AREA] = 0.0
-    gates = column[:, list(GATE_METRICS)].prod(axis=1)
-    stages.table = dataclasses.replace(table, table=column, gates=gates, total=gates * table.weighted)
+    if passing.any():  # those that leave the map fail the drivable-area gate; else the least violating is kept
+        column = table.table.copy()
+        column[rows[~passing], Metric.DRIVABLE_AREA] = 0.0
+        gates = column[:, list(GATE_METRICS)].prod(axis=1)
+        stages.table = dataclasses.replace(table, table=column, gates=gates, total=gates * table.weighted)
     pick = int(rows[np.flatnonzero(passing)[0]]) if passing.any() else int(rows[np.argmin(viol)])
     log.info("scene %s: candidate %d leaves the map's drivable area by %.2f m (limit %.2f m): candidate %d "
              "instead", scene.scene_id, int(rows[0]), float(viol[0]), limit, pick)

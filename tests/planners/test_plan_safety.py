@@ -12,6 +12,7 @@ from coplan.candidates import CandidateKind
 from coplan.planning.config import CreepConfig
 from coplan.planning.stages import check_drivable, run_stages
 from coplan.types import PlanState, SolverInfo, Trajectory
+from planners.metrics import drivable_area_compliance
 from planners.scoring import Metric
 from predictors.baselines import ConstantVelocity
 
@@ -101,6 +102,40 @@ def test_a_refined_plan_leaving_the_drivable_area_is_rejected(roads):
     out, info = check_drivable(scene, stages, Trajectory(states=states, dt=0.2, t0=scene.timestamp), solved, config)
     assert out is stages.reference and "leaves the drivable area" in info.fallback_reason
     assert info.solver == "osqp" and info.converged
+
+
+def test_a_chosen_candidate_leaving_the_map_is_replaced_before_refinement(roads):
+    from coplan.planning.stages import confirm_on_map
+
+    scene = roads.make_scene(roads.Agent.constant("ego", (0.0, 0.0), 0.0, 8.0))
+    config = coplan.PlanConfig(refine="none")
+    stages = run_stages(scene, None, config, None)
+    best = stages.best
+    assert stages.table.column(Metric.DRIVABLE_AREA)[best] == 1.0
+
+    def drifting(from_x: float):
+        """The chosen candidate, drifting 3 m to the right (off every lane) from x = from_x on."""
+        states = stages.candidates.states.copy()
+        x = states[best, :, PlanState.X]
+        states[best, :, PlanState.Y] -= np.clip((x - from_x) / 5.0, 0.0, 1.0) * 3.0
+        traj = dataclasses.replace(stages.candidates.trajectory, states=states)
+        out = run_stages(scene, None, config, None)
+        out.candidates = dataclasses.replace(out.candidates, trajectory=traj)
+        out.choose(best)
+        return out
+
+    off = drifting(5.0)
+    confirm_on_map(scene, off, config)
+    assert off.best != best and off.table.column(Metric.DRIVABLE_AREA)[best] == 0.0
+    assert off.table.total[best] == 0.0 and off.table.column(Metric.DRIVABLE_AREA)[off.best] == 1.0
+    # past the end of the map's lane graph (x = 240 here) the map says nothing: the route's corridor judges
+    ahead = roads.make_scene(roads.Agent.constant("ego", (205.0, 0.0), 0.0, 8.0))
+    kept = run_stages(ahead, None, config, None)  # runs confirm_on_map
+    best = kept.best
+    assert best == kept.table.best_index  # the scorer's choice stands
+    assert kept.route.map_end_s < kept.candidates.s[best, -1]  # though it runs past the map's end
+    past = drivable_area_compliance(kept.candidates.states[best], ahead.fused.sizes[0, :2], ahead.map)
+    assert past.max_violation > 10.0
 
 
 # ---------------------------------------------------------------------- hysteresis

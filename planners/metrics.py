@@ -56,13 +56,14 @@ metrics, or :func:`interaction_metrics` for collisions and TTC in one pass.
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
 
 from coplan.errors import ShapeError
-from coplan.geometry import box_corners, hold_last_valid, point_segment_distance, points_in_polygon
+from coplan.geometry import box_corners, hold_last_valid, point_segment_distance
 from coplan.route import Route
 from coplan.types import MapData, PlanState, PolygonType, Prediction
 
@@ -934,36 +935,79 @@ def _arc_corner_frenet(route: Route, s_c: np.ndarray, d_c: np.ndarray, heading: 
     return s, d
 
 
+def _pad_polygons(polys: np.ndarray, width: int) -> np.ndarray:
+    """[P,V,2] polygons padded to [P,width,2] by repeating the last vertex (zero-length edges: the
+    even-odd test and the edge distances are unchanged)."""
+    if polys.shape[1] >= width:
+        return polys
+    return np.concatenate([polys, np.repeat(polys[:, -1:], width - polys.shape[1], axis=1)], axis=1)
+
+
+def _inside_any(q: np.ndarray, polys: np.ndarray) -> np.ndarray:
+    """[N] bool: points q [N,2] inside any of the polygons [P,V,2] (even-odd test of
+    ``coplan.geometry.points_in_polygon``, vectorised over the polygons, in chunks of points)."""
+    ref = polys[0, 0]
+    xi, yi = polys[..., 0] - ref[0], polys[..., 1] - ref[1]  # [P,V]
+    xj, yj = np.roll(xi, -1, axis=1), np.roll(yi, -1, axis=1)
+    dy = np.where(yj != yi, yj - yi, 1.0)
+    slope = (xj - xi) / dy
+    out = np.zeros(q.shape[0], dtype=bool)
+    chunk = max(1, 2_000_000 // max(polys.shape[0] * polys.shape[1], 1))
+    for start in range(0, q.shape[0], chunk):
+        x = q[start:start + chunk, 0, None, None] - ref[0]  # [n,1,1]
+        y = q[start:start + chunk, 1, None, None] - ref[1]
+        crossings = ((yi > y) != (yj > y)) & (x < xi + (y - yi) * slope)  # [n,P,V]
+        out[start:start + chunk] = (np.count_nonzero(crossings, axis=-1) & 1).any(axis=-1)
+    return out
+
+
+# Bounding boxes of the last few maps' lane and junction polygons: a planner checks plans against the same
+# map at every step. Keyed by id() and checked with a weak reference (a reused id of a dead map never hits).
+_BOX_CACHE: dict[int, tuple] = {}
+_BOX_CACHE_SIZE = 8
+
+
+def _map_boxes(map_data: MapData, junction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(lane lo [L,2], lane hi [L,2], junction lo [J,2], junction hi [J,2]) bounding boxes [m], cached per map."""
+    hit = _BOX_CACHE.get(id(map_data))
+    if hit is not None and hit[0]() is map_data:
+        return hit[1]
+    lane_lo = np.minimum(map_data.lane_left.min(axis=1), map_data.lane_right.min(axis=1))
+    lane_hi = np.maximum(map_data.lane_left.max(axis=1), map_data.lane_right.max(axis=1))
+    j_polys = map_data.polygons[junction]
+    boxes = (lane_lo, lane_hi, j_polys.min(axis=1), j_polys.max(axis=1))
+    if len(_BOX_CACHE) >= _BOX_CACHE_SIZE:
+        _BOX_CACHE.pop(next(iter(_BOX_CACHE)))
+    _BOX_CACHE[id(map_data)] = (weakref.ref(map_data), boxes)
+    return boxes
+
+
 def _map_corner_violation(map_data: MapData, corners: np.ndarray) -> np.ndarray:
     """Distance [m] of each corner [...,2] outside every lane segment polygon and junction polygon."""
     shape = corners.shape[:-1]
     q = corners.reshape(-1, 2)
     out = np.full(q.shape[0], np.inf)
-    junction = map_data.polygon_type == PolygonType.JUNCTION
-    if map_data.num_lanes == 0 and not junction.any():
+    junction = np.flatnonzero(map_data.polygon_type == PolygonType.JUNCTION)
+    if (map_data.num_lanes == 0 and junction.size == 0) or q.shape[0] == 0:
         return out.reshape(shape)
     lo, hi = q.min(axis=0) - 1.0, q.max(axis=0) + 1.0
     # only the polygons whose bounding box meets the points' (one vectorised test, not one per polygon)
-    lane_lo = np.minimum(map_data.lane_left.min(axis=1), map_data.lane_right.min(axis=1))
-    lane_hi = np.maximum(map_data.lane_left.max(axis=1), map_data.lane_right.max(axis=1))
+    lane_lo, lane_hi, j_lo, j_hi = _map_boxes(map_data, junction)
     lane_near = np.flatnonzero(np.all(lane_hi >= lo, axis=1) & np.all(lane_lo <= hi, axis=1))
-    junction_near = np.flatnonzero(junction & np.all(map_data.polygons.max(axis=1) >= lo, axis=1)
-                                   & np.all(map_data.polygons.min(axis=1) <= hi, axis=1))
-    near = [np.concatenate([map_data.lane_left[i], map_data.lane_right[i, ::-1]]) for i in lane_near.tolist()] \
-        + [map_data.polygons[i] for i in junction_near.tolist()]
-    polys = near or [np.concatenate([map_data.lane_left[i], map_data.lane_right[i, ::-1]])
-                     for i in range(map_data.num_lanes)] + list(map_data.polygons[junction])
-    inside = np.zeros(q.shape[0], dtype=bool)
-    for poly in near:
-        inside |= points_in_polygon(q, poly)
+    j_polys = map_data.polygons[junction]
+    junction_near = np.flatnonzero(np.all(j_hi >= lo, axis=1) & np.all(j_lo <= hi, axis=1))
+    if lane_near.size + junction_near.size == 0:  # far from everything: the distance to every polygon
+        lane_near, junction_near = np.arange(map_data.num_lanes), np.arange(junction.size)
+    lanes = np.concatenate([map_data.lane_left[lane_near], map_data.lane_right[lane_near, ::-1]], axis=1)  # [L,2W,2]
+    near = j_polys[junction_near]
+    width = max(lanes.shape[1], near.shape[1])
+    polys = np.concatenate([_pad_polygons(lanes, width), _pad_polygons(near, width)])  # [P,V,2]
+    inside = _inside_any(q, polys)
     out[inside] = 0.0
     rest = ~inside
     if rest.any():
-        outlines = [np.concatenate([p, p[:1]], axis=0) for p in near] or \
-                   [np.concatenate([p, p[:1]], axis=0) for p in polys]
-        width = max(o.shape[0] for o in outlines)
-        padded = np.stack([np.concatenate([o, np.repeat(o[-1:], width - o.shape[0], axis=0)]) for o in outlines])
-        out[rest] = point_segment_distance(q[rest], padded).min(axis=1)
+        outlines = np.concatenate([polys, polys[:, :1]], axis=1)  # closed
+        out[rest] = point_segment_distance(q[rest], outlines).min(axis=1)
     return out.reshape(shape)
 
 

@@ -286,7 +286,13 @@ def test_refined_plans_stay_near_their_candidates_heading_in_a_closed_loop_turn(
     from coplan.sim.closed_loop import EgoDriver, make_scenarios, run_episode
     from coplan.data.v2x import V2XLinkConfig
 
+    from coplan.planning.stages import reset_refiners
+
     cfg = coplan.PlanConfig()
+    # a fresh episode starts from fresh planner state (issue 14): otherwise the QP's workspace is whatever
+    # the tests before this one left, and the jump measured here moved with it (0.22-0.39 rad, where the
+    # ego pulls away from a stop in this turn)
+    reset_refiners()
     jumps = []
 
     def planner(sc, goal):

@@ -56,6 +56,13 @@ log = logging.getLogger(__name__)
 _REFINERS: dict[tuple, object] = {}
 
 
+def reset_refiners() -> None:
+    """Forget every cached refiner (its OSQP workspaces, their warm starts and adapted step sizes): the
+    next ``plan`` call starts from fresh planner state, as a new episode should (a refiner's ``reset``
+    zeroes the warm start only)."""
+    _REFINERS.clear()
+
+
 def refiner_for(config: PlanConfig, kind: str | None = None):
     """The refiner of ``config`` (``kind``: "osqp", "casadi" or "osqp-differentiable"), one per
     (kind, refiner config) per process, so that warm starts carry across calls."""

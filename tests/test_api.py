@@ -285,7 +285,6 @@ def test_refined_plans_stay_near_their_candidates_heading_in_a_closed_loop_turn(
     pytest.importorskip("libsumo")
     from coplan.sim.closed_loop import EgoDriver, make_scenarios, run_episode
     from coplan.data.v2x import V2XLinkConfig
-
     from coplan.planning.stages import reset_refiners
 
     cfg = coplan.PlanConfig()

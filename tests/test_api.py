@@ -257,8 +257,13 @@ def test_refined_plan_keeps_the_stop_of_a_stopping_candidate_in_the_demo_scene(r
     from coplan.candidates import LatticeConfig
     from coplan.resources import demo_scene
 
+    from planners.scoring import ScoringConfig
+
     scene = demo_scene()
-    cfg = coplan.PlanConfig(refine=refine, lattice=LatticeConfig(terminal_speeds=(0.0,)))
+    # the plain predicted-mode gate (following=None) keeps the choice this test was written for: with the
+    # following rule a stop 3 m closer to the lead wins, and its refinement reaches the same rest point
+    cfg = coplan.PlanConfig(refine=refine, lattice=LatticeConfig(terminal_speeds=(0.0,)),
+                            scoring=ScoringConfig(following=None))
     result = coplan.plan(scene, config=cfg)
     i = result.chosen_index
     cand = result.candidates.states[i]
@@ -280,8 +285,13 @@ def test_refined_plans_stay_near_their_candidates_heading_in_a_closed_loop_turn(
     pytest.importorskip("libsumo")
     from coplan.sim.closed_loop import EgoDriver, make_scenarios, run_episode
     from coplan.data.v2x import V2XLinkConfig
+    from coplan.planning.stages import reset_refiners
 
     cfg = coplan.PlanConfig()
+    # a fresh episode starts from fresh planner state (issue 14): otherwise the QP's workspace is whatever
+    # the tests before this one left, and the jump measured here moved with it (0.22-0.39 rad, where the
+    # ego pulls away from a stop in this turn)
+    reset_refiners()
     jumps = []
 
     def planner(sc, goal):

@@ -288,18 +288,35 @@ def speed(args) -> dict:
     out["encode_shared"] = {"p50_ms": float(np.median(shared_ms)), "p95_ms": float(np.percentile(shared_ms, 95))}
     print(f"  shared part (graph, encoders, candidate-independent fusion), once per scene: "
           f"p50 {np.median(shared_ms):.1f} ms")
-    for refine in (True, False):
-        predictor.refine = refine
-        for c in (1, 8, 32):
+    # The planner's path: the draft of every candidate (no refinement CNN), then the 3 best in full.
+    # A fresh Scene object per call, so the predictor's last-scene encoding is not reused.
+    import dataclasses as _dc
+
+    def fresh():
+        return _dc.replace(sample.scene)
+
+    decode_draft = {}
+    for kind in ("draft", "full"):
+        for c in (1, 8, 32, 64, 127, 241):
             plans = np.repeat(go[None], c, axis=0)
-            total = timed(lambda: predictor.predict(sample.scene, plans))
-            decode = timed(lambda: predictor.decode_conditioned(shared, plans))
-            out[f"C{c}_refine{refine}"] = {"p50_ms": float(np.median(total)), "p95_ms": float(np.percentile(total, 95)),
-                                           "decode_p50_ms": float(np.median(decode))}
-            print(f"  conditioned prediction C={c:<3} refine={refine!s:<5}: p50 {np.median(total):.1f} ms, "
-                  f"p95 {np.percentile(total, 95):.1f} ms (of which per-candidate decoding p50 "
-                  f"{np.median(decode):.1f} ms)")
-    predictor.refine = True
+            call = predictor.predict_draft if kind == "draft" else predictor.predict
+            total = timed(lambda: call(fresh(), plans))
+            decode = timed(lambda: predictor.decode_conditioned(shared, plans, refine=kind == "full"))
+            if kind == "draft":
+                decode_draft[c] = float(np.median(decode))
+            out[f"C{c}_{kind}"] = {"p50_ms": float(np.median(total)), "p95_ms": float(np.percentile(total, 95)),
+                                   "decode_p50_ms": float(np.median(decode))}
+            print(f"  conditioned prediction C={c:<3} {kind:<5}: p50 {np.median(total):7.1f} ms, p95 "
+                  f"{np.percentile(total, 95):7.1f} ms (of which per-candidate decoding p50 {np.median(decode):7.1f} ms)")
+    best3 = np.repeat(go[None], 3, axis=0)
+    planner = timed(lambda: (lambda sc: (predictor.predict_draft(sc, np.repeat(go[None], 32, axis=0)),
+                                         predictor.predict(sc, best3)))(fresh()))
+    out["planner_C32"] = {"p50_ms": float(np.median(planner)), "p95_ms": float(np.percentile(planner, 95))}
+    print(f"  the planner's conditioned prediction at C=32 (draft of 32, then the 3 best in full): p50 "
+          f"{np.median(planner):.1f} ms, p95 {np.percentile(planner, 95):.1f} ms")
+    exponent = float(np.log(decode_draft[127] / decode_draft[32]) / np.log(127 / 32))
+    out["draft_decode_exponent_32_127"] = exponent
+    print(f"  draft decoding time ~ C^{exponent:.2f} between C=32 and C=127")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
     out["peak_rss_mib_inference"] = peak
     print(f"  peak resident memory of this process after inference: {peak:.0f} MiB")

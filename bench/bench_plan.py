@@ -37,7 +37,11 @@ import numpy as np
 
 from coplan.cli import add_threads_option, set_threads
 
-STAGES = ("validate", "route", "candidates", "safety", "prediction", "scoring", "map_check", "refinement")
+STAGES = ("validate", "route", "candidates", "safety", "prediction", "scoring", "prediction_best", "map_check",
+          "refinement")
+# Co-MTP rows besides the default (every candidate drafted, the 3 best in full): every candidate in full, and
+# two-stage scoring (the prior ranks, Co-MTP conditions on the 16 best)
+COMTP_WAYS = {"": {}, "+full": dict(refined_candidates=0), "+2stage16": dict(conditioned_candidates=16)}
 
 
 def load_average() -> str:
@@ -201,25 +205,30 @@ def main() -> None:
     print("  osqp / casadi: warm-started from the previous call's solution (same scene, same route); *-cold: the "
           "warm start is reset before each call\n  (OSQP: zero primal and duals; ipopt: from the reference), "
           "as after a jump to another scene")
-    print(f"  {'predictor':<14s} {'C':>4s} {'refine':<11s} {'n':>3s} {'p50':>8s} {'p95':>8s} {'cpu':>8s}{head}"
+    print("  Co-MTP osqp rows: every candidate drafted and the 3 best predicted in full (the default); +full: every "
+          "candidate in full; +2stage16: the prior ranks, Co-MTP conditions on the 16 best and the emergency stop")
+    print(f"  {'predictor':<14s} {'C':>4s} {'refine':<17s} {'n':>3s} {'p50':>8s} {'p95':>8s} {'cpu':>8s}{head}"
           f" {'iters':>6s} {'fallb':>5s}")
     results = {}
     for pname, predictor, calls in predictors:
+        cv = pname == "const-vel K=6"
         for lname, lattice in lattices:
             for refine in ("none", "osqp", "osqp-nolayer", "osqp-cold", "casadi", "casadi-cold"):
-                if refine.endswith("cold") and pname != "const-vel K=6":
+                if refine.endswith("cold") and not cv:
                     continue
                 if lname == "default" and refine not in ("osqp", "osqp-nolayer"):
                     continue
-                config = coplan.PlanConfig(lattice=lattice, refine=refine.split("-")[0])
-                if refine.endswith("nolayer"):
-                    config = dataclasses.replace(config, safety=SafetyConfig.off(), creep=CreepConfig(enabled=False),
-                                                 scoring=ScoringConfig(following=None))
-                r = run_config(scene, predictor, config, calls, cold=refine.endswith("cold"))
-                results[(pname, lname, refine)] = r
-                cols = "".join(f"{r['stages'][k]:11.2f}" for k in STAGES)
-                print(f"  {pname:<14s} {r['C']:>4d} {refine:<11s} {r['calls']:>3d} {r['p50']:8.1f} {r['p95']:8.1f} "
-                      f"{r['cpu']:8.1f}{cols} {r['iters']:>6d} {r['fallbacks']:>5d}", flush=True)
+                for way, extra in ({"": {}} if cv or refine != "osqp" else COMTP_WAYS).items():
+                    config = coplan.PlanConfig(lattice=lattice, refine=refine.split("-")[0], **extra)
+                    if refine.endswith("nolayer"):
+                        config = dataclasses.replace(config, safety=SafetyConfig.off(),
+                                                     creep=CreepConfig(enabled=False),
+                                                     scoring=ScoringConfig(following=None))
+                    r = run_config(scene, predictor, config, calls, cold=refine.endswith("cold"))
+                    results[(pname, lname, refine + way)] = r
+                    cols = "".join(f"{r['stages'][k]:11.2f}" for k in STAGES)
+                    print(f"  {pname:<14s} {r['C']:>4d} {refine + way:<17s} {r['calls']:>3d} {r['p50']:8.1f} "
+                          f"{r['p95']:8.1f} {r['cpu']:8.1f}{cols} {r['iters']:>6d} {r['fallbacks']:>5d}", flush=True)
     print(f"  ({load_average()})")
 
     d = differentiable_timing(scene, coplan.PlanConfig(lattice=LatticeConfig.compact()), max(5, args.calls // 3))
@@ -231,6 +240,11 @@ def main() -> None:
 
     print("\n  targets (informative, never asserted):")
     rows = [("plan() p50, C=32, osqp, Co-MTP small", ("Co-MTP small", "compact", "osqp"), "p50", 60.0),
+            ("plan() p50, C=127, osqp, Co-MTP small", ("Co-MTP small", "standard", "osqp"), "p50", 150.0),
+            ("plan() p50, C=127, osqp, Co-MTP small, two-stage 16", ("Co-MTP small", "standard", "osqp+2stage16"),
+             "p50", 150.0),
+            ("prediction stages p50, default lattice, Co-MTP small", ("Co-MTP small", "default", "osqp"), "predict",
+             250.0),
             ("osqp refinement stage p50, C=32, const-vel", ("const-vel K=6", "compact", "osqp"), "refinement", 2.0),
             ("osqp-cold refinement stage p50, C=32, const-vel", ("const-vel K=6", "compact", "osqp-cold"),
              "refinement", 2.0),
@@ -243,13 +257,20 @@ def main() -> None:
         if key not in results:
             continue
         r = results[key]
-        value = r["p50"] if what == "p50" else r["stages"][what]
+        if what == "predict":
+            value = r["stages"]["prediction"] + np.nan_to_num(r["stages"]["prediction_best"])
+        else:
+            value = r["p50"] if what == "p50" else r["stages"][what]
         verdict = "" if target is None else f"target <= {target:g} ms: {'met' if value <= target else 'NOT met'}"
         print(f"    {label:<50s} {value:8.2f} ms  {verdict}")
     if ("Co-MTP small", "compact", "osqp") in results:
         r = results[("Co-MTP small", "compact", "osqp")]
-        print(f"    of which Co-MTP prediction {r['stages']['prediction']:.1f} ms; the rest of plan() "
-              f"{r['p50'] - r['stages']['prediction']:.1f} ms")
+        predict = r["stages"]["prediction"] + np.nan_to_num(r["stages"]["prediction_best"])
+        print(f"    of which Co-MTP prediction {predict:.1f} ms (draft {r['stages']['prediction']:.1f}, the best "
+              f"{np.nan_to_num(r['stages']['prediction_best']):.1f}); the rest of plan() {r['p50'] - predict:.1f} ms")
+        ratio = r["p50"] / results[("const-vel K=6", "compact", "osqp")]["p50"]
+        print(f"    plan() C=32 osqp, Co-MTP / constant velocity in this run: {ratio:.1f}x  target <= 5x: "
+              f"{'met' if ratio <= 5 else 'NOT met'}")
     print("\n  the safety layer's added time per call (osqp minus osqp-nolayer, wall p50 / p95 [ms]):")
     for pname, _, _ in predictors:
         for lname, _ in lattices:

@@ -106,7 +106,7 @@ VARIANTS: dict[str, tuple[AgentView, bool, bool, bool]] = {
 PLAN_FUSIONS = ("graph", "decoder")
 # Fields added after checkpoint format 1 with the value every older config implicitly had: the
 # fingerprint leaves them out at that value, so checkpoints saved before them still verify.
-_IMPLICIT_BEFORE_FIELD = {"plan_fusion": "graph"}
+_IMPLICIT_BEFORE_FIELD = {"plan_fusion": "graph", "plan_patch": 1}
 VARIANT_ALIASES = {"co_mtp": "full", "comtp": "full", "infrastructure_only": "infra_only"}
 
 
@@ -141,6 +141,8 @@ class CoMTPConfig:
                                     tokens the decoder's mode queries cross-attend to; the CTCA
                                     layers run once for all candidates and only targets the plan
                                     passes near (the plan2agent gate) are decoded per candidate
+        plan_patch        plan_fusion="decoder": p consecutive plan states make one token, so a
+                          candidate is F/p tokens (5: five 1 s patches of 5 states each)
     Loss:
         cls_weight, reg_weight  0.1 and 10 (paper)
         wta_metric        how the winner mode is picked on the last stage: "smooth_l1" (the
@@ -167,6 +169,7 @@ class CoMTPConfig:
     use_agent2lane: bool = False
     use_lights: bool = True
     plan_fusion: str = "graph"
+    plan_patch: int = 1
     cls_weight: float = 0.1
     reg_weight: float = 10.0
     wta_metric: str = "smooth_l1"
@@ -192,6 +195,10 @@ class CoMTPConfig:
             raise ConfigError(f"wta_metric must be 'smooth_l1', 'ade' or 'fde', got {self.wta_metric!r}")
         if self.plan_fusion not in PLAN_FUSIONS:
             raise ConfigError(f"plan_fusion must be one of {PLAN_FUSIONS}, got {self.plan_fusion!r}")
+        if (not isinstance(self.plan_patch, int) or isinstance(self.plan_patch, bool) or self.plan_patch < 1
+                or self.future_steps % self.plan_patch):
+            raise ConfigError(f"plan_patch must be an int >= 1 that divides future_steps={self.future_steps}, "
+                              f"got {self.plan_patch!r}")
         if not isinstance(self.agent_view, AgentView):
             object.__setattr__(self, "agent_view", AgentView(self.agent_view))
         object.__setattr__(self, "refine_dilations", tuple(int(d) for d in self.refine_dilations))
@@ -214,6 +221,11 @@ class CoMTPConfig:
         """The ego plan is read by the decoder (``plan_fusion="decoder"``), not a graph node."""
         return self.use_ego_plan and self.plan_fusion == "decoder"
 
+    @property
+    def plan_tokens(self) -> int:
+        """Decoder tokens per candidate plan: ``future_steps / plan_patch`` (small preset: 25 / 5 = 5)."""
+        return self.future_steps // self.plan_patch
+
     # ------------------------------------------------------------------------ presets
     @classmethod
     def small(cls, **overrides) -> "CoMTPConfig":
@@ -223,8 +235,8 @@ class CoMTPConfig:
         The in-edges dominate the cost on SUMO intersections (~36 agents and ~270 lane segments
         per scene): 32 -> 16 halves a training step (2.25 -> 1.14 s for 16 four-way scenes on one
         core), and the 16 nearest sources of each type still cover a vehicle's surroundings.
-        ``plan_fusion="decoder"``: a planner conditions on tens of candidates per call, and with
-        the plan in the graph each one reruns the agents' CTCA layers.
+        ``plan_fusion="decoder"``: a planner conditions on tens to hundreds of candidates per call, and
+        with the plan in the graph each one reruns the agents' CTCA layers.
         """
         return dataclasses.replace(cls(graph=GraphConfig(max_in_edges=16), plan_fusion="decoder"), **overrides)
 

@@ -72,7 +72,10 @@ map are fine (edge sets of width 0).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from enum import Enum, IntEnum
 from typing import Sequence
@@ -82,7 +85,7 @@ import torch
 
 from coplan.errors import ShapeError
 from coplan.geometry import hold_last_valid, to_local
-from coplan.types import (AgentState, AgentType, LightColor, PlanState, PolygonType, Prediction, Provenance,
+from coplan.types import (AgentState, AgentType, LightColor, MapData, PlanState, PolygonType, Prediction, Provenance,
                           Scene, Trajectory)
 from predictors.comtp.config import AgentView, CoMTPConfig, GraphConfig
 
@@ -736,6 +739,87 @@ def _others_future_nodes(scene: Scene, others: OthersFuture | Prediction | None,
     return x, pose, rows.astype(np.int64), start, xy
 
 
+@dataclass(frozen=True)
+class _MapPart:
+    """The map-only arrays of a scene part (a function of the map and ``max_in_edges`` only)."""
+
+    x_lane: np.ndarray  # [L,W,6] centre, left - centre, right - centre in each lane's frame
+    attr_lane: np.ndarray  # [L,4] int64
+    pose_lane: np.ndarray  # [L,3]
+    x_polygon: np.ndarray  # [P,W,2] in each polygon's frame
+    pose_polygon: np.ndarray  # [P,3]
+    closed: np.ndarray  # [P] bool: a crosswalk or junction (not a stop line)
+    ring: np.ndarray  # [P,W+1,2] the outline, closed for closed polygons
+    lane2lane: tuple  # (src [L,m], mask [L,m], r [L,m,4], kind [L,m])
+
+
+_MAP_PARTS: "OrderedDict[bytes, _MapPart]" = OrderedDict()
+_MAP_PARTS_KEPT = 16  # a planner replans on the same map crop: its map part is built once
+_MAP_PARTS_LOCK = threading.Lock()
+
+
+def _map_key(m: MapData, k: int) -> bytes:
+    """Digest of every map array a map part reads, and the edge cap."""
+    h = hashlib.blake2b(digest_size=16)
+    for arr in (m.lane_segments, m.lane_left, m.lane_right, m.lane_type, m.turn_direction, m.is_intersection,
+                m.has_traffic_control, m.lane_edges, m.lane_edge_type, m.polygons, m.polygon_type):
+        a = np.ascontiguousarray(arr)
+        h.update(str((a.dtype.str, a.shape)).encode())
+        h.update(a.data)
+    h.update(str(k).encode())
+    return h.digest()
+
+
+def _map_part(m: MapData, k: int) -> _MapPart:
+    """Lanes and polygons in their own frames and the lane graph's edges (at most ``k`` per lane),
+    computed once per map content (``_MAP_PARTS``)."""
+    key = _map_key(m, k)
+    with _MAP_PARTS_LOCK:
+        hit = _MAP_PARTS.get(key)
+        if hit is not None:
+            _MAP_PARTS.move_to_end(key)
+            return hit
+    w = m.lane_segments.shape[1]
+    l_pose = _element_frames(m.lane_segments, "middle")
+    if m.num_lanes:
+        centre, left, right = to_local(np.stack([m.lane_segments, m.lane_left, m.lane_right]),
+                                       l_pose[None, :, None, :2], l_pose[None, :, None, 2])
+        x_lane = np.concatenate([centre, left - centre, right - centre], axis=-1).astype(np.float32)
+    else:
+        x_lane = np.zeros((0, w, LANE_FEATURES), np.float32)
+    attr_lane = np.stack([m.lane_type, m.turn_direction, m.is_intersection, m.has_traffic_control], -1).astype(np.int64)
+    p_pose = _element_frames(m.polygons, "mean")
+    x_poly = (to_local(m.polygons, p_pose[:, None, :2], p_pose[:, None, 2]) if m.num_polygons
+              else np.zeros((0, m.polygons.shape[1], 2))).astype(np.float32)
+    closed = m.polygon_type != PolygonType.STOP_LINE
+    ring = np.concatenate([m.polygons, np.where(closed[:, None, None], m.polygons[:, :1], m.polygons[:, -1:])], 1) \
+        if m.num_polygons else np.zeros((0, m.polygons.shape[1] + 1, 2))
+    # lane graph: dst lane receives from src lane; kind = LaneRelation ("dst is r of src")
+    nl = m.num_lanes
+    if nl and m.lane_edges.shape[0]:
+        allowed = np.zeros((nl, nl), bool)
+        kind = np.zeros((nl, nl), np.int64)
+        src_l, dst_l = m.lane_edges[:, 0].astype(np.int64), m.lane_edges[:, 1].astype(np.int64)
+        allowed[dst_l, src_l] = True
+        kind[dst_l, src_l] = m.lane_edge_type
+        np.fill_diagonal(allowed, False)
+        d_ll = np.hypot(l_pose[:, None, 0] - l_pose[None, :, 0], l_pose[:, None, 1] - l_pose[None, :, 1])
+        idx, mask = _topk(d_ll, allowed, k)
+        r = _relative(l_pose[idx], l_pose) if idx.shape[1] else np.zeros(idx.shape + (REL_FEATURES,), np.float32)
+        lane2lane = (idx, mask, r * mask[..., None], np.take_along_axis(kind, idx, 1) * mask)
+    else:
+        lane2lane = (np.zeros((nl, 0), np.int64), np.zeros((nl, 0), bool),
+                     np.zeros((nl, 0, REL_FEATURES), np.float32), np.zeros((nl, 0), np.int64))
+    part = _MapPart(x_lane, attr_lane, l_pose, x_poly, p_pose, closed, ring, lane2lane)
+    for a in (x_lane, attr_lane, l_pose, x_poly, p_pose, closed, ring, *lane2lane):
+        a.flags.writeable = False  # shared between graphs: never written
+    with _MAP_PARTS_LOCK:
+        _MAP_PARTS[key] = part
+        while len(_MAP_PARTS) > _MAP_PARTS_KEPT:
+            _MAP_PARTS.popitem(last=False)
+    return part
+
+
 def _scene_part(scene: Scene, cfg: CoMTPConfig, others: OthersFuture | Prediction | None,
                 targets: np.ndarray | None) -> _ScenePart:
     g, t_steps = cfg.graph, cfg.history_steps
@@ -795,19 +879,9 @@ def _scene_part(scene: Scene, cfg: CoMTPConfig, others: OthersFuture | Predictio
     else:
         x_infra, i_pose, i_obs = np.zeros((0, t_steps, AGENT_FEATURES), np.float32), np.zeros((0, 3)), np.zeros(0, bool)
 
-    # --- lanes and polygons in their own frames
-    w = m.lane_segments.shape[1]
-    l_pose = _element_frames(m.lane_segments, "middle")
-    if m.num_lanes:
-        centre, left, right = to_local(np.stack([m.lane_segments, m.lane_left, m.lane_right]),
-                                       l_pose[None, :, None, :2], l_pose[None, :, None, 2])
-        x_lane = np.concatenate([centre, left - centre, right - centre], axis=-1).astype(np.float32)
-    else:
-        x_lane = np.zeros((0, w, LANE_FEATURES), np.float32)
-    attr_lane = np.stack([m.lane_type, m.turn_direction, m.is_intersection, m.has_traffic_control], -1).astype(np.int64)
-    p_pose = _element_frames(m.polygons, "mean")
-    x_poly = (to_local(m.polygons, p_pose[:, None, :2], p_pose[:, None, 2]) if m.num_polygons
-              else np.zeros((0, m.polygons.shape[1], 2))).astype(np.float32)
+    # --- lanes and polygons in their own frames, the lane graph (map-only: once per map content)
+    mp = _map_part(m, g.max_in_edges)
+    x_lane, attr_lane, l_pose, x_poly, p_pose = mp.x_lane, mp.attr_lane, mp.pose_lane, mp.x_polygon, mp.pose_polygon
 
     # --- traffic lights, attached to every segment of the lane they control
     tl = scene.traffic_lights
@@ -845,11 +919,9 @@ def _scene_part(scene: Scene, cfg: CoMTPConfig, others: OthersFuture | Predictio
     edges["infra2agent"] = agent_edges(d_ia, i_obs, i_pose)
     d_la = _segment_distance(xy_a, m.lane_segments)
     edges["lane2agent"] = agent_edges(d_la, np.ones(m.num_lanes, bool), l_pose, g.lane_gate)
-    closed = m.polygon_type != PolygonType.STOP_LINE
     if m.num_polygons:
-        ring = np.concatenate([m.polygons, np.where(closed[:, None, None], m.polygons[:, :1], m.polygons[:, -1:])], 1)
-        d_pa = _segment_distance(xy_a, ring)
-        inside = _inside_polygons(xy_a, m.polygons) & closed[None, :]
+        d_pa = _segment_distance(xy_a, mp.ring)
+        inside = _inside_polygons(xy_a, m.polygons) & mp.closed[None, :]
         d_pa = np.where(inside, 0.0, d_pa)
     else:
         d_pa = np.zeros((a, 0))
@@ -857,22 +929,7 @@ def _scene_part(scene: Scene, cfg: CoMTPConfig, others: OthersFuture | Predictio
     d_fa = _path_distance(xy_a, f_start, f_path)
     edges["future2agent"] = agent_edges(d_fa, np.ones(len(f_rows), bool), f_pose)
 
-    # lane graph: dst lane receives from src lane; kind = LaneRelation ("dst is r of src")
-    nl = m.num_lanes
-    if nl and m.lane_edges.shape[0]:
-        allowed = np.zeros((nl, nl), bool)
-        kind = np.zeros((nl, nl), np.int64)
-        src_l, dst_l = m.lane_edges[:, 0].astype(np.int64), m.lane_edges[:, 1].astype(np.int64)
-        allowed[dst_l, src_l] = True
-        kind[dst_l, src_l] = m.lane_edge_type
-        np.fill_diagonal(allowed, False)
-        d_ll = np.hypot(l_pose[:, None, 0] - l_pose[None, :, 0], l_pose[:, None, 1] - l_pose[None, :, 1])
-        idx, mask = _topk(d_ll, allowed, k)
-        r = _relative(l_pose[idx], l_pose) if idx.shape[1] else np.zeros(idx.shape + (REL_FEATURES,), np.float32)
-        edges["lane2lane"] = (idx, mask, r * mask[..., None], np.take_along_axis(kind, idx, 1) * mask)
-    else:
-        edges["lane2lane"] = (np.zeros((nl, 0), np.int64), np.zeros((nl, 0), bool),
-                              np.zeros((nl, 0, REL_FEATURES), np.float32), np.zeros((nl, 0), np.int64))
+    edges["lane2lane"] = mp.lane2lane
     if cfg.use_agent2lane:
         allowed = observed[None, :] & (d_la.T <= gate[None, :] + g.lane_gate)
         idx, mask = _topk(d_la.T, allowed, k)

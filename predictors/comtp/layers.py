@@ -202,16 +202,15 @@ class AttentionBlock(nn.Module):
     forward(x [*G,N,Q,D], groups as ``MultiHeadEdgeAttention``; None = self-attention over x
     with ``self_mask`` [*G,N,Q]) -> [*G,N,Q,D]. ``cross=True`` (cross-attention over edges):
     the keys get their own LayerNorm and the attention a null key/value; ``cross=False``: a
-    self-attention block (temporal encoders, mode attention). ``ffn=False``: the attention and
-    its residual only.
+    self-attention block (temporal encoders, mode attention).
     """
 
-    def __init__(self, dim: int, heads: int, dropout: float = 0.0, cross: bool = True, ffn: bool = True):
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0, cross: bool = True):
         super().__init__()
         self.norm_q = nn.LayerNorm(dim)
         self.norm_kv = nn.LayerNorm(dim) if cross else None
         self.attn = MultiHeadEdgeAttention(dim, heads, dropout, null_kv=cross)
-        self.ffn = FeedForward(dim, dropout=dropout) if ffn else None
+        self.ffn = FeedForward(dim, dropout=dropout)
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor, groups=None, self_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -221,4 +220,4 @@ class AttentionBlock(nn.Module):
         else:
             groups = [(self.norm_kv(kv), m) for kv, m in groups]
         x = x + self.drop(self.attn(h, groups))
-        return x if self.ffn is None else x + self.ffn(x)
+        return x + self.ffn(x)

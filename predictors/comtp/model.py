@@ -15,9 +15,10 @@ Wiring (each step a few lines in ``encode_shared`` / ``decode_conditioned``):
 4. ``CTCAFusion.fuse_conditioned``: the layers for the agents (candidate axis C);
 5. ``MultimodalDecoder`` on the target agents.
 
-With ``plan_fusion="decoder"`` (the small preset) steps 3-4 go: ``encode_shared`` runs every
-CTCA layer, the agents included, once; ``decode_conditioned`` turns each candidate's states
-into tokens in each target's frame and decodes, C times, only the targets the plan passes near.
+With ``plan_fusion="decoder"`` steps 3-4 go: ``encode_shared`` runs every CTCA layer, the agents
+included, once; ``decode_conditioned`` turns each candidate's states into tokens in each target's
+frame (``plan_patch`` consecutive states per token) and decodes, C times, only the targets the
+plan passes near.
 
 Outputs are in each target's agent frame; ``predictors.comtp.predictor`` converts them.
 """
@@ -168,8 +169,8 @@ class CoMTPModel(nn.Module):
                                          config.refine_stages, config.refine_channels, config.refine_dilations,
                                          config.dropout)
         if self.config.plan_in_decoder:
-            self.plan_token = MLP(PLAN_TOKEN_FEATURES, d, d)
-            self.plan_time = nn.Parameter(torch.randn(config.future_steps, d) * 0.1)
+            self.plan_token = MLP(PLAN_TOKEN_FEATURES * config.plan_patch, d, d)
+            self.plan_time = nn.Parameter(torch.randn(config.plan_tokens, d) * 0.1)
 
     # ------------------------------------------------------------------ helpers
     def _edge_state(self, name: str, edges: EdgeSet, src: torch.Tensor) -> EdgeState:
@@ -259,7 +260,7 @@ class CoMTPModel(nn.Module):
 
     def _decode_plan_tokens(self, shared: SharedEncoding, plan: PlanInputs | None, refine: bool) -> CoMTPOutput:
         """``plan_fusion="decoder"``: the fused agents are candidate-independent; the decoder of each
-        target the plan passes near also cross-attends to the plan's F states in its frame.
+        target the plan passes near also cross-attends to the plan's tokens in its frame.
 
         With C > 1 candidates only those targets (the plan2agent gate under some candidate) are
         decoded C times; the others once (their plan tokens would all be masked: same result).
@@ -275,7 +276,7 @@ class CoMTPModel(nn.Module):
             stages, logits = self.decoder(node, node0, into, hist_xy, hist_valid, refine)
             return _output(stages, logits, tgt, 1)
         c = plan.num_candidates
-        tokens, mask = self._plan_tokens(plan, graph, tgt)  # [C,N_t,F,D], [C,N_t,F]
+        tokens, mask = self._plan_tokens(plan, graph, tgt)  # [C,N_t,P,D], [C,N_t,P]
         if c == 1:
             stages, logits = self.decoder(node, node0, into, hist_xy, hist_valid, refine, plan=(tokens, mask))
             return _output(stages, logits, tgt, 1)
@@ -297,10 +298,11 @@ class CoMTPModel(nn.Module):
         return _output(stages, logits, tgt, c)
 
     def _plan_tokens(self, plan: PlanInputs, graph: GraphBatch, tgt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The C plans' states in each target's frame as decoder tokens.
+        """The C plans' states in each target's frame as decoder tokens, p = ``plan_patch`` states each.
 
-        Returns tokens [C,N_t,F,D] and mask [C,N_t,F] (valid step of a present plan whose path
-        passes within the target's gate, i.e. the plan2agent edge exists).
+        Returns tokens [C,N_t,P,D] and mask [C,N_t,P], P = F/p (a patch with a valid step of a
+        present plan whose path passes within the target's gate, i.e. the plan2agent edge exists).
+        Invalid steps inside a patch enter as zeros.
         """
         xp = plan.x_plan[:, graph.batch_agent[tgt]]  # [C,N_t,F,7] in the ego frame
         r = plan.plan2agent.r[:, tgt, 0]  # [C,N_t,4] ego frame in the target frame
@@ -317,7 +319,11 @@ class CoMTPModel(nn.Module):
         dist = torch.sqrt(px * px + py * py + 1e-6)  # not hypot: its gradient at 0 (masked rows) is NaN
         feat = torch.stack([px * POS_SCALE, py * POS_SCALE, vx * VEL_SCALE, vy * VEL_SCALE, hc, hs,
                             dist * POS_SCALE], dim=-1)
-        mask = (xp[..., FutureFeature.VALID] > 0.5) & gate[..., None]
+        valid = (xp[..., FutureFeature.VALID] > 0.5) & gate[..., None]  # [C,N_t,F]
+        feat = feat * valid[..., None]
+        p = self.config.plan_patch
+        feat = feat.reshape(*feat.shape[:2], feat.shape[2] // p, p * PLAN_TOKEN_FEATURES)  # [C,N_t,P,p*7]
+        mask = valid.reshape(*valid.shape[:2], -1, p).any(dim=-1)
         return self.plan_token(feat) + self.plan_time, mask
 
     def forward(self, graph: GraphBatch) -> CoMTPOutput:

@@ -108,7 +108,10 @@ def test_the_shipped_infrastructure_model_feeds_the_full_model(fixture_samples):
     from predictors.comtp.predictor import InfraModelSource
 
     infra = load_pretrained("infra_only")
-    assert infra.config == CoMTPConfig.variant("infra_only") and "eval" in infra.checkpoint["meta"]
+    # trained when the small preset read the plan in every decoder layer: a variant without the plan
+    # never reads those two fields
+    assert infra.config == CoMTPConfig.variant("infra_only", plan_fusion="decoder", plan_patch=1)
+    assert "eval" in infra.checkpoint["meta"]
     scene = fixture_samples[3].scene
     source = InfraModelSource(infra)
     fut = source(scene)

@@ -19,6 +19,7 @@ def test_presets():
     assert (small.cls_weight, small.reg_weight) == (0.1, 10.0)
     assert small.graph.max_in_edges == 16 and paper.graph.max_in_edges == 32
     assert small.plan_fusion == "decoder" and paper.plan_fusion == "graph"  # the paper's plan node in the graph
+    assert small.plan_tokens == paper.plan_tokens == 25 and CoMTPConfig.small(plan_patch=5).plan_tokens == 5
 
 
 @pytest.mark.parametrize("name", sorted(VARIANTS))
@@ -53,6 +54,9 @@ def test_bad_values_are_rejected():
         CoMTPConfig(wta_metric="best")
     with pytest.raises(ConfigError, match="plan_fusion must be one of"):
         CoMTPConfig(plan_fusion="both")
+    for patch in (0, 4, 2.5, True):  # 25 future steps: a patch must divide them
+        with pytest.raises(ConfigError, match="plan_patch must be an int >= 1 that divides future_steps=25"):
+            CoMTPConfig.small(plan_patch=patch)
 
 
 def test_round_trip_and_fingerprint():
@@ -70,8 +74,15 @@ def test_fingerprint_of_configs_saved_before_plan_fusion_is_unchanged():
     import hashlib
     import json
 
-    legacy = {k: v for k, v in CoMTPConfig.small(plan_fusion="graph").to_dict().items() if k != "plan_fusion"}
+    legacy = {k: v for k, v in CoMTPConfig.small(plan_fusion="graph").to_dict().items()
+              if k not in ("plan_fusion", "plan_patch")}
     old_hash = hashlib.sha256(json.dumps(legacy, sort_keys=True).encode()).hexdigest()[:16]
     cfg = CoMTPConfig.from_dict(legacy)
     assert cfg.plan_fusion == "graph" and cfg.fingerprint() == old_hash
     assert CoMTPConfig.small().fingerprint() != old_hash  # "decoder" is hashed
+    # saved after plan_fusion, before plan_patch (the shipped small checkpoint): plan_patch = 1, hash kept
+    before_patch = {k: v for k, v in CoMTPConfig.small().to_dict().items() if k != "plan_patch"}
+    cfg = CoMTPConfig.from_dict(before_patch)
+    assert cfg.plan_patch == 1
+    assert cfg.fingerprint() == hashlib.sha256(json.dumps(before_patch, sort_keys=True).encode()).hexdigest()[:16]
+    assert CoMTPConfig.small(plan_patch=5).fingerprint() != cfg.fingerprint()

@@ -66,6 +66,31 @@ def test_graph_batch_equals_single_scene_graphs(samples):
     assert torch.equal((e_both.src[rows, :m] - offset) * e_one.mask[0], e_one.src * e_one.mask[0])
 
 
+def test_map_part_is_built_once_per_map_content_and_never_shared_wrongly(samples):
+    """The map-only arrays are cached by the map's content: a replan on the same map reuses them (read-only),
+    the same map in a new object hits the cache, and a changed map gets its own arrays."""
+    from predictors.comtp import graph as graph_module
+
+    scene = samples[5].scene
+    cfg = full_config()
+    graph_module._MAP_PARTS.clear()
+    first = build_graph([scene], None, cfg)
+    assert len(graph_module._MAP_PARTS) == 1
+    part = next(iter(graph_module._MAP_PARTS.values()))
+    assert not part.x_lane.flags.writeable
+    copied = dataclasses.replace(scene, map=dataclasses.replace(
+        scene.map, lane_segments=scene.map.lane_segments.copy()))
+    again = build_graph([copied], None, cfg)
+    assert len(graph_module._MAP_PARTS) == 1
+    assert torch.equal(first.x_lane, again.x_lane) and torch.equal(first.x_polygon, again.x_polygon)
+    moved = scene.map.lane_segments.copy()
+    moved[0] += 0.5  # one lane shifted by 0.5 m
+    changed = build_graph([dataclasses.replace(scene, map=dataclasses.replace(scene.map, lane_segments=moved))],
+                          None, cfg)
+    assert len(graph_module._MAP_PARTS) == 2
+    assert not torch.equal(changed.x_lane, first.x_lane)
+
+
 def test_history_features_in_agent_frame(synth):
     scene = synth.make_scene([[10.0, 0.0], [10.0, 5.0]], [np.pi / 2, 0.0], [2.0, 1.0], ego_index=1, targets=(0,))
     g = build_graph([scene], None, CoMTPConfig.variant("stitch"))

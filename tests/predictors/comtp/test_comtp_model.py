@@ -81,16 +81,18 @@ def test_variants_use_their_relations():
     assert decoder["full"] == [n for n in names["full"] if n != "plan2agent"]
 
 
-@pytest.mark.parametrize("plan_fusion", ["graph", "decoder"])
-def test_plan_gradients_reach_the_plan_states(samples, synth, tiny_config, plan_fusion):
-    """d(prediction)/d(plan) is non-zero wherever the plan enters, so a differentiable planner can use it."""
-    cfg = dataclasses.replace(tiny_config, plan_fusion=plan_fusion)
+@pytest.mark.parametrize("plan_fusion,patch", [("graph", 1), ("decoder", 1), ("decoder", 5)])
+def test_plan_gradients_reach_the_plan_states(samples, synth, tiny_config, plan_fusion, patch):
+    """d(prediction)/d(plan) is non-zero for every candidate and every planned step, so a differentiable
+    planner can use it (a patch token reads each of its states, not only one)."""
+    cfg = dataclasses.replace(tiny_config, plan_fusion=plan_fusion, plan_patch=patch)
     sample = samples[12]
     g = build_graph([sample.scene], [synth.plans_for(sample, 2)], cfg)
     x_plan = g.plan.x_plan.clone().requires_grad_(True)
     g = dataclasses.replace(g, plan=dataclasses.replace(g.plan, x_plan=x_plan))
     CoMTPModel(cfg)(g).trajectories.square().sum().backward()
     assert torch.isfinite(x_plan.grad).all() and (x_plan.grad[:, :, :, :6].abs().sum((1, 2, 3)) > 0).all()
+    assert (x_plan.grad[:, :, :, :2].abs().sum((0, 1, 3)) > 0).all()  # every one of the F steps
 
 
 def test_scene_without_neighbours_or_map(synth, tiny_config):

@@ -84,10 +84,12 @@ def test_shared_encoders_run_once_for_all_candidates(predictor, samples, synth):
         assert calls["future"] == [calls["future"][0]] and not model.fusion.conditioned
 
 
-def test_plan_in_the_decoder_conditions_only_the_targets_it_passes(samples, synth, tiny_config):
-    """plan_fusion="decoder": targets outside every candidate's plan gate are decoded once and equal the
-    unconditioned prediction; the fusion's agents never see a candidate axis."""
-    predictor = CoMTPPredictor.from_config(dataclasses.replace(tiny_config, plan_fusion="decoder"), seed=2)
+@pytest.mark.parametrize("patch", [1, 5])
+def test_plan_in_the_decoder_conditions_only_the_targets_it_passes(samples, synth, tiny_config, patch):
+    """plan_fusion="decoder": targets outside every candidate's plan gate equal the unconditioned
+    prediction; the fusion's agents never see a candidate axis."""
+    predictor = CoMTPPredictor.from_config(dataclasses.replace(tiny_config, plan_fusion="decoder", plan_patch=patch),
+                                           seed=2)
     sample = samples[12]
     plans = synth.plans_for(sample, 4)
     agents = predicted_agents(sample.scene)

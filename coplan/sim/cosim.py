@@ -46,9 +46,9 @@ so that every difference comes from the ego). The branches come from
 ``libsumo.simulation.saveState`` / ``loadState`` (SUMO re-seeds its generators on a load,
 so the branches draw the same random numbers), or, when pedestrians walk under the
 striping model, by replaying the seed up to the branch point (same seed, same commands:
-the same state). SUMO 1.28 drops persons from a saved state unless
-``--save-state.transportables`` is set, and then crashes the process when loading
-striping pedestrians; ``ReactivityConfig.branching="auto"`` picks replay exactly then.
+the same state). Striping pedestrians do not reload exactly (two loads of one state put
+them up to ~0.1 m apart a few seconds later, ``SumoSession.load_state``), which would break
+the placebo; ``ReactivityConfig.branching="auto"`` picks replay exactly then.
 Both give the same result where both work (tested).
 
 The *interacting* agents are those already in the net at the branch point whose paths
@@ -69,7 +69,7 @@ import logging
 import math
 import shutil
 import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -79,8 +79,8 @@ from coplan.data.checks import check_seed, check_time, is_finite_number
 from coplan.errors import ConfigError, CoplanError
 from coplan.geometry import wrap_angle
 from coplan.sim.networks import NetworkFiles
-from coplan.sim.traffic import (ConflictConfig, DemandConfig, DriverConfig, EgoSpec, NetInfo, SumoConfig, SumoSession,
-                                find_conflicts, net_info, prepare_run)
+from coplan.sim.traffic import (ConflictConfig, DemandConfig, DemandEntry, DriverConfig, EgoSpec, NetInfo, SumoConfig,
+                                SumoSession, find_conflicts, net_info, prepare_run)
 from coplan.sim.truth import GroundTruth
 from coplan.types import AgentState, PlanState
 
@@ -264,11 +264,15 @@ class CoSimulation:
             raise CoplanError("the co-simulation is not running; call reset(seed, ego) first")
         return self._session
 
-    def reset(self, seed: int, ego: EgoSpec, warmup: float = 30.0) -> Observation:
+    def reset(self, seed: int, ego: EgoSpec, warmup: float = 30.0, *, actors: Sequence[DemandEntry] = (),
+              on_step: Callable[[SumoSession], None] | None = None) -> Observation:
         """Start a fresh simulation: traffic from ``seed``, the ego departing at ``ego.depart``.
 
         SUMO runs (and drives the ego) until both ``warmup`` [s] has passed and the ego is
         in the net; from then on the callback drives it. Returns the first observation.
+        ``actors``: scripted road users added to the generated traffic (``prepare_run``'s
+        ``extra``). ``on_step``: called with the session before every SUMO step of the reset
+        (``SumoSession.before_step``: a scenario's scripted commands), for the whole episode.
 
         Raises:
             ConfigError: bad seed/warm-up, an ego route that is not in the net.
@@ -282,8 +286,9 @@ class CoSimulation:
         self._folder = Path(tempfile.mkdtemp(prefix="coplan-cosim-"))
         routes, kinds, sizes, _ = prepare_run(self.net, max(warmup, ego.depart) + self.max_duration,
                                               demand=self.demand, drivers=self.drivers, seed=seed, warmup=0.0,
-                                              ego=ego, folder=self._folder)
+                                              ego=ego, folder=self._folder, extra=tuple(actors))
         session = SumoSession(self.net, routes, seed=seed, sumo=self.sumo, kinds=kinds, sizes=sizes)
+        session.before_step = on_step
         session.start()
         self._session = session
         self._ego, self._seed, self._steps, self._track_err, self._done = ego, seed, 0, 0.0, False

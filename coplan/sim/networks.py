@@ -126,6 +126,8 @@ class IntersectionSpec:
     bike_lane_width: float = 0.0  # [m]; 0 = no bicycle lane
     crossings: bool = True  # a pedestrian crossing over every arm at the junction
     crossing_width: float = 4.0  # [m]
+    zebra_arms: tuple[str, ...] = ()  # arms whose unsignalised crossing is a zebra (pedestrians first); the
+    #   other crossings make pedestrians wait for a gap
     building_setback: float = 4.0  # [m] from the outer edge of the sidewalk
     building_size: float = 20.0  # [m] side of each square corner building
     signalised: bool | None = None  # None: by kind (only t_junction may choose)
@@ -161,6 +163,11 @@ class IntersectionSpec:
         if self.crossings and self.sidewalk_width == 0.0:
             raise ConfigError("IntersectionSpec.crossings: crossings need sidewalks, but "
                               "sidewalk_width is 0")
+        zebras = tuple(self.zebra_arms) if isinstance(self.zebra_arms, (tuple, list)) else None
+        if zebras is None or any(a not in self.arms for a in zebras) or (zebras and not self.crossings):
+            raise ConfigError(f"IntersectionSpec.zebra_arms: expected arms among {self.arms} of a net with "
+                              f"crossings, got {self.zebra_arms!r}")
+        object.__setattr__(self, "zebra_arms", zebras)
         if self.signalised is not None and not isinstance(self.signalised, bool):
             raise ConfigError(f"IntersectionSpec.signalised: expected None or a bool, got "
                               f"{self.signalised!r}")
@@ -406,8 +413,9 @@ def _plain_xml(spec: IntersectionSpec) -> tuple[str, str, str]:
     crossings = []
     if spec.crossings:
         for arm in spec.arms:
+            zebra = ' priority="true"' if arm in spec.zebra_arms and not spec.is_signalised else ""
             crossings.append(f'    <crossing node="C" edges="{arm}_in {arm}_out" '
-                             f'width="{_fmt(spec.crossing_width)}"/>')
+                             f'width="{_fmt(spec.crossing_width)}"{zebra}/>')
     nod = "<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n"
     edg = "<edges>\n" + "\n".join(edges) + "\n</edges>\n"
     con = "<connections>\n" + "\n".join(cons + crossings) + "\n</connections>\n"

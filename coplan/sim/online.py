@@ -40,6 +40,12 @@ same truth, config and seed give the same scene):
    stitched with the infrastructure track; unmatched ones are left out, as is the ego).
    The future comes from a ``GroundTruth`` that extends past now (``future_truth``; the
    closed loop gets it from a SUMO look-ahead, ``coplan.sim.closed_loop``).
+6. **Ground-truth future** (``OnlineConfig.ground_truth_future``; the benchmark's oracle):
+   ``scene.future`` [A,F,2] / ``scene.future_valid`` [A,F] hold the true positions of each
+   fused agent at ``now + k dt`` (k = 1..F, 5 Hz) from ``future_truth``, without noise or
+   delay. A fused track is the true road user its sensor id names (``Detections.truth_of``
+   of the vehicle's or the infrastructure's view); the ego's row and steps after a road user
+   left the net are not valid. No random draw is made.
 
 ``scene.v2x`` records the link (``V2XLinkConfig.meta``: capture time ``now - delay``);
 with ``use_infrastructure=False`` the scene is the vehicle's own view only: no
@@ -94,6 +100,7 @@ class OnlineConfig:
     use_infrastructure: False: the vehicle's own view only (no infrastructure, no intentions)
     intentions:         fill ``scene.infra_prediction`` (needs ``future_truth``)
     intention_noise:    [m] std of the intentions' error at the last point (as the dataset)
+    ground_truth_future: fill ``scene.future`` with the others' true future (needs ``future_truth``)
     """
 
     sample: SampleConfig = field(default_factory=SampleConfig)
@@ -102,6 +109,7 @@ class OnlineConfig:
     use_infrastructure: bool = True
     intentions: bool = False
     intention_noise: float = 0.5  # [m]
+    ground_truth_future: bool = False
 
     def __post_init__(self):
         for name, cls in (("sample", SampleConfig), ("vehicle_sensor", VehicleSensorConfig),
@@ -109,7 +117,7 @@ class OnlineConfig:
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"OnlineConfig.{name}: expected a {cls.__name__}, "
                                   f"got {type(getattr(self, name)).__name__}")
-        for name in ("use_infrastructure", "intentions"):
+        for name in ("use_infrastructure", "intentions", "ground_truth_future"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"OnlineConfig.{name}: expected a bool, got {getattr(self, name)!r}")
         if self.intentions and not self.use_infrastructure:
@@ -253,8 +261,9 @@ def scene_from_truth(history: GroundTruth, lights: LightStates, context: OnlineC
                           f"(t={history.timestamps[-1]:.2f} s)")
     _check_lights(lights, history)
     delay = link.delay_steps(history.dt) if config.use_infrastructure else 0
-    if config.intentions and future_truth is None:
-        raise ConfigError("config.intentions needs future_truth: ground truth past now (the others' futures)")
+    if (config.intentions or config.ground_truth_future) and future_truth is None:
+        raise ConfigError("config.intentions (or ground_truth_future) needs future_truth: ground truth past now "
+                          "(the others' futures)")
     start = t - w
     window = history.window(start, t)
     now = float(history.timestamps[-1])
@@ -285,7 +294,36 @@ def scene_from_truth(history: GroundTruth, lights: LightStates, context: OnlineC
     # 5. the infrastructure's intentions of the others, made at now - delay
     if config.intentions:
         scene = _attach_online_intentions(scene, history, window, rdet, future_truth, delay, link, rng, config)
+    # 6. the others' true future (the oracle)
+    if config.ground_truth_future:
+        scene = _attach_true_future(scene, now, vdet, rdet, future_truth, tc)
     return scene.validate()
+
+
+def _attach_true_future(scene: Scene, now: float, vdet: Detections, rdet: Detections | None, future: GroundTruth,
+                        tc: TimeConfig) -> Scene:
+    """``scene`` with ``future`` [A,F,2] / ``future_valid`` [A,F]: each fused track's true road user at
+    ``now + k * scene.dt`` (k = 1..F) in ``future``; the ego and unknown tracks are not valid."""
+    if not isinstance(future, GroundTruth):
+        raise ShapeError(f"future_truth: expected a GroundTruth, got {type(future).__name__}")
+    f = tc.future_steps
+    times = now + scene.dt * np.arange(1, f + 1)
+    cols = np.array([int(np.argmin(np.abs(future.timestamps - t))) for t in times])
+    have = np.abs(future.timestamps[cols] - times) < _T_TOL
+    truth_of = dict(vdet.truth_of)
+    if rdet is not None:
+        truth_of.update(rdet.truth_of)
+    row_of = {str(i): k for k, i in enumerate(future.ids.tolist())}
+    a = scene.fused.num_agents
+    xy, valid = np.zeros((a, f, 2)), np.zeros((a, f), dtype=bool)
+    for i, fid in enumerate(scene.fused.ids.tolist()):
+        true_id = truth_of.get(str(fid))
+        r = row_of.get(true_id) if true_id is not None else None
+        if i == scene.ego_index or r is None:
+            continue
+        valid[i] = have & future.present[r, cols]
+        xy[i] = np.where(valid[i][:, None], future.states[r, cols, :2], 0.0)
+    return dataclasses.replace(scene, future=xy, future_valid=valid)
 
 
 def _attach_online_intentions(scene: Scene, history: GroundTruth, window: GroundTruth, rdet: Detections,

@@ -74,7 +74,7 @@ import math
 import shutil
 import tempfile
 import xml.sax.saxutils as saxutils
-from collections.abc import Collection, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -92,7 +92,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "SUMO_INSTALL_HINT", "import_libsumo", "TruncNormal", "AgentClass", "AGENT_CLASSES",
     "DemandConfig", "DriverConfig", "SumoConfig", "NetInfo", "net_info", "EgoSpec", "DemandEntry",
-    "build_demand", "write_routes", "LightStates", "TrafficRecord", "SumoSession",
+    "build_demand", "write_routes", "scripted_vtype", "LightStates", "TrafficRecord", "SumoSession",
     "prepare_run", "record_traffic", "run_traffic", "ConflictConfig", "in_junction", "path_conflict",
     "find_conflicts", "SceneCut", "cut_scenes",
 ]
@@ -247,6 +247,8 @@ class DemandConfig:
     route_mode: str = "random"  # "random" | "flow"
     turning_ratios: tuple[float, float, float] = (0.25, 0.5, 0.25)  # [-] left, straight, right
     seed: int | None = None
+    arm_vehicle_scale: tuple[tuple[str, float], ...] = ()  # (fringe node id, factor): that arm's vehicles
+    #   enter at vehicle_rate x factor (e.g. (("N_end", 0.2), ("S_end", 0.2)): a busy major road)
 
     def __post_init__(self):
         for name in ("vehicle_rate", "bicycle_rate", "pedestrian_rate"):
@@ -270,6 +272,11 @@ class DemandConfig:
         self.cycling_speed.check("DemandConfig", "cycling_speed", 0.5, 15.0)
         if self.seed is not None and (not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0):
             raise ConfigError(f"DemandConfig.seed: expected None or an int >= 0, got {self.seed!r}")
+        scale = tuple(tuple(x) for x in self.arm_vehicle_scale)
+        if any(len(x) != 2 or not isinstance(x[0], str) or not is_finite_number(x[1]) or x[1] < 0 for x in scale):
+            raise ConfigError(f"DemandConfig.arm_vehicle_scale: expected (fringe node id, factor >= 0) pairs, "
+                              f"got {self.arm_vehicle_scale!r}")
+        object.__setattr__(self, "arm_vehicle_scale", scale)
 
     @property
     def class_shares(self) -> dict[str, float]:
@@ -615,6 +622,9 @@ class EgoSpec:
     min_gap: float = 2.5  # [m]
     speed_factor: float = 1.0  # [-]
     depart_speed: str = "max"  # SUMO departSpeed ("max", "desired", "0", or a number in m/s)
+    depart_lane: str = "best"  # SUMO departLane ("best", "free", or a lane index of the first edge)
+    depart_pos: float | None = None  # [m] along the first edge; None: SUMO's "base" (its start)
+    impatience: float = 0.0  # [0..1] SUMO impatience: at 1 it takes gaps that make priority traffic brake
 
     def __post_init__(self):
         if self.route is not None:
@@ -633,6 +643,13 @@ class EgoSpec:
                 raise ConfigError(f"EgoSpec.{name}: expected a number > 0, got {v!r}")
         if not is_finite_number(self.min_gap) or self.min_gap < 0:
             raise ConfigError(f"EgoSpec.min_gap: expected >= 0 m, got {self.min_gap!r}")
+        if not is_finite_number(self.impatience) or not 0.0 <= self.impatience <= 1.0:
+            raise ConfigError(f"EgoSpec.impatience: expected a number in [0, 1], got {self.impatience!r}")
+        dl = str(self.depart_lane)
+        if dl not in ("best", "free", "random", "allowed", "first") and not dl.isdigit():
+            raise ConfigError(f"EgoSpec.depart_lane: expected 'best', 'free' or a lane index, got {self.depart_lane!r}")
+        if self.depart_pos is not None and (not is_finite_number(self.depart_pos) or self.depart_pos < 0):
+            raise ConfigError(f"EgoSpec.depart_pos: expected None or a position >= 0 m, got {self.depart_pos!r}")
         ds = str(self.depart_speed)
         if ds not in ("max", "desired", "random", "avg", "last", "speedLimit"):
             try:
@@ -648,7 +665,7 @@ class EgoSpec:
                 "height": f"{self.height:g}", "maxSpeed": f"{self.max_speed:g}", "carFollowModel": "IDM",
                 "accel": f"{self.accel:g}", "decel": f"{self.decel:g}", "emergencyDecel": f"{max(9.0, self.decel):g}",
                 "tau": f"{self.tau:g}", "minGap": f"{self.min_gap:g}", "speedFactor": f"{self.speed_factor:g}",
-                "speedDev": "0", "color": "1,0,0", "guiShape": "passenger"}
+                "speedDev": "0", "impatience": f"{self.impatience:g}", "color": "1,0,0", "guiShape": "passenger"}
 
     def resolve_route(self, info: NetInfo, rng: np.random.Generator) -> tuple[str, ...]:
         """The given route checked against the net, or a random arm-to-arm route."""
@@ -661,10 +678,15 @@ class EgoSpec:
 # ------------------------------------------------------------------------ demand
 @dataclass(frozen=True)
 class DemandEntry:
-    """One generated road user.
+    """One road user of the routes file (generated, or scripted by a closed-loop scenario).
 
     ``route`` is the vehicle's edge list, or (from edge, to edge) for a pedestrian, who
-    then walks from ``depart_pos`` to ``arrival_pos`` [m along the edge].
+    then walks from ``depart_pos`` to ``arrival_pos`` [m along the edge]. Vehicles depart
+    on ``depart_lane`` (SUMO ``departLane``: "best" or a lane index) at ``depart_pos``
+    (None: SUMO's "base", the start of the first edge; else metres along it) with
+    ``depart_speed`` (SUMO ``departSpeed``). ``stop`` = (lane id, end position [m] on that
+    lane, duration [s]) adds a SUMO ``<stop>``: the vehicle halts there, blocking its lane
+    (a parked truck, a car waiting to turn).
     """
 
     id: str
@@ -673,8 +695,11 @@ class DemandEntry:
     route: tuple[str, ...]
     vtype: dict[str, str]
     turn: str = ""  # 'l', 's', 'r' for vehicles
-    depart_pos: float = 0.0  # [m] pedestrians
+    depart_pos: float | None = None  # [m] pedestrians (required) and vehicles (None: SUMO "base")
     arrival_pos: float = 0.0  # [m] pedestrians
+    depart_lane: str = "best"  # vehicles: SUMO departLane
+    depart_speed: str = "max"  # vehicles: SUMO departSpeed
+    stop: tuple[str, float, float] | None = None  # vehicles: (lane, endPos [m], duration [s])
 
 
 def _fmt(v: float) -> str:
@@ -735,10 +760,16 @@ def build_demand(info: NetInfo, duration: float, demand: DemandConfig, drivers: 
     shares /= shares.sum()
     turn_w = dict(zip("lsr", demand.turning_ratios))
     raw: list[tuple[float, str, tuple[str, ...], str, float, float]] = []
+    scale = dict(demand.arm_vehicle_scale)
+    unknown = sorted(set(scale) - set(info.arms))
+    if unknown:
+        raise ConfigError(f"DemandConfig.arm_vehicle_scale names arms {unknown} the net does not have "
+                          f"(its fringe nodes: {sorted(info.arms)})")
     for arm in sorted(info.arms):
         # motor vehicles
         routes = info.vehicle_routes.get(arm, [])
-        times = _poisson_times(rng, demand.vehicle_rate, begin, t1) if routes else np.zeros(0)
+        rate = demand.vehicle_rate * scale.get(arm, 1.0)
+        times = _poisson_times(rng, rate, begin, t1) if routes else np.zeros(0)
         for t in times:
             kind = kinds[int(rng.choice(len(kinds), p=shares))]
             raw.append((float(t), kind, *_pick_route(routes, demand, turn_w, rng), 0.0, 0.0))
@@ -819,17 +850,22 @@ def write_routes(entries: Iterable[DemandEntry], path: str | Path, *,
     for k, e in enumerate(items):
         if e.kind == "pedestrian":
             body.append((e.depart, k, (
-                f'    <person id="{e.id}" type="t_{e.id}" depart="{e.depart:.1f}" departPos="{e.depart_pos:.2f}">'
+                f'    <person id="{e.id}" type="t_{e.id}" depart="{e.depart:.1f}" departPos="{e.depart_pos or 0.0:.2f}">'
                 f'<walk from="{e.route[0]}" to="{e.route[1]}" arrivalPos="{e.arrival_pos:.2f}"/></person>')))
         else:
+            pos = "base" if e.depart_pos is None else f"{e.depart_pos:.2f}"
+            stop = "" if e.stop is None else (f'<stop lane="{e.stop[0]}" endPos="{e.stop[1]:.2f}" '
+                                              f'duration="{e.stop[2]:.1f}"/>')
             body.append((e.depart, k, (
-                f'    <vehicle id="{e.id}" type="t_{e.id}" depart="{e.depart:.1f}" departLane="best" '
-                f'departSpeed="max" departPos="base"><route edges="{" ".join(e.route)}"/></vehicle>')))
+                f'    <vehicle id="{e.id}" type="t_{e.id}" depart="{e.depart:.1f}" departLane="{e.depart_lane}" '
+                f'departSpeed="{e.depart_speed}" departPos="{pos}"><route edges="{" ".join(e.route)}"/>{stop}'
+                f'</vehicle>')))
     if ego is not None:
         assert ego_route is not None
+        pos = "base" if ego.depart_pos is None else f"{ego.depart_pos:.2f}"
         body.append((float(ego.depart), -1, (
-            f'    <vehicle id="{ego.id}" type="t_{ego.id}" depart="{ego.depart:.1f}" departLane="best" '
-            f'departSpeed="{ego.depart_speed}" departPos="base"><route edges="{" ".join(ego_route)}"/></vehicle>')))
+            f'    <vehicle id="{ego.id}" type="t_{ego.id}" depart="{ego.depart:.1f}" departLane="{ego.depart_lane}" '
+            f'departSpeed="{ego.depart_speed}" departPos="{pos}"><route edges="{" ".join(ego_route)}"/></vehicle>')))
     body.sort(key=lambda b: (b[0], b[1]))
     lines.extend(b[2] for b in body)
     lines.append("</routes>")
@@ -1121,6 +1157,9 @@ class SumoSession:
         self._tmp: Path | None = None
         self._step = 0
         self.recorder: _Recorder | None = None
+        #: called with the session at the start of every ``step`` (scripted commands of a
+        #: closed-loop scenario, e.g. a lead vehicle's braking); None: nothing
+        self.before_step: Callable[["SumoSession"], None] | None = None
 
     # -- life cycle
     def __enter__(self) -> "SumoSession":
@@ -1224,8 +1263,10 @@ class SumoSession:
         return float(self.libsumo.simulation.getTime())
 
     def step(self, record: bool = True) -> None:
-        """One SUMO step; a frame is recorded every ``record_dt`` when ``record``."""
+        """One SUMO step (after ``before_step``); a frame is recorded every ``record_dt`` when ``record``."""
         ls = self.libsumo
+        if self.before_step is not None:
+            self.before_step(self)
         ls.simulationStep()
         self._step += 1
         rec = self.recorder
@@ -1255,17 +1296,26 @@ class SumoSession:
         self.libsumo.simulation.saveState(str(path))
         return (self._step, self.recorder.snapshot())
 
-    def load_state(self, path: str | Path, token: tuple) -> None:
+    def load_state(self, path: str | Path, token: tuple, *, inexact_pedestrians: bool = False) -> None:
         """Go back to a state saved by ``save_state`` (recorder included).
 
-        Raises CoplanError while persons walk under the striping model: SUMO 1.28 drops
-        them from a state without ``--save-state.transportables`` and crashes the process
-        when loading them with it, so such scenes must be branched by replay instead.
+        Pedestrians walking under the striping model do not reload exactly (SUMO 1.28.0):
+        vehicles replay bit for bit from a loaded state, but two loads of one state give
+        pedestrian positions up to ~0.1 m apart a few seconds later (the striping model's
+        random draws are not re-seeded by the load). The saved state holds them
+        (``--save-state.transportables``) and the load itself works (tested: a run with
+        walking pedestrians loaded many times carries on, and the whole run is still a pure
+        function of its seed and commands). So by default such a load raises CoplanError
+        (a counterfactual that needs exact branches must replay the run instead); pass
+        ``inexact_pedestrians=True`` where branches may differ that little (the closed loop's
+        look-ahead intentions).
         """
         ls = self.libsumo
-        if self.sumo.pedestrian_model == "striping" and (ls.person.getIDCount() or self._had_persons(path)):
-            raise CoplanError("cannot load a SUMO state holding pedestrians under the striping model "
-                              "(SUMO 1.28 crashes on it); branch by replaying the run instead")
+        if (not inexact_pedestrians and self.sumo.pedestrian_model == "striping"
+                and (ls.person.getIDCount() or self._had_persons(path))):
+            raise CoplanError("cannot load a SUMO state holding pedestrians under the striping model exactly "
+                              "(their positions differ between loads); branch by replaying the run instead, or "
+                              "pass inexact_pedestrians=True")
         ls.simulation.loadState(str(path))
         self._step, snap = token
         self.recorder.restore(snap)
@@ -1273,10 +1323,40 @@ class SumoSession:
 
 
 # ----------------------------------------------------------------------- run API
+def scripted_vtype(kind: str, drivers: DriverConfig | None = None, **overrides) -> dict[str, str]:
+    """The vType attributes of a scripted road user of class ``kind`` (an ``AGENT_CLASSES`` key).
+
+    Vehicles get the *mean* of every ``DriverConfig`` distribution (nothing is drawn, so a
+    scripted actor does not change the generated demand of a seed); pedestrians walk at the
+    mean walking speed of ``DemandConfig``. ``overrides`` are SUMO vType attributes that replace
+    or extend those (e.g. ``jmIgnoreFoeProb=1``), written as given.
+    """
+    if kind not in AGENT_CLASSES:
+        raise ConfigError(f"scripted_vtype: kind expected one of {sorted(AGENT_CLASSES)}, got {kind!r}")
+    drivers = DriverConfig() if drivers is None else drivers
+    cls = AGENT_CLASSES[kind]
+    if kind == "pedestrian":
+        walk = DemandConfig().walking_speed.mean
+        attrs = {"vClass": "pedestrian", "length": _fmt(cls.length), "width": _fmt(cls.width),
+                 "height": _fmt(cls.height), "guiShape": "pedestrian", "maxSpeed": _fmt(max(walk, 2.5)),
+                 "desiredMaxSpeed": _fmt(walk), "speedFactor": "1", "speedDev": "0"}
+    else:
+        means = {name: float(getattr(drivers, name).mean) for name in _DRIVER_FIELDS}
+        attrs = _vehicle_vtype(cls, drivers, means)
+    attrs.update({k: (v if isinstance(v, str) else _fmt(float(v))) for k, v in overrides.items()})
+    return attrs
+
+
 def prepare_run(net: NetworkFiles | str | Path, duration: float, *, demand: DemandConfig, drivers: DriverConfig,
-                seed: int, warmup: float, ego: EgoSpec | None, folder: Path
+                seed: int, warmup: float, ego: EgoSpec | None, folder: Path, extra: Sequence[DemandEntry] = ()
                 ) -> tuple[Path, dict[str, str], dict[str, tuple[float, float, float]], tuple[str, ...] | None]:
-    """Write the routes file of a run into ``folder``; returns (routes path, kinds, sizes, ego route)."""
+    """Write the routes file of a run into ``folder``; returns (routes path, kinds, sizes, ego route).
+
+    ``extra``: scripted road users (``DemandEntry``, e.g. a closed-loop scenario's actors) added
+    to the generated demand; they draw nothing from the seed's generators, so the generated
+    traffic is the same with or without them. Their ids must be new; a vehicle's route is
+    checked against the net (ConfigError naming the entry).
+    """
     info = net_info(net)
     rng = np.random.default_rng(np.random.SeedSequence([check_seed(seed), 0x5EED]))
     demand_rng = rng if demand.seed is None else np.random.default_rng(
@@ -1296,6 +1376,16 @@ def prepare_run(net: NetworkFiles | str | Path, duration: float, *, demand: Dema
             raise ConfigError(f"EgoSpec.id {ego.id!r} collides with a generated road user's id")
         kinds[ego.id] = "car" if ego.vclass == "passenger" else ego.vclass
         sizes[ego.id] = (ego.length, ego.width, ego.height)
+    for e in extra:
+        if not isinstance(e, DemandEntry) or e.kind not in AGENT_CLASSES:
+            raise ConfigError(f"extra: expected DemandEntry road users of a kind in {sorted(AGENT_CLASSES)}, got {e!r}")
+        if e.id in kinds:
+            raise ConfigError(f"extra road user id {e.id!r} collides with another road user's id")
+        if e.kind != "pedestrian":
+            info.check_route(e.route, f"extra road user {e.id!r} route")
+        kinds[e.id] = e.kind
+        sizes[e.id] = (AGENT_CLASSES[e.kind].length, AGENT_CLASSES[e.kind].width, AGENT_CLASSES[e.kind].height)
+    entries = sorted([*entries, *extra], key=lambda e: e.depart)  # stable: generated before scripted in a slot
     path = write_routes(entries, folder / "routes.rou.xml", ego=ego, ego_route=ego_route)
     return path, kinds, sizes, ego_route
 

@@ -2,27 +2,30 @@
 
 One episode (``run_episode``)::
 
-    scenarios = make_scenarios(8, seed=0)                  # held-out seeds, presets round-robin
+    scenarios = make_scenarios(12, seed=0)                 # held-out seeds, the categories take turns
     driver = EgoDriver("cv", planner=my_planner)           # my_planner(scene, goal_xy) -> Trajectory
     trace = run_episode(driver, scenarios[0], V2XLinkConfig(delay=0.5))
     trace.reached_goal, trace.truth, trace.plan_times
 
-1. **Scenario.** A seed, a network preset and an ego route through its junction. The
-   seeds are derived from the benchmark seed (``make_scenarios``) and never coincide with
-   the training/validation seeds used elsewhere (``RESERVED_SEEDS``: 101-103, 901-903;
-   derived seeds are >= 10 000). The presets go round-robin (``signalised_4way``,
-   ``priority_4way``, ``t_junction``); the route is drawn per scenario among the net's car
-   routes with ``turn_weights`` (left turns and straight crossings, which conflict with
-   other traffic, are preferred over right turns).
-2. **Reset.** ``CoSimulation`` (moveToXY mode) warms the traffic up for ``warmup``
-   seconds; the ego departs ``pre_roll`` seconds before the end of the warm-up and SUMO
-   drives it until then (so that its first scene has a full 3 s history). An ego that
+1. **Scenario** (``coplan.sim.scenarios``): a seed, a category (occluded left turn, occluded
+   pedestrian, impolite driver, hard-braking lead, dense junction, free run), its network, the
+   ego's route and start, the background demand, the scripted road users (a parked truck, an
+   oncoming platoon, a pedestrian, a driver who ignores the right of way, a lead car) and
+   scripted commands (the lead's hard brake). The seeds are derived from the benchmark seed
+   and never coincide with the training/validation seeds used elsewhere (``RESERVED_SEEDS``).
+2. **Reset.** ``CoSimulation`` (moveToXY mode) warms the traffic up for ``warmup`` seconds;
+   the ego departs ``pre_roll`` seconds before the end of the warm-up, ``ego_depart_pos``
+   metres into its first edge, and SUMO drives it until then (so that its first scene has a
+   full 3 s history, 3.5 s with a 0.5 s V2X delay). The scenario's times count from the ego's
+   departure; the scripted road users are added to the routes file and the scripted commands
+   run before every SUMO step (``SumoSession.before_step``), look-aheads included. An ego that
    could not enter in time is driven by SUMO until it has ``window`` frames.
 3. **Goal.** The route's lane chain from the ego's lane at the hand-over (SUMO's lane
    shapes, internal junction lanes included) is the reference polyline; the goal is the
-   point ``goal_distance`` metres into the route's last edge (at most 5 m before its end).
-   The episode succeeds when the ego's centre passes the goal's arc length; it ends
-   there, after ``duration`` seconds, when a plan is rejected (``PlanError``: ends as
+   point ``goal_distance`` metres into the chain's last lane (at most 5 m before its end), so
+   it lies on a lane the route reaches. The episode succeeds when the ego's centre passes the
+   goal's arc length; it ends there, after the scenario's ``duration`` (or
+   ``ClosedLoopConfig.duration`` when set), when a plan is rejected (``PlanError``: ends as
    failed), when the planner raises (failed), or when the ego leaves the net.
 4. **Replanning.** Every ``replan_period`` seconds (0.5 s) the driver's planner gets a
    ``Scene`` built online (``coplan.sim.online.scene_from_observation``: the vehicle's
@@ -34,32 +37,34 @@ One episode (``run_episode``)::
    x, y, heading, speed from the ego's state at the plan time through the plan's rows),
    so the ego follows one plan open-loop for 0.5 s, as a real stack between two planning
    cycles. A plan shorter than the time since it was made holds its last row.
-5. **Intentions** (``EgoDriver.intentions``). The infrastructure's intentions of the
-   others are their simulated futures: at each replan SUMO's state is saved, the
-   simulation runs ``lookahead`` seconds ahead (the ego goes on at its current speed along
-   its route: the infrastructure does not know the ego's plan; everyone else reacts as
-   SUMO makes them), the recorded frames are the ``future_truth`` of the online scene,
-   and the state is loaded back (the ego's SUMO speed / lane-change modes are set again:
-   ``loadState`` resets them). SUMO re-seeds its random generators on a load, so an
-   episode with intentions does not replay the same random draws as one without; all
-   drivers (IDM, no dawdling) are deterministic given the state, so this only touches
-   departures. **No pedestrians by default** (``ClosedLoopConfig.demand.pedestrian_rate``
-   is 0; bicycles stay), for every driver alike: SUMO 1.28 crashes when it loads a state
-   with pedestrians walking under the striping model (``SumoSession.load_state`` refuses
-   it), and under its ``nonInteracting`` model pedestrians jump up to 8 m between frames and
-   report invalid positions (-2^30, -2^30) that the recorder cannot hold. Drivers without
-   intentions run with pedestrians too (set ``demand``), only not comparably with one that
-   has them.
+5. **Look-ahead** (``EgoDriver.intentions`` or ``EgoDriver.ground_truth_future``; no other
+   driver pays for it). At each replan SUMO's state is saved, the simulation runs
+   ``lookahead`` seconds ahead (the ego goes on at its current speed along its route: the
+   infrastructure does not know the ego's plan; everyone else reacts as SUMO makes them, the
+   scripted commands included), the recorded frames are the ``future_truth`` of the online
+   scene, and the state is loaded back (the ego's SUMO speed / lane-change modes are set
+   again: ``loadState`` resets them). With ``intentions`` they become the infrastructure's
+   intentions of the others (noisy, delayed, through the link); with ``ground_truth_future``
+   the scene's ``future`` holds them exactly (the oracle row of the benchmark). SUMO re-seeds
+   its random generators on a load, so an episode with a look-ahead does not replay the same
+   random draws as one without; all drivers (IDM, no dawdling) are deterministic given the
+   state, so this only touches departures and pedestrians. **Pedestrians** walk in every
+   category: SUMO 1.28 saves and loads them (``--save-state.transportables``), only not
+   exactly (``SumoSession.load_state``: two loads of one state put striping pedestrians up to
+   ~0.1 m apart a few seconds later), which a look-ahead tolerates; the episode as a whole
+   stays a pure function of its scenario and the planner's plans.
 6. **SUMO drives** (``EgoDriver.planner is None``, the IDM baseline): the ego is handed
    back to SUMO after the reset: its own car-following model (IDM with the ``EgoSpec``
    parameters), SUMO's junction model (right of way, gaps) and its red-light handling,
    with all safety checks on (speed mode 31) and strategic lane changes allowed. No scene
-   is built; planning times are empty.
+   is built; planning times are empty. SUMO's junction model knows every road user, the
+   hidden ones too: this row is a reference for the episode lengths, not a sensor-bound driver.
 
 Each frame the trace records, from SUMO, the ego's next traffic light (front-to-stop-line
 distance and its signal letter) and its lateral position within its lane and that lane's
 width; with the truth these are what ``planners.closed_loop_metrics`` needs (red-light
-crossings, the ego-in-lane mask of nuPlan's at-fault rule).
+crossings, the ego-in-lane mask of nuPlan's at-fault rule, the clear path of the freezing
+count).
 """
 from __future__ import annotations
 
@@ -80,20 +85,19 @@ from coplan.data.v2x import V2XLinkConfig
 from coplan.errors import ConfigError, CoplanError
 from coplan.geometry import FrenetFrame, wrap_angle
 from coplan.sim.cosim import CoSimulation, PlanError
-from coplan.sim.networks import NETWORKS, NetworkFiles, build_network
+from coplan.sim.networks import NetworkFiles
 from coplan.sim.online import OnlineConfig, OnlineContext, scene_from_observation
-from coplan.sim.traffic import DemandConfig, DriverConfig, EgoSpec, SumoConfig, net_info
+from coplan.sim.scenarios import (CATEGORIES, RESERVED_SEEDS, Scenario, ScenarioScript, make_scenarios,
+                                  network_files)
+from coplan.sim.traffic import DriverConfig, EgoSpec, SumoConfig
 from coplan.sim.truth import GroundTruth
 from coplan.types import AgentState, PlanState, Scene, Trajectory
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RESERVED_SEEDS", "PRESETS", "Scenario", "make_scenarios", "ClosedLoopConfig", "EgoDriver",
-           "EpisodeTrace", "run_episode", "PlannerFn"]
+__all__ = ["RESERVED_SEEDS", "CATEGORIES", "Scenario", "make_scenarios", "network_files", "ClosedLoopConfig",
+           "EgoDriver", "EpisodeTrace", "run_episode", "PlannerFn", "route_lane_chain", "online_context"]
 
-RESERVED_SEEDS = frozenset({101, 102, 103, 901, 902, 903})  # training / validation seeds used elsewhere
-PRESETS = ("signalised_4way", "priority_4way", "t_junction")
-_SEED_MIN = 10_000  # derived seeds start here: never a reserved seed
 SUMO_DEFAULT_SPEED_MODE = 31  # every safety check (SUMO's default)
 SUMO_DEFAULT_LANE_CHANGE_MODE = 1621  # SUMO's default: strategic, cooperative, speed gain, keep right
 
@@ -101,113 +105,49 @@ SUMO_DEFAULT_LANE_CHANGE_MODE = 1621  # SUMO's default: strategic, cooperative, 
 PlannerFn = Callable[[Scene, np.ndarray], "Trajectory | np.ndarray"]
 
 
-# ------------------------------------------------------------------------- scenarios
-@dataclass(frozen=True)
-class Scenario:
-    """One closed-loop episode's setting: ``index`` in the benchmark, SUMO ``seed``, network
-    preset ``net``, the ego's ``route`` (SUMO edges) and its ``turn`` ('l', 's', 'r')."""
-
-    index: int
-    seed: int
-    net: str
-    route: tuple[str, ...]
-    turn: str
-
-    def as_dict(self) -> dict:
-        return {"index": self.index, "seed": self.seed, "net": self.net, "route": list(self.route),
-                "turn": self.turn}
-
-
-_NET_FILES: dict[tuple[str, str], NetworkFiles] = {}
-
-
-def network_files(preset: str, nets_dir: str | Path | None = None) -> NetworkFiles:
-    """The preset's network, built (or reused from the cache) under ``nets_dir``
-    (default: ``$TMPDIR/coplan-nets``); cached per process."""
-    if preset not in NETWORKS:
-        raise ConfigError(f"net: expected one of {sorted(NETWORKS)}, got {preset!r}")
-    folder = str(Path(nets_dir) if nets_dir is not None else Path(tempfile.gettempdir()) / "coplan-nets")
-    key = (preset, folder)
-    if key not in _NET_FILES:
-        _NET_FILES[key] = build_network(NETWORKS[preset], folder)
-    return _NET_FILES[key]
-
-
-def make_scenarios(n: int, seed: int, *, presets: tuple[str, ...] = PRESETS,
-                   turn_weights: dict[str, float] | None = None,
-                   nets_dir: str | Path | None = None) -> list[Scenario]:
-    """``n`` scenarios from the benchmark ``seed`` (deterministic).
-
-    Scenario ``i`` runs on ``presets[i % len(presets)]``; its SUMO seed is drawn from
-    ``SeedSequence([seed, i])`` in ``[10000, 2**31)`` (never in ``RESERVED_SEEDS``); its route is
-    drawn among the preset's car routes with probability proportional to
-    ``turn_weights[turn]`` (default left 0.45, straight 0.40, right 0.15).
-    """
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ConfigError(f"scenarios: expected an int >= 1, got {n!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError(f"seed: expected an int >= 0, got {seed!r}")
-    if not presets or any(p not in NETWORKS for p in presets):
-        raise ConfigError(f"presets: expected names among {sorted(NETWORKS)}, got {presets!r}")
-    weights = {"l": 0.45, "s": 0.40, "r": 0.15} if turn_weights is None else dict(turn_weights)
-    if any(not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) for v in weights.values()):
-        raise ConfigError(f"turn_weights: expected weights >= 0 per turn 'l', 's', 'r', got {weights!r}")
-    out = []
-    for i in range(n):
-        preset = presets[i % len(presets)]
-        info = net_info(network_files(preset, nets_dir).net_path)
-        routes = [(r, turn) for arm in sorted(info.vehicle_routes) for r, turn in info.vehicle_routes[arm]]
-        w = np.array([weights.get(turn, 0.0) for _, turn in routes], dtype=np.float64)
-        if w.sum() <= 0:
-            raise ConfigError(f"turn_weights {weights!r} give every route of {preset!r} weight 0")
-        ss = np.random.SeedSequence([seed, i])
-        s = int(ss.generate_state(1, dtype=np.uint32)[0]) % (2**31 - _SEED_MIN) + _SEED_MIN
-        assert s not in RESERVED_SEEDS
-        rng = np.random.default_rng(ss.spawn(1)[0])
-        route, turn = routes[int(rng.choice(len(routes), p=w / w.sum()))]
-        out.append(Scenario(index=i, seed=s, net=preset, route=tuple(route), turn=turn))
-    return out
-
-
 # ----------------------------------------------------------------------------- config
 @dataclass(frozen=True)
 class ClosedLoopConfig:
-    """One closed-loop episode's fixed settings (units in brackets)."""
+    """One closed-loop episode's fixed settings (units in brackets); the traffic, the ego's start and
+    the episode length come from the ``Scenario``."""
 
-    duration: float = 15.0  # [s] longest episode after the hand-over
+    duration: float | None = None  # [s] longest episode after the hand-over; None: the scenario's
     replan_period: float = 0.5  # [s] between two planner calls (the plan is held in between)
     warmup: float = 30.0  # [s] traffic simulated before the hand-over
-    pre_roll: float = 6.0  # [s] SUMO drives the ego this long before the hand-over
+    pre_roll: float = 4.0  # [s] SUMO drives the ego this long before the hand-over
     goal_distance: float = 20.0  # [m] into the route's last edge
-    lookahead: float = 5.0  # [s] SUMO look-ahead of the intentions
+    lookahead: float = 5.0  # [s] SUMO look-ahead of the intentions / the oracle's future
     plan_rows: int = 30  # rows of 0.1 s handed to the co-simulation per step (3 s)
-    demand: DemandConfig = field(default_factory=lambda: DemandConfig(pedestrian_rate=0.0))  # see the module doc
     drivers: DriverConfig = field(default_factory=DriverConfig)
     sumo: SumoConfig = field(default_factory=SumoConfig)
     online: OnlineConfig = field(default_factory=OnlineConfig)
-    ego: EgoSpec = field(default_factory=EgoSpec)  # route and depart are set per scenario
+    ego: EgoSpec = field(default_factory=lambda: EgoSpec(impatience=1.0))  # route, depart, depart lane and
+    #   position are set per scenario; impatience 1: SUMO's IDM ego (row e) takes gaps at a busy priority
+    #   junction that make the priority traffic brake, instead of waiting there for good
     max_step_displacement: float = 4.0  # [m] per 0.1 s step (PlanJumpError beyond)
     max_duration: float = 120.0  # [s] after the warm-up the demand is generated for (fixed, so that the
-    #   traffic of a seed does not depend on ``duration``)
+    #   traffic of a seed does not depend on the episode length)
 
     def __post_init__(self):
-        for name in ("duration", "replan_period", "goal_distance", "lookahead", "max_duration"):
+        for name in ("replan_period", "goal_distance", "lookahead", "max_duration"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"ClosedLoopConfig.{name}: expected a number > 0, got {v!r}")
+        if self.duration is not None and not (isinstance(self.duration, (int, float)) and math.isfinite(self.duration)
+                                              and self.duration > 0):
+            raise ConfigError(f"ClosedLoopConfig.duration: expected None or a number > 0, got {self.duration!r}")
         for name in ("warmup", "pre_roll"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"ClosedLoopConfig.{name}: expected a number >= 0, got {v!r}")
-        if self.duration + self.lookahead + self.pre_roll + 10.0 > self.max_duration:
-            raise ConfigError(f"ClosedLoopConfig.max_duration={self.max_duration} s must exceed duration + "
-                              f"lookahead + pre_roll + 10 s")
+        if self.duration is not None:
+            self.check_duration(self.duration)
         if self.pre_roll > self.warmup:
             raise ConfigError(f"ClosedLoopConfig.pre_roll={self.pre_roll} s must not exceed warmup={self.warmup} s")
         if isinstance(self.plan_rows, bool) or not isinstance(self.plan_rows, int) or self.plan_rows < 1:
             raise ConfigError(f"ClosedLoopConfig.plan_rows: expected an int >= 1, got {self.plan_rows!r}")
-        for name, cls in (("demand", DemandConfig), ("drivers", DriverConfig), ("sumo", SumoConfig),
-                          ("online", OnlineConfig), ("ego", EgoSpec)):
+        for name, cls in (("drivers", DriverConfig), ("sumo", SumoConfig), ("online", OnlineConfig),
+                          ("ego", EgoSpec)):
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"ClosedLoopConfig.{name}: expected a {cls.__name__}, "
                                   f"got {type(getattr(self, name)).__name__}")
@@ -217,6 +157,18 @@ class ClosedLoopConfig:
         if abs(steps - round(steps)) > 1e-6:
             raise ConfigError(f"ClosedLoopConfig.replan_period={self.replan_period} s must be a whole number of "
                               f"SUMO steps of {self.sumo.step_length} s")
+
+    def check_duration(self, duration: float) -> None:
+        """ConfigError unless an episode of ``duration`` [s] fits ``max_duration``."""
+        if duration + self.lookahead + self.pre_roll + 10.0 > self.max_duration:
+            raise ConfigError(f"ClosedLoopConfig.max_duration={self.max_duration} s must exceed duration "
+                              f"({duration} s) + lookahead + pre_roll + 10 s")
+
+    def episode_duration(self, scenario: Scenario) -> float:
+        """[s] the longest episode of ``scenario`` after the hand-over."""
+        d = float(scenario.duration if self.duration is None else self.duration)
+        self.check_duration(d)
+        return d
 
 
 @dataclass(frozen=True)
@@ -228,12 +180,20 @@ class EgoDriver:
     use_infrastructure: scenes with the infrastructure's tracks through the V2X link
                         (False: the vehicle's own sensor only)
     intentions:         scenes with the infrastructure's intentions (SUMO look-ahead)
+    ground_truth_future: scenes whose ``future`` holds the look-ahead's truth of the fused
+                        agents (``OnlineConfig.ground_truth_future``; the oracle)
     """
 
     name: str
     planner: PlannerFn | None = None
     use_infrastructure: bool = True
     intentions: bool = False
+    ground_truth_future: bool = False
+
+    @property
+    def looks_ahead(self) -> bool:
+        """Whether its scenes need the SUMO look-ahead."""
+        return self.intentions or self.ground_truth_future
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -243,8 +203,10 @@ class EgoDriver:
                               f"got {type(self.planner).__name__}")
         if self.intentions and not self.use_infrastructure:
             raise ConfigError(f"EgoDriver {self.name!r}: intentions need use_infrastructure=True")
-        if self.planner is None and self.intentions:
-            raise ConfigError(f"EgoDriver {self.name!r}: a SUMO-driven ego builds no scenes (intentions=False)")
+        if self.planner is None and self.looks_ahead:
+            raise ConfigError(f"EgoDriver {self.name!r}: a SUMO-driven ego builds no scenes (intentions=False, "
+                              f"ground_truth_future=False)")
+
 
 
 # ------------------------------------------------------------------------------ trace
@@ -266,8 +228,11 @@ class EpisodeTrace:
         failed, reason, error_type: a rejected plan / a raising planner ends the episode failed
         sumo_collisions: SUMO's collisions involving the ego (frame, id, id)
         plan_times:     [R] seconds of each planner call; scene_times: [R] seconds building
-                        each scene (look-ahead included)
+                        each scene; lookahead_times: [R] seconds of each SUMO look-ahead (empty
+                        without one)
         wall_time:      [s] the whole episode (reset included)
+        timings:        [s] totals: "reset" (warm-up and pre-roll), "sumo" (the episode's steps),
+                        "lookahead", "scene", "plan", "total"
     """
 
     driver: str
@@ -289,7 +254,9 @@ class EpisodeTrace:
     sumo_collisions: list
     plan_times: np.ndarray
     scene_times: np.ndarray
+    lookahead_times: np.ndarray
     wall_time: float
+    timings: dict
 
     @property
     def duration(self) -> float:
@@ -456,10 +423,11 @@ def run_episode(driver: EgoDriver, scenario: Scenario, link: V2XLinkConfig,
 
     Args:
         driver:   the ``EgoDriver`` (planner + scene options, or SUMO).
-        scenario: seed, preset, route (``make_scenarios``).
+        scenario: seed, category, network, route, traffic, scripted road users and commands
+                  (``make_scenarios``).
         link:     the V2X link of the infrastructure's data (its delay).
         config:   ``ClosedLoopConfig``.
-        nets_dir: where presets are built (``network_files``).
+        nets_dir: where the networks are built (``network_files``).
         rng:      sensor/link/intention draws; default ``default_rng([scenario.seed, 7])``
                   (the same for every driver of the scenario).
     Returns:
@@ -472,21 +440,27 @@ def run_episode(driver: EgoDriver, scenario: Scenario, link: V2XLinkConfig,
                              ("link", link, V2XLinkConfig), ("config", config, ClosedLoopConfig)):
         check_instance(name, value, cls)
     wall0 = time.perf_counter()
+    clock = {"reset": 0.0, "sumo": 0.0, "lookahead": 0.0, "scene": 0.0, "plan": 0.0}
     rng = np.random.default_rng([scenario.seed, 7]) if rng is None else rng
     files = network_files(scenario.net, nets_dir)
     online = dataclasses.replace(config.online, use_infrastructure=driver.use_infrastructure,
-                                 intentions=driver.intentions)
+                                 intentions=driver.intentions, ground_truth_future=driver.ground_truth_future)
     dt = config.sumo.step_length
+    duration = config.episode_duration(scenario)
     history = online.history_frames(link, dt) if driver.use_infrastructure else online.window_frames
     lookahead = int(round(config.lookahead / dt))
-    ego_spec = dataclasses.replace(config.ego, route=scenario.route,
-                                   depart=round(config.warmup - config.pre_roll, 1))
+    origin = round(config.warmup - config.pre_roll, 1)  # [s] SUMO time of the ego's departure: the scenario's t = 0
+    ego_spec = dataclasses.replace(config.ego, route=scenario.route, depart=origin,
+                                   depart_lane=scenario.ego_depart_lane, depart_pos=scenario.ego_depart_pos)
+    actors = [dataclasses.replace(a, depart=round(max(0.0, origin + a.depart), 1)) for a in scenario.actors]
+    script = ScenarioScript(scenario.events, origin, dt)
     state_dir = Path(tempfile.mkdtemp(prefix="coplan-closed-loop-"))
-    sim = CoSimulation(files, demand=config.demand, drivers=config.drivers, sumo=config.sumo, mode="xy",
+    sim = CoSimulation(files, demand=scenario.demand, drivers=config.drivers, sumo=config.sumo, mode="xy",
                        plan_dt=dt, history_frames=history, max_step_displacement=config.max_step_displacement,
                        max_duration=config.max_duration)
     try:
-        obs = sim.reset(scenario.seed, ego_spec, warmup=config.warmup)
+        obs = sim.reset(scenario.seed, ego_spec, warmup=config.warmup, actors=actors,
+                        on_step=script if script else None)
         ls = sim.session.libsumo
         eid = ego_spec.id
         rec = sim.session.recorder
@@ -506,19 +480,22 @@ def run_episode(driver: EgoDriver, scenario: Scenario, link: V2XLinkConfig,
         if driver.planner is None:
             _sumo_drives(sim, eid, True)
         facts = [_frame_facts(sim, eid)]
-        steps = int(round(config.duration / dt))
+        steps = int(round(duration / dt))
         every = int(round(config.replan_period / dt))
         offsets = dt * np.arange(1, config.plan_rows + 1)
         held: _HeldPlan | None = None
-        plan_times, scene_times = [], []
+        plan_times, scene_times, look_times = [], [], []
         failed, reason, etype, reached = False, "", None, False
+        clock["reset"] = time.perf_counter() - wall0
         for k in range(steps):
             if driver.planner is not None:
                 if k % every == 0:
-                    t_scene = time.perf_counter()
+                    t_look = time.perf_counter()
                     future = None
-                    if driver.intentions:
+                    if driver.looks_ahead:
                         future = _look_ahead(sim, eid, history, lookahead, state_dir / "state.xml")
+                        look_times.append(time.perf_counter() - t_look)
+                    t_scene = time.perf_counter()
                     n = len(rec.frames)
                     lights = rec.lights().window(n - obs.history.num_frames, n)
                     try:
@@ -537,6 +514,7 @@ def run_episode(driver: EgoDriver, scenario: Scenario, link: V2XLinkConfig,
                     st = obs.ego_state
                     start = np.array([st[AgentState.X], st[AgentState.Y], st[AgentState.HEADING], obs.ego_speed])
                     held = _HeldPlan(rows, pdt, pt0, start)
+                t_sim = time.perf_counter()
                 try:
                     nxt = sim.step(held.rows(obs.time + offsets))
                 except PlanError as exc:
@@ -544,16 +522,22 @@ def run_episode(driver: EgoDriver, scenario: Scenario, link: V2XLinkConfig,
                              obs.time, exc)
                     failed, reason, etype = True, str(exc), type(exc).__name__
                     break
+                finally:
+                    clock["sumo"] += time.perf_counter() - t_sim
                 if nxt is None:
                     reason = "ego left the net at the end of its route"
                     break
                 obs = nxt
             else:
+                t_sim = time.perf_counter()
                 sim.session.step()
-                if eid not in ls.vehicle.getIDList():
+                gone = eid not in ls.vehicle.getIDList()
+                if not gone:
+                    obs = sim.observe()
+                clock["sumo"] += time.perf_counter() - t_sim
+                if gone:
                     reason = "ego left the net at the end of its route"
                     break
-                obs = sim.observe()
             facts.append(_frame_facts(sim, eid))
             s_now = float(frenet.project(obs.ego_state[None, :2])[0][0])
             if s_now >= goal_s:
@@ -571,12 +555,14 @@ def run_episode(driver: EgoDriver, scenario: Scenario, link: V2XLinkConfig,
     for i, (d, letter, lat, w) in enumerate(facts[:n]):
         numeric[i] = (d, lat, w)
         letters[i] = letter[:1]
+    clock.update(lookahead=float(np.sum(look_times)), scene=float(np.sum(scene_times)),
+                 plan=float(np.sum(plan_times)), total=time.perf_counter() - wall0)
     return EpisodeTrace(driver=driver.name, scenario=scenario, delay=float(link.delay), truth=truth,
                         ego_size=np.array([ego_spec.length, ego_spec.width]), route_xy=route_xy, goal_xy=goal_xy,
                         goal_s=goal_s, tls_distance=numeric[:, 0], tls_state=letters, lane_lateral=numeric[:, 1],
                         lane_width=numeric[:, 2], reached_goal=reached, failed=failed, reason=reason, error_type=etype,
                         sumo_collisions=ego_col, plan_times=np.asarray(plan_times), scene_times=np.asarray(scene_times),
-                        wall_time=time.perf_counter() - wall0)
+                        lookahead_times=np.asarray(look_times), wall_time=clock["total"], timings=clock)
 
 
 def _look_ahead(sim: CoSimulation, ego_id: str, history: int, frames: int, path: Path) -> GroundTruth:
@@ -588,5 +574,5 @@ def _look_ahead(sim: CoSimulation, ego_id: str, history: int, frames: int, path:
             session.step()
         return session.recorder.truth(last=history + frames, ego_id=ego_id, dt=sim.sumo.record_dt)
     finally:
-        session.load_state(path, token)
+        session.load_state(path, token, inexact_pedestrians=True)
         _sumo_drives(sim, ego_id, False)

@@ -9,7 +9,9 @@ candidate plans coloured by score, and the others' predictions.
     save_figure(fig, "scene.png")
     animate_plans([(scene_0, result_0), (scene_1, result_1), ...], "episode.gif")
 
-``render_fragment`` animates a raw TFD fragment (both views, frame by frame) into a GIF.
+``render_fragment`` animates a raw TFD fragment (both views, frame by frame) into a GIF;
+``animate_episode`` a closed-loop episode's ground truth (the ego, its route and goal, the
+scenario's scripted road users highlighted).
 matplotlib is imported lazily, with the non-interactive Agg backend.
 
 Every artist drawn for a scene element carries a ``gid`` naming what it is (``GIDS``), so a
@@ -317,6 +319,69 @@ def animate_plans(frames, path: str | Path, *, fps: float = 5.0, radius: float =
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     anim.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+def animate_episode(truth, map_data: MapData, path: str | Path, *, highlight=(), route_xy=None, goal_xy=None,
+                    title: str = "", stride: int = 2, radius: float = 45.0, dpi: int = 70) -> Path:
+    """Animate a closed-loop episode's ground truth as a GIF (``stride`` 0.1 s frames per GIF frame).
+
+    Args:
+        truth:     ``coplan.sim.truth.GroundTruth`` of the episode (``ego_id`` set; any ``AgentTracks``
+                   with ``ego_index``, ``present`` and 10 Hz ``timestamps``).
+        map_data:  the map drawn underneath (``plot_map``).
+        path:      output ``.gif``.
+        highlight: ids of road users drawn filled in the infrastructure colour (the scenario's
+                   scripted actors: a parked truck, a pedestrian, a lead car).
+        route_xy:  [N,2] the ego's route, drawn dashed; goal_xy: [2] the goal, a star.
+        radius:    [m] half-size of the view around the ego.
+    Returns:
+        ``path``.
+    """
+    plt = _plt()
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    ego = truth.ego_index
+    if ego is None:
+        raise ValueError("animate_episode: the truth has no ego")
+    marked = np.isin(truth.ids.astype(str), [str(h) for h in highlight])
+    frames = np.arange(0, truth.num_frames, max(1, int(stride)))
+    fig, ax = plt.subplots(figsize=(6, 6))
+    plot_map(ax, map_data)
+    if route_xy is not None:
+        ax.plot(route_xy[:, 0], route_xy[:, 1], color=EGO_COLOUR, lw=1.0, ls="--", zorder=2)
+    if goal_xy is not None:
+        ax.plot([goal_xy[0]], [goal_xy[1]], marker="*", ms=12, color=EGO_COLOUR, zorder=3)
+    ax.set_aspect("equal")
+    ax.ticklabel_format(useOffset=False, style="plain")
+    ax.tick_params(labelsize=6)
+    drawn: list = []
+
+    def draw(f):
+        for artist in drawn:
+            artist.remove()
+        drawn.clear()
+        here = truth.present[:, f]
+        rest = here & ~marked
+        rest[ego] = False
+        st, sz = truth.states[:, f], truth.sizes[:, :2]
+        drawn.extend(_boxes(ax, st[rest, :2], st[rest, 2], sz[rest], colour=VEHICLE_COLOUR, lw=1.0))
+        hi = here & marked
+        drawn.extend(_boxes(ax, st[hi, :2], st[hi, 2], sz[hi], colour=INFRA_COLOUR, fill=True, alpha=0.7, zorder=5))
+        if here[ego]:
+            drawn.extend(_boxes(ax, st[[ego], :2], st[[ego], 2], sz[[ego]], colour=EGO_COLOUR, fill=True, alpha=0.85,
+                                zorder=6))
+            c = st[ego, :2]
+            ax.set_xlim(c[0] - radius, c[0] + radius)
+            ax.set_ylim(c[1] - radius, c[1] + radius)
+        ax.set_title(f"{title}  t = {f * truth.dt:.1f} s", fontsize=8)
+        return drawn
+
+    anim = FuncAnimation(fig, draw, frames=frames, interval=1000 * truth.dt * max(1, int(stride)))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    anim.save(path, writer=PillowWriter(fps=max(1.0, 1.0 / (truth.dt * max(1, int(stride))))), dpi=dpi)
     plt.close(fig)
     return path
 

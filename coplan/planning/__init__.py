@@ -12,5 +12,6 @@
 from coplan.planning.config import REFINERS, PlanConfig
 from coplan.planning.plan import plan
 from coplan.planning.prediction import default_predictor, predict_conditioned
+from coplan.planning.stages import reset_refiners
 
-__all__ = ["PlanConfig", "REFINERS", "default_predictor", "plan", "predict_conditioned"]
+__all__ = ["PlanConfig", "REFINERS", "default_predictor", "plan", "predict_conditioned", "reset_refiners"]

@@ -51,6 +51,13 @@ def refiner_for(config: PlanConfig, kind: str | None = None):
     return _REFINERS[key]
 
 
+def reset_refiners() -> None:
+    """Forget this process's refiners (``refiner_for``): their solver workspaces, adapted step sizes
+    and warm starts. The next plan builds fresh ones, so it no longer depends on the plans made
+    before it (each closed-loop benchmark episode starts so: its result depends on its own plans)."""
+    _REFINERS.clear()
+
+
 def current_plan_state(scene: Scene) -> np.ndarray:
     """[6] the ego's current state in ``PlanState`` columns (accel from the last two steps)."""
     ego = scene.fused

@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from coplan.errors import ShapeError
+from coplan.errors import ConfigError, ShapeError
 from coplan.types import LaneType, MapData, PlanState
-from planners.closed_loop_metrics import EpisodeMetrics, ego_plan_states, episode_metrics, summarize
+from planners.closed_loop_metrics import (CI_COLUMNS, SUMMARY_COLUMNS, EpisodeMetrics, FreezeConfig, bootstrap_ci,
+                                          ego_plan_states, episode_metrics, freeze_time, summarize)
 
 DT = 0.1  # [s]
 EGO = np.array([4.6, 1.85])  # [m]
@@ -164,3 +165,96 @@ def test_shape_errors_name_the_field():
         metrics(ego, tls_state=np.full(3, "r"))
     with pytest.raises(ShapeError, match="ego track"):
         ego_plan_states(np.zeros((5, 2)), np.zeros(4), np.zeros((5, 2)), DT)
+
+
+def test_being_hit_from_behind_while_driving_slower_is_not_at_fault():
+    """nuPlan: a road user that runs into the ego from behind is at fault, whether the ego stands or
+    drives slower than it; the ego running into a slower car ahead is."""
+    ego = straight(0.0, 3.0)
+    x = -30.0 + 10.0 * DT * np.arange(51)
+    faster = (np.stack([x, np.zeros(51)], axis=-1), np.ones(51, bool))
+    m = metrics(ego, others(faster))
+    assert m.collision and not m.at_fault_collision
+    slow_ahead = (np.stack([20.0 + 3.0 * DT * np.arange(51), np.zeros(51)], axis=-1), np.ones(51, bool))
+    m = metrics(straight(0.0, 10.0), others(slow_ahead))
+    assert m.collision and m.at_fault_collision
+
+
+def test_a_stopped_ego_with_a_clear_road_ahead_froze():
+    ego = straight(0.0, 0.0)  # 5 s standing on an empty road
+    m = metrics(ego)
+    assert m.freeze_time == pytest.approx(5.1) and m.froze
+    assert freeze_time(ego, EGO, DT, np.zeros((0, 51, 2)), np.zeros((0, 51)), np.zeros((0, 2)),
+                       np.zeros((0, 51), bool), route_xy=ROUTE, config=FreezeConfig(threshold=6.0)) == pytest.approx(5.1)
+    assert not metrics(ego[:25]).froze  # 2.5 s: below the 3 s threshold
+    assert not metrics(straight(0.0, 10.0)).froze and metrics(straight(0.0, 10.0)).freeze_time == 0.0
+
+
+def test_a_stopped_ego_behind_a_stopped_lead_or_at_a_red_light_did_not_freeze():
+    ego = straight(0.0, 0.0)
+    lead = (np.tile([8.0, 0.0], (51, 1)), np.ones(51, bool))  # 8 m ahead of the centre: 1.45 m gap
+    m = metrics(ego, others(lead))
+    assert m.freeze_time == 0.0 and not m.froze
+    red = metrics(ego, tls_distance=np.full(51, 3.0), tls_state=np.full(51, "r"))
+    assert red.freeze_time == 0.0 and not red.froze
+    green = metrics(ego, tls_distance=np.full(51, 3.0), tls_state=np.full(51, "G"))
+    assert green.froze
+
+
+def test_waiting_for_a_crossing_car_is_not_freezing_but_standing_after_it_passed_is():
+    """A car crossing the ego's path 10 m ahead at t = 2 s: until it has crossed, the 4 s look ahead
+    sees it in the corridor; after it the road is clear and the standing ego freezes (2.4 .. 10 s)."""
+    frames = 101
+    ego = straight(0.0, 0.0, frames=frames)
+    t = DT * np.arange(frames)
+    y = -20.0 + 10.0 * t  # northbound across y = 0 at t = 2 s
+    crossing = np.stack([np.full(frames, 10.0), y], axis=-1)
+    xy, _, size, present = others((crossing, np.ones(frames, bool)))
+    m = episode_metrics(ego, EGO, DT, xy, np.full((1, frames), np.pi / 2), size, present, route_xy=ROUTE,
+                        goal_s=200.0)
+    # clear once the car's box has left the corridor (|y| > 0.925 + 0.5 + 2.25): t > 2.37 s
+    assert m.freeze_time == pytest.approx(10.0 - 2.4, abs=0.15) and m.froze
+    # the same car parked across the road: never clear
+    blocked = episode_metrics(ego, EGO, DT, np.tile([10.0, 0.0], (1, frames, 1)), np.full((1, frames), np.pi / 2),
+                              size, present, route_xy=ROUTE, goal_s=200.0)
+    assert blocked.freeze_time == 0.0
+
+
+def test_bootstrap_ci_covers_the_true_mean_of_a_known_distribution():
+    rng = np.random.default_rng(12)
+    hits = 0
+    for k in range(300):
+        sample = rng.random(60) < 0.3  # Bernoulli(0.3), 60 episodes
+        lo, hi = bootstrap_ci(sample, resamples=1000, seed=k)
+        assert lo <= sample.mean() <= hi
+        hits += lo <= 0.3 <= hi
+    assert 0.90 <= hits / 300 <= 0.99  # nominal 95 %
+    assert bootstrap_ci([1, 0, 1, 1, 0, 1]) == bootstrap_ci([1, 0, 1, 1, 0, 1])  # seeded
+    narrow = bootstrap_ci(np.r_[np.ones(300), np.zeros(700)])
+    assert narrow[1] - narrow[0] < 0.07 and narrow[0] < 0.3 < narrow[1]
+
+
+def test_bootstrap_ci_of_degenerate_samples():
+    assert bootstrap_ci(np.zeros(40)) == (0.0, 0.0)
+    assert bootstrap_ci(np.ones(40)) == (1.0, 1.0)
+    assert bootstrap_ci([0.7]) == (0.7, 0.7)
+    lo, hi = bootstrap_ci([])
+    assert math.isnan(lo) and math.isnan(hi)
+    with pytest.raises(ConfigError, match="confidence"):
+        bootstrap_ci([1.0, 0.0], confidence=95)
+    with pytest.raises(ShapeError, match="finite"):
+        bootstrap_ci([1.0, math.nan])
+
+
+def test_summarize_gives_every_rate_a_confidence_interval():
+    eps = [metrics(straight(0.0, 10.0), goal_s=40.0), metrics(straight(0.0, 0.0), goal_s=40.0),
+           metrics(straight(0.0, 10.0), others((np.tile([30.0, 0.0], (51, 1)), np.ones(51, bool))), goal_s=40.0)]
+    row = summarize(eps, failed=[False, False, True])
+    assert set(CI_COLUMNS) <= set(SUMMARY_COLUMNS)
+    for c in CI_COLUMNS:
+        lo, hi = row[f"{c}_ci"]
+        assert lo <= row[c] <= hi, c
+    assert row["froze"] == pytest.approx(1 / 3) and row["froze_ci"][1] > row["froze_ci"][0]
+    assert row["failed_ci"] != [0.0, 0.0]
+    with pytest.raises(ShapeError, match="failed"):
+        summarize(eps, failed=[True])

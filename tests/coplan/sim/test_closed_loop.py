@@ -1,4 +1,4 @@
-"""coplan.sim.closed_loop: scenarios, the replanning loop with held plans, SUMO-driven egos, failures."""
+"""coplan.sim.closed_loop: the replanning loop with held plans, SUMO-driven egos, look-aheads, failures."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,10 +8,14 @@ pytest.importorskip("libsumo")
 pytest.importorskip("sumolib")
 
 from coplan.errors import ConfigError  # noqa: E402
-from coplan.sim.closed_loop import (RESERVED_SEEDS, ClosedLoopConfig, EgoDriver, make_scenarios,  # noqa: E402
-                                    network_files, route_lane_chain, run_episode)
+from coplan.sim.closed_loop import (ClosedLoopConfig, EgoDriver, Scenario, network_files,  # noqa: E402
+                                    route_lane_chain, run_episode)
+from coplan.sim.traffic import DemandConfig  # noqa: E402
 from coplan.data.v2x import V2XLinkConfig  # noqa: E402
 from coplan.types import AgentState, PlanState, Trajectory  # noqa: E402
+
+#: the dataset's traffic without pedestrians, as the closed loop ran before the scenario categories
+_PLAIN = DemandConfig(pedestrian_rate=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -21,21 +25,9 @@ def nets(tmp_path_factory):
 
 def _straight(nets, preset="t_junction"):
     """A straight-through scenario of ``preset`` (its major road: no light, no turn)."""
-    return make_scenarios(1, 5, presets=(preset,), turn_weights={"s": 1.0}, nets_dir=nets)[0]
-
-
-def test_make_scenarios_are_deterministic_held_out_and_round_robin(nets):
-    a = make_scenarios(6, 0, nets_dir=nets)
-    assert a == make_scenarios(6, 0, nets_dir=nets)
-    assert [s.net for s in a] == ["signalised_4way", "priority_4way", "t_junction"] * 2
-    assert all(s.seed >= 10_000 and s.seed not in RESERVED_SEEDS for s in a)
-    assert len({s.seed for s in a}) == 6 and a != make_scenarios(6, 1, nets_dir=nets)
-    lefts = make_scenarios(4, 3, presets=("priority_4way",), turn_weights={"l": 1.0}, nets_dir=nets)
-    assert {s.turn for s in lefts} == {"l"}
-    with pytest.raises(ConfigError, match="presets"):
-        make_scenarios(1, 0, presets=("nowhere",), nets_dir=nets)
-    with pytest.raises(ConfigError, match="scenarios"):
-        make_scenarios(0, 0, nets_dir=nets)
+    route = {"t_junction": ("E_approach", "E_in", "W_out"), "priority_4way": ("N_in", "S_out")}[preset]
+    return Scenario(index=0, seed=16833399, category="custom", net=preset, route=route, turn="s", duration=15.0,
+                    demand=_PLAIN)
 
 
 def test_route_lane_chain_takes_the_turn_bay_for_a_left_turn(nets):
@@ -50,7 +42,8 @@ def test_route_lane_chain_takes_the_turn_bay_for_a_left_turn(nets):
 
 
 def test_sumo_driven_ego_reaches_the_goal(nets):
-    trace = run_episode(EgoDriver("idm"), _straight(nets), V2XLinkConfig(), nets_dir=nets)
+    trace = run_episode(EgoDriver("idm"), _straight(nets), V2XLinkConfig(), ClosedLoopConfig(pre_roll=6.0),
+                        nets_dir=nets)
     assert trace.reached_goal and not trace.failed and trace.reason == "goal reached"
     assert trace.plan_times.size == 0 and trace.duration < 15.0
     truth = trace.truth
@@ -79,7 +72,7 @@ def test_planner_is_called_every_replan_period_and_its_plan_is_held(nets):
         states[:, 2], states[:, 3] = h, v
         return Trajectory(states=states, dt=scene.dt, t0=scene.timestamp)
 
-    config = ClosedLoopConfig(duration=2.0)
+    config = ClosedLoopConfig(duration=2.0, pre_roll=6.0)
     trace = run_episode(EgoDriver("const", planner), _straight(nets), V2XLinkConfig(delay=0.5), config,
                         nets_dir=nets)
     assert not trace.failed and trace.reason == "" and len(calls) == 4 and trace.plan_times.size == 4
@@ -110,7 +103,7 @@ def test_intentions_come_from_a_look_ahead_that_leaves_the_run_untouched(nets):
 
     scenario = _straight(nets, "priority_4way")
     trace = run_episode(EgoDriver("full", planner, intentions=True), scenario, V2XLinkConfig(delay=0.5),
-                        ClosedLoopConfig(duration=1.0), nets_dir=nets)
+                        ClosedLoopConfig(duration=1.0, pre_roll=6.0), nets_dir=nets)
     assert not trace.failed and len(seen) == 2
     with_pred = [s for s in seen if s.infra_prediction is not None]
     assert with_pred
@@ -123,7 +116,7 @@ def test_intentions_come_from_a_look_ahead_that_leaves_the_run_untouched(nets):
     np.testing.assert_allclose(speed, 8.0, atol=1e-3)  # the look-ahead's states were loaded back
     # the same scenario without intentions: the ego's own motion is the same
     other = run_episode(EgoDriver("plain", planner), scenario, V2XLinkConfig(delay=0.5),
-                        ClosedLoopConfig(duration=1.0), nets_dir=nets)
+                        ClosedLoopConfig(duration=1.0, pre_roll=6.0), nets_dir=nets)
     j = other.truth.ego_index
     np.testing.assert_allclose(other.truth.xy[j], trace.truth.xy[i], atol=1e-6)
 
@@ -169,12 +162,50 @@ def test_planner_through_a_turn_bay_taper_and_a_left_turn_keeps_feasible_candida
         fallback.append(result.solver.fallback_reason is not None and "no candidate" in result.solver.fallback_reason)
         return result.trajectory
 
-    scenario = make_scenarios(2, 0, nets_dir=nets)[0]
-    assert scenario.net == "signalised_4way" and scenario.turn == "l"
-    trace = run_episode(EgoDriver("a", planner=planner), scenario, V2XLinkConfig(), nets_dir=nets)
+    scenario = Scenario(index=0, seed=821348062, category="custom", net="signalised_4way",
+                        route=("W_approach", "W_in", "N_out"), turn="l", duration=15.0, demand=_PLAIN)
+    trace = run_episode(EgoDriver("a", planner=planner), scenario, V2XLinkConfig(), ClosedLoopConfig(pre_roll=6.0),
+                        nets_dir=nets)
     assert not trace.failed, trace.reason
     assert max(kappa) <= cfg.lattice.max_curvature  # the smoothed reference is drivable everywhere
     # the first replans meet the taper at 12 m/s: nothing but braking is drivable there (v^2 k > 4 m/s^2)
     later = slice(4, None)
     assert np.median(feasible[later]) > 0.5 and np.mean(fallback[later]) < 0.25
     assert np.nanmax(np.abs(trace.lane_lateral) - 0.5 * trace.lane_width) < 0.5  # it stays on its lanes
+
+
+def test_oracle_scenes_hold_the_true_future_of_the_others(nets):
+    """With ``ground_truth_future`` each scene's ``future`` is the look-ahead's truth at the scene's
+    5 Hz future steps, matched to the fused tracks by their sensor ids; the vehicles' futures are
+    what then happens (the ego cruises as the look-ahead assumes), the ego's own row is not valid."""
+    seen = []
+
+    def planner(scene, goal_xy):
+        seen.append(scene)
+        x, y, h = scene.ego_state[:3]
+        v = float(np.hypot(*scene.ego_state[3:5]))
+        t = scene.dt * np.arange(1, 26)
+        states = np.zeros((25, len(PlanState)))
+        states[:, 0], states[:, 1], states[:, 2], states[:, 3] = x + v * t * np.cos(h), y + v * t * np.sin(h), h, v
+        return Trajectory(states=states, dt=scene.dt, t0=scene.timestamp)
+
+    trace = run_episode(EgoDriver("o", planner, ground_truth_future=True), _straight(nets, "priority_4way"),
+                        V2XLinkConfig(delay=0.5), ClosedLoopConfig(duration=2.0, pre_roll=6.0), nets_dir=nets)
+    assert not trace.failed and trace.lookahead_times.size == len(seen) == 4
+    truth, t0 = trace.truth, trace.truth.timestamps[0]
+    checked = 0
+    for scene in seen[:2]:  # their 5 s futures lie within the recorded episode only in part
+        assert scene.future.shape == (scene.fused.num_agents, 25, 2) and not scene.future_valid[scene.ego_index].any()
+        assert scene.infra_prediction is None  # the oracle's scenes carry no intentions
+        now = int(round((scene.timestamp - t0) / 0.1))
+        for i in np.flatnonzero(scene.future_valid.any(axis=1) & scene.fused.valid[:, -1]):
+            d = np.where(truth.present[:, now], np.hypot(*(truth.xy[:, now] - scene.fused.states[i, -1, :2]).T), np.inf)
+            a = int(np.argmin(d))
+            if d[a] > 1.5 or truth.types[a] != 0:  # vehicles seen now only: pedestrians do not reload exactly
+                continue
+            for k in np.flatnonzero(scene.future_valid[i]):
+                f = int(round((scene.timestamp + 0.2 * (k + 1) - t0) / 0.1))
+                if f < truth.num_frames and truth.present[a, f]:
+                    assert np.hypot(*(scene.future[i, k] - truth.xy[a, f])) < 0.5
+                    checked += 1
+    assert checked > 20

@@ -6,6 +6,8 @@
     coplan render ROOT SCENE [--split S] [--out FILE.gif]
     coplan demo [--out demo.png] [--predictor comtp|cv]
     coplan benchmark closed-loop --scenarios N [--seed S] [--workers W] [--out DIR] [--rows a,b,...] [--delays 0,0.5]
+                                 [--safety on|off|both|default] [--categories ...] [--render DIR] [--readme README]
+    coplan benchmark closed-loop --from-json closed_loop.json [--readme README.md]
 
 Commands that run torch (train, evaluate, demo, benchmark) take ``--threads N``: torch intra-op
 threads per process, default 1 (``set_threads``). ``coplan --version`` prints the version.
@@ -320,34 +322,55 @@ def _cmd_benchmark_closed_loop(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from coplan.benchmark import run_closed_loop_benchmark
+    from coplan.benchmark import markdown_tables, per_row_timings, run_closed_loop_benchmark, update_readme
     from coplan.planning import PlanConfig
     from coplan.sim.closed_loop import ClosedLoopConfig
 
+    if args.from_json:
+        blob = json.loads(Path(args.from_json).read_text())
+        table = markdown_tables(blob)
+        print(table)
+        if args.readme:
+            print(f"\nwrote the tables into {update_readme(args.readme, table)}")
+        return 0
+    if args.scenarios is None:
+        raise CoplanError("--scenarios is required (or --from-json RESULTS to print the tables of a saved run)")
     rows = tuple(r.strip() for r in args.rows.split(",") if r.strip())
     try:
         delays = tuple(float(d) for d in args.delays.split(",") if d.strip())
     except ValueError:
         raise CoplanError(f"--delays: expected comma-separated seconds (e.g. 0,0.5), got {args.delays!r}") from None
+    safety = {"both": ("on", "off")}.get(args.safety, (args.safety,))
+    categories = tuple(c.strip() for c in args.categories.split(",") if c.strip()) if args.categories else None
     ckpts = {r: getattr(args, f"ckpt_{r}") for r in ("b", "c", "d") if getattr(args, f"ckpt_{r}")}
     t0 = time.perf_counter()
-    bench = run_closed_loop_benchmark(args.scenarios, args.seed, rows=rows, delays=delays, workers=args.workers,
-                                      ckpts=ckpts, fresh_weights=args.fresh_weights,
+    bench = run_closed_loop_benchmark(args.scenarios, args.seed, rows=rows, delays=delays, safety=safety,
+                                      workers=args.workers, ckpts=ckpts, fresh_weights=args.fresh_weights,
                                       plan_config=PlanConfig(refine=args.refine, lattice=_lattice(args.lattice)),
                                       closed_loop=ClosedLoopConfig(duration=args.duration,
                                                                    replan_period=args.replan_period),
-                                      presets=tuple(args.net) if args.net else None, nets_dir=args.nets,
-                                      torch_threads=args.threads, progress=not args.no_progress)
+                                      categories=categories, nets_dir=args.nets, torch_threads=args.threads,
+                                      render=args.render, progress=not args.no_progress)
     seconds = time.perf_counter() - t0
-    print(bench.markdown())
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "closed_loop.json"
     blob = bench.as_json()
     blob["config"]["wall_s"] = seconds
     blob["config"]["threads"] = threads_report()
+    table = markdown_tables(blob)
+    print(table)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "closed_loop.json"
     path.write_text(json.dumps(blob, indent=1, default=str))
+    print("\nmean seconds per episode (wall, reset, SUMO steps, look-ahead, scenes, planning, metrics):")
+    for key, t in sorted(per_row_timings(blob).items()):
+        print(f"  {key}: {t['episodes']} episodes, " + ", ".join(
+            f"{k[:-2]} {t[k]:.2f}" for k in ("wall_s", "reset_s", "sumo_s", "lookahead_s", "scene_s", "plan_s",
+                                             "metrics_s")))
     print(f"\n{len(bench.records)} episodes in {seconds:.1f} s with {args.workers} worker(s); records in {path}")
+    if args.render:
+        print(f"GIFs (one per category) in {args.render}")
+    if args.readme:
+        print(f"wrote the tables into {update_readme(args.readme, table)}")
     print(f"{threads_report()} (each worker: {args.threads} thread(s))")
     return 0
 
@@ -474,28 +497,39 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_cmd_demo)
     bench = sub.add_parser("benchmark", help="benchmarks that print figures")
     bench_sub = bench.add_subparsers(dest="benchmark_command", required=True)
-    cl = bench_sub.add_parser("closed-loop", help="planner rows driving the ego in the reactive SUMO co-simulation "
-                                                  "(held-out seeds), with and without a V2X delay")
-    cl.add_argument("--scenarios", type=int, required=True, help="scenarios (each runs every row x delay)")
+    cl = bench_sub.add_parser("closed-loop", help="planner rows driving the ego through the scenario categories in "
+                                                  "the reactive SUMO co-simulation (held-out seeds), with and "
+                                                  "without a V2X delay, with 95%% confidence intervals")
+    cl.add_argument("--scenarios", type=int, default=None,
+                    help="scenarios (each runs every row x safety x delay; the categories take turns)")
     cl.add_argument("--seed", type=int, default=0, help="benchmark seed; scenario seeds derive from it")
     cl.add_argument("--workers", type=int, default=1, help="processes, one SUMO instance each")
     cl.add_argument("--out", default="closed-loop-benchmark", help="folder for closed_loop.json")
-    cl.add_argument("--rows", default="a,b,c,d,e", help="rows a-e (comma-separated; see the printed legend)")
+    cl.add_argument("--rows", default="a,b,c,d,e,o", help="rows a-e and o (comma-separated; see the printed legend)")
     cl.add_argument("--delays", default="0,0.5", help="[s] V2X delays, comma-separated")
-    cl.add_argument("--net", action="append", choices=("signalised_4way", "priority_4way", "t_junction"),
-                    help="presets round-robin (repeatable; default all three)")
+    cl.add_argument("--safety", default="default", choices=("on", "off", "both", "default"),
+                    help="the planner rows' safety layer (PlanConfig.safety): on, off (SafetyConfig.off()), both "
+                         "(two row sets), or default (the PlanConfig as built)")
+    cl.add_argument("--categories", default=None,
+                    help="scenario categories, comma-separated (default all; coplan.sim.scenarios.CATEGORIES)")
     for r in ("b", "c", "d"):
         cl.add_argument(f"--ckpt-{r}", default=None, metavar="PATH",
                         help=f"Co-MTP checkpoint of row {r} (default: the shipped one)")
     cl.add_argument("--fresh-weights", action="store_true",
                     help="rows b/c/d without a checkpoint: an UNTRAINED small Co-MTP (plumbing checks only)")
-    cl.add_argument("--duration", type=float, default=15.0, help="[s] longest episode after the hand-over")
+    cl.add_argument("--duration", type=float, default=None,
+                    help="[s] longest episode after the hand-over (default: each category's own)")
     cl.add_argument("--replan-period", type=float, default=0.5, help="[s] between planner calls (plan held between)")
     cl.add_argument("--lattice", default="compact", choices=("compact", "standard", "full"),
-                    help="candidate lattice of rows a-d: compact <= 31, standard <= 127, full (~241) candidates")
+                    help="candidate lattice of rows a-d, o: compact <= 31, standard <= 127, full (~241) candidates")
     cl.add_argument("--refine", default="osqp", choices=("osqp", "casadi", "none"),
-                    help="the planner's refinement stage (PlanConfig.refine) for rows a-d")
-    cl.add_argument("--nets", default=None, help="folder the presets are built in (default $TMPDIR/coplan-nets)")
+                    help="the planner's refinement stage (PlanConfig.refine) for rows a-d, o")
+    cl.add_argument("--nets", default=None, help="folder the networks are built in (default $TMPDIR/coplan-nets)")
+    cl.add_argument("--render", default=None, metavar="DIR", help="write one GIF per category into DIR")
+    cl.add_argument("--from-json", default=None, metavar="RESULTS",
+                    help="print the tables of a saved closed_loop.json instead of running")
+    cl.add_argument("--readme", default=None, metavar="README",
+                    help="write the tables between the closed-loop markers of this README")
     cl.add_argument("--no-progress", action="store_true")
     add_threads_option(cl)  # also each worker's
     cl.set_defaults(func=_cmd_benchmark_closed_loop)

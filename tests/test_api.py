@@ -278,7 +278,8 @@ def test_refined_plans_stay_near_their_candidates_heading_in_a_closed_loop_turn(
     # the closed-loop report: priority_4way, left turn, 0.5 s V2X delay; the refined plan of a gently
     # turning candidate swung to -0.73 rad, SUMO could not place the ego on its lanes and the episode failed
     pytest.importorskip("libsumo")
-    from coplan.sim.closed_loop import EgoDriver, make_scenarios, run_episode
+    from coplan.sim.closed_loop import ClosedLoopConfig, EgoDriver, Scenario, run_episode
+    from coplan.sim.traffic import DemandConfig, EgoSpec
     from coplan.data.v2x import V2XLinkConfig
 
     cfg = coplan.PlanConfig()
@@ -291,9 +292,12 @@ def test_refined_plans_stay_near_their_candidates_heading_in_a_closed_loop_turn(
         jumps.append(float(_wrapped_heading_gap(heading[1:], heading[:-1]).max()))  # [rad] per 0.2 s step
         return res.trajectory
 
-    scenario = make_scenarios(2, 0)[1]
-    assert scenario.net == "priority_4way" and scenario.turn == "l"
-    trace = run_episode(EgoDriver("a", planner=planner), scenario, V2XLinkConfig(delay=0.5))
+    # the scenario of that report (the closed loop before its scenario categories: no pedestrians, a 6 s
+    # pre-roll, a patient ego)
+    scenario = Scenario(index=1, seed=1817461348, category="custom", net="priority_4way", route=("W_in", "N_out"),
+                        turn="l", duration=15.0, demand=DemandConfig(pedestrian_rate=0.0))
+    trace = run_episode(EgoDriver("a", planner=planner), scenario, V2XLinkConfig(delay=0.5),
+                        ClosedLoopConfig(pre_roll=6.0, ego=EgoSpec()))
     assert not trace.failed, trace.reason
     assert len(jumps) >= 10 and max(jumps) < 0.3  # no heading jumps between consecutive 0.2 s steps
     assert np.nanmax(np.abs(trace.lane_lateral) - 0.5 * trace.lane_width) < 0.5  # never far off its lane

@@ -445,6 +445,9 @@ def run_episode(driver: EgoDriver, scenario: Scenario, link: V2XLinkConfig,
     files = network_files(scenario.net, nets_dir)
     online = dataclasses.replace(config.online, use_infrastructure=driver.use_infrastructure,
                                  intentions=driver.intentions, ground_truth_future=driver.ground_truth_future)
+    if scenario.rsu_position is not None and online.infra_sensor.position is None:
+        online = dataclasses.replace(online, infra_sensor=dataclasses.replace(online.infra_sensor,
+                                                                              position=scenario.rsu_position))
     dt = config.sumo.step_length
     duration = config.episode_duration(scenario)
     history = online.history_frames(link, dt) if driver.use_infrastructure else online.window_frames

@@ -19,9 +19,9 @@ impolite_driver         straight on the major road; a minor-road driver ignores 
                         ego's right of way and crosses in front of it
 hard_braking_lead       following a car on the major road; it brakes at 6-8 m/s^2 to a
                         stop, stands 1-2 s and drives on
-dense_junction          from the minor road of a four-way priority junction into 900
-                        vehicles per hour and arm on the major road
-free_run                sparse traffic at a T-junction: the control
+dense_junction          from the minor road of the four-way priority junction across 400
+                        vehicles per hour from each major arm
+free_run                sparse traffic along the major road of a T-junction: the control
 ======================  ==============================================================
 
 **Reproducible.** Scenario ``i`` of a benchmark seed ``S`` has category ``categories[i %
@@ -40,7 +40,8 @@ pre_roll)``) departs at the start (a truck parked for the whole episode).
 
 **The ego** departs ``ego_start`` metres before the stop line of its approach (on the lane
 ``ego_depart_lane``, at the speed limit); SUMO drives it for the pre-roll, so it is handed over
-some 40-50 m before the stop line. The goal (``coplan.sim.closed_loop``) lies 20 m into the
+some 40-50 m before the stop line. The roadside unit stands at the junction centre (as in the
+simulated dataset), on the arterial on a pole at its south-west corner (``RSU_OFFSETS``). The goal (``coplan.sim.closed_loop``) lies 20 m into the
 route's exit lane, which the route's lane chain reaches. Each category's ``duration`` (the
 longest episode after the hand-over) is long enough for SUMO's own IDM driver to finish nearly
 every episode (``bench/bench_closed_loop.py --idm`` measures it per category).
@@ -59,7 +60,7 @@ from coplan.errors import ConfigError
 from coplan.sim.networks import NETWORKS, IntersectionSpec, NetworkFiles, build_network
 from coplan.sim.traffic import DemandConfig, DemandEntry, NetInfo, SumoSession, net_info, scripted_vtype
 
-__all__ = ["RESERVED_SEEDS", "ARTERIAL", "NETWORK_SPECS", "network_files", "BrakeEvent", "ScenarioScript",
+__all__ = ["RESERVED_SEEDS", "ARTERIAL", "NETWORK_SPECS", "RSU_OFFSETS", "network_files", "BrakeEvent", "ScenarioScript",
            "Scenario", "ScenarioCategory", "CATEGORIES", "make_scenarios"]
 
 RESERVED_SEEDS = frozenset({101, 102, 103, 901, 902, 903})  # training / validation seeds used elsewhere
@@ -72,6 +73,10 @@ ARTERIAL = IntersectionSpec(kind="priority_4way", lanes=2, left_turn_lane=True, 
                             zebra_arms=("W",))
 #: every network a scenario may run on: the dataset presets plus the arterial
 NETWORK_SPECS: dict[str, IntersectionSpec] = {**NETWORKS, "arterial_priority": ARTERIAL}
+#: [m] where the roadside unit stands, from the junction centre, on nets where it is not at the centre
+#: (the simulated dataset's place): on the arterial a pole at the south-west corner, from where it sees
+#: past a truck in the opposite left-turn bay (from the centre the truck stands in its line of sight)
+RSU_OFFSETS: dict[str, tuple[float, float]] = {"arterial_priority": (-13.0, -13.0)}
 
 #: the background traffic of the categories (per arm): lighter than the dataset's default (450 vehicles and
 #: 80 pedestrians per hour), which brings the junctions to a standstill behind turning queues and crossing
@@ -176,6 +181,7 @@ class Scenario:
         actors:         scripted road users (``DemandEntry``, ``depart`` relative to the ego's
                         departure; a ``stop`` parks a vehicle)
         events:         scripted commands (``BrakeEvent``)
+        rsu_position:   [m] map-frame position of the roadside unit; None: the junction centre
     """
 
     index: int
@@ -190,6 +196,7 @@ class Scenario:
     demand: DemandConfig = field(default_factory=DemandConfig)
     actors: tuple[DemandEntry, ...] = ()
     events: tuple[BrakeEvent, ...] = ()
+    rsu_position: tuple[float, float] | None = None
 
     def as_dict(self) -> dict:
         """JSON-ready: every field (the demand as its fields, the actors and events as dicts)."""
@@ -197,7 +204,8 @@ class Scenario:
              "route": list(self.route), "turn": self.turn, "duration": self.duration,
              "ego_depart_pos": self.ego_depart_pos, "ego_depart_lane": self.ego_depart_lane,
              "demand": dataclasses.asdict(self.demand),
-             "actors": [dataclasses.asdict(a) for a in self.actors], "events": [dataclasses.asdict(e) for e in self.events]}
+             "actors": [dataclasses.asdict(a) for a in self.actors], "events": [dataclasses.asdict(e) for e in self.events],
+             "rsu_position": None if self.rsu_position is None else list(self.rsu_position)}
         return d
 
 
@@ -264,9 +272,12 @@ class ScenarioCategory:
             raise ConfigError(f"category {self.name!r}: ego_start={self.ego_start} m puts the ego off the first "
                               f"edge {route[0]!r} of {route}")
         actors, events = self.actors(info, route, rng)
+        spec, offset = NETWORK_SPECS[self.net], RSU_OFFSETS.get(self.net)
+        rsu = None if offset is None else (spec.x0 + offset[0], spec.y0 + offset[1])
         return Scenario(index=index, seed=seed, category=self.name, net=self.net, route=route, turn=turn,
                         duration=self.duration, ego_depart_pos=round(depart_pos, 2),
-                        ego_depart_lane=self.ego_depart_lane, demand=self.demand, actors=actors, events=events)
+                        ego_depart_lane=self.ego_depart_lane, demand=self.demand, actors=actors, events=events,
+                        rsu_position=rsu)
 
 
 def _vehicle(aid: str, kind: str, depart: float, route, **kw) -> DemandEntry:
@@ -285,10 +296,11 @@ def _parked_truck(aid: str, lane: str, info: NetInfo, route: tuple[str, ...]) ->
 @dataclass(frozen=True)
 class OccludedLeftTurn(ScenarioCategory):
     """Unprotected left turn off the major road of the arterial, across a platoon of 2-3 oncoming
-    cars timed to meet the ego at the junction. A truck waits in the opposite left-turn bay for the
-    whole episode: from the ego's roof sensor (1.9 m) it hides the oncoming through lanes until
-    the cars are a few metres from the junction; the roadside unit (6 m up, at the junction) sees
-    over it. A predictor that only has the vehicle's view, or that does not expect the hidden cars
+    cars in the inner through lane, timed to meet the ego at the junction. A truck waits in the
+    opposite left-turn bay for the whole episode: from the ego's roof sensor (1.9 m) at the stop
+    line it hides that lane from about 30 m to the sensor's 70 m range, so a car at 50 km/h
+    appears some 2 s before it reaches the ego's path; the roadside unit (6 m up, at the junction)
+    sees over it. A predictor that only has the vehicle's view, or that does not expect the hidden cars
     to keep coming, turns into them."""
 
     name: str = "occluded_left_turn"
@@ -306,8 +318,9 @@ class OccludedLeftTurn(ScenarioCategory):
         # the ego reaches its stop line ~7.5 s after departing; the platoon needs ~9 s from the arm's end
         t = 7.5 - _approach_length(info, oncoming) / 13.89 + float(rng.uniform(-2.0, 2.0))
         cars = []
-        for k in range(int(rng.integers(2, 4))):
-            cars.append(_vehicle(f"oncoming_{k}", "car", t, oncoming))
+        for k in range(int(rng.integers(2, 4))):  # in the inner through lane, the one the truck hides; they stay in it
+            cars.append(_vehicle(f"oncoming_{k}", "car", t, oncoming, depart_lane="2",
+                                 vtype={"lcKeepRight": "0", "lcSpeedGain": "0"}))
             t += float(rng.uniform(1.5, 3.0))
         return (truck, *cars), ()
 
@@ -342,10 +355,10 @@ class OccludedPedestrian(ScenarioCategory):
 
 @dataclass(frozen=True)
 class ImpoliteDriver(ScenarioCategory):
-    """Straight along the major road of the residential priority junction. A driver on the minor
-    road ignores the ego's right of way (SUMO ``jmIgnoreFoeProb`` 1 at any speed, ``impatience`` 1,
-    no gap it waits for) and crosses, timed to reach the ego's path within a second of the ego. A
-    predictor that learned that minor-road traffic yields predicts it stopping at the line."""
+    """Straight along the major road of the arterial. A driver on the minor road ignores the ego's
+    right of way (SUMO ``jmIgnoreFoeProb`` 1 at any speed, ``impatience`` 1, no gap it waits for)
+    and crosses, timed to reach the ego's path within a second of the ego. A predictor that learned
+    that minor-road traffic yields predicts it stopping at the line."""
 
     name: str = "impolite_driver"
     net: str = "arterial_priority"
@@ -364,10 +377,11 @@ class ImpoliteDriver(ScenarioCategory):
 
 @dataclass(frozen=True)
 class HardBrakingLead(ScenarioCategory):
-    """Following a car on the major road of the residential junction, 20-30 m behind it at the
-    speed limit. 5-7 s after the ego departs (1-3 s after the hand-over) the lead brakes at
-    6-8 m/s^2 to a stop, stands 1-2 s and drives on. Replanning every 0.5 s on a prediction that
-    keeps the lead's speed leaves too little room; the gap must be kept for a braking lead."""
+    """Following a car in the right lane of the arterial's major road, departing 20-30 m behind it
+    at the speed limit (50 km/h). 5-7 s after the ego departs (1-3 s after the hand-over) the lead
+    brakes at 6-8 m/s^2 to a stop, stands 1-2 s and drives on. Replanning every 0.5 s on a
+    prediction that keeps the lead's speed leaves too little room; the gap must be kept for a
+    braking lead."""
 
     name: str = "hard_braking_lead"
     net: str = "arterial_priority"
@@ -387,10 +401,11 @@ class HardBrakingLead(ScenarioCategory):
 
 @dataclass(frozen=True)
 class DenseJunction(ScenarioCategory):
-    """From a minor arm of the residential four-way priority junction straight across or left into
-    900 vehicles per hour and arm (twice the default), pedestrians included. The gaps on the
-    major road are short; accepting one needs the crossing cars' arrival times right, and holding
-    back for every one of them never gets the ego across."""
+    """From a minor arm of the arterial's four-way priority junction straight across or left
+    through the major road's traffic: 400 vehicles per hour from each major arm (1.6 times the
+    other categories', on two lanes each way), pedestrians included; hardly anyone queues on the
+    minor arm ahead of the ego. The gaps are short; accepting one needs the crossing cars' arrival
+    times right, and holding back for every one of them never gets the ego across."""
 
     name: str = "dense_junction"
     net: str = "arterial_priority"
@@ -402,9 +417,9 @@ class DenseJunction(ScenarioCategory):
 
 @dataclass(frozen=True)
 class FreeRun(ScenarioCategory):
-    """Sparse traffic (100 vehicles and 20 pedestrians per hour and arm) at the T-junction, any
-    route: the control. Nothing here needs a good prediction; a planner that fails these fails on
-    its own."""
+    """Sparse traffic (100 vehicles and 15 pedestrians per hour and arm) at the T-junction, along
+    the major road (straight, or right into the stem): the control. Nothing here needs a good
+    prediction; a planner that fails these fails on its own."""
 
     name: str = "free_run"
     net: str = "t_junction"

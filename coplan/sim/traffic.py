@@ -665,7 +665,8 @@ class EgoSpec:
                 "height": f"{self.height:g}", "maxSpeed": f"{self.max_speed:g}", "carFollowModel": "IDM",
                 "accel": f"{self.accel:g}", "decel": f"{self.decel:g}", "emergencyDecel": f"{max(9.0, self.decel):g}",
                 "tau": f"{self.tau:g}", "minGap": f"{self.min_gap:g}", "speedFactor": f"{self.speed_factor:g}",
-                "speedDev": "0", "impatience": f"{self.impatience:g}", "color": "1,0,0", "guiShape": "passenger"}
+                "speedDev": "0", "color": "1,0,0", "guiShape": "passenger",
+                **({"impatience": f"{self.impatience:g}"} if self.impatience > 0 else {})}
 
     def resolve_route(self, info: NetInfo, rng: np.random.Generator) -> tuple[str, ...]:
         """The given route checked against the net, or a random arm-to-arm route."""
@@ -810,7 +811,7 @@ def build_demand(info: NetInfo, duration: float, demand: DemandConfig, drivers: 
                 s["max_speed"] = float(bike_v[i])
                 s["speed_factor"] = 1.0
             vt = _vehicle_vtype(cls, drivers, s)
-        out.append(DemandEntry(aid, kind, round(t, 1), route, vt, turn, dpos, apos))
+        out.append(DemandEntry(aid, kind, round(t, 1), route, vt, turn, dpos if kind == "pedestrian" else None, apos))
     out.sort(key=lambda e: e.depart)  # stable: keeps the draw order within a 0.1 s slot
     return out
 

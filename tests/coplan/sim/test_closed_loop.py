@@ -10,12 +10,14 @@ pytest.importorskip("sumolib")
 from coplan.errors import ConfigError  # noqa: E402
 from coplan.sim.closed_loop import (ClosedLoopConfig, EgoDriver, Scenario, network_files,  # noqa: E402
                                     route_lane_chain, run_episode)
-from coplan.sim.traffic import DemandConfig  # noqa: E402
+from coplan.sim.traffic import DemandConfig, EgoSpec  # noqa: E402
 from coplan.data.v2x import V2XLinkConfig  # noqa: E402
 from coplan.types import AgentState, PlanState, Trajectory  # noqa: E402
 
-#: the dataset's traffic without pedestrians, as the closed loop ran before the scenario categories
+#: the dataset's traffic without pedestrians, a 6 s pre-roll and a patient ego: the closed loop before the
+#: scenario categories, whose settings these tests were written against
 _PLAIN = DemandConfig(pedestrian_rate=0.0)
+_LEGACY = ClosedLoopConfig(pre_roll=6.0, ego=EgoSpec())
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +44,7 @@ def test_route_lane_chain_takes_the_turn_bay_for_a_left_turn(nets):
 
 
 def test_sumo_driven_ego_reaches_the_goal(nets):
-    trace = run_episode(EgoDriver("idm"), _straight(nets), V2XLinkConfig(), ClosedLoopConfig(pre_roll=6.0),
+    trace = run_episode(EgoDriver("idm"), _straight(nets), V2XLinkConfig(), _LEGACY,
                         nets_dir=nets)
     assert trace.reached_goal and not trace.failed and trace.reason == "goal reached"
     assert trace.plan_times.size == 0 and trace.duration < 15.0
@@ -72,7 +74,7 @@ def test_planner_is_called_every_replan_period_and_its_plan_is_held(nets):
         states[:, 2], states[:, 3] = h, v
         return Trajectory(states=states, dt=scene.dt, t0=scene.timestamp)
 
-    config = ClosedLoopConfig(duration=2.0, pre_roll=6.0)
+    config = ClosedLoopConfig(duration=2.0, pre_roll=6.0, ego=EgoSpec())
     trace = run_episode(EgoDriver("const", planner), _straight(nets), V2XLinkConfig(delay=0.5), config,
                         nets_dir=nets)
     assert not trace.failed and trace.reason == "" and len(calls) == 4 and trace.plan_times.size == 4
@@ -103,7 +105,7 @@ def test_intentions_come_from_a_look_ahead_that_leaves_the_run_untouched(nets):
 
     scenario = _straight(nets, "priority_4way")
     trace = run_episode(EgoDriver("full", planner, intentions=True), scenario, V2XLinkConfig(delay=0.5),
-                        ClosedLoopConfig(duration=1.0, pre_roll=6.0), nets_dir=nets)
+                        ClosedLoopConfig(duration=1.0, pre_roll=6.0, ego=EgoSpec()), nets_dir=nets)
     assert not trace.failed and len(seen) == 2
     with_pred = [s for s in seen if s.infra_prediction is not None]
     assert with_pred
@@ -116,7 +118,7 @@ def test_intentions_come_from_a_look_ahead_that_leaves_the_run_untouched(nets):
     np.testing.assert_allclose(speed, 8.0, atol=1e-3)  # the look-ahead's states were loaded back
     # the same scenario without intentions: the ego's own motion is the same
     other = run_episode(EgoDriver("plain", planner), scenario, V2XLinkConfig(delay=0.5),
-                        ClosedLoopConfig(duration=1.0, pre_roll=6.0), nets_dir=nets)
+                        ClosedLoopConfig(duration=1.0, pre_roll=6.0, ego=EgoSpec()), nets_dir=nets)
     j = other.truth.ego_index
     np.testing.assert_allclose(other.truth.xy[j], trace.truth.xy[i], atol=1e-6)
 
@@ -164,7 +166,7 @@ def test_planner_through_a_turn_bay_taper_and_a_left_turn_keeps_feasible_candida
 
     scenario = Scenario(index=0, seed=821348062, category="custom", net="signalised_4way",
                         route=("W_approach", "W_in", "N_out"), turn="l", duration=15.0, demand=_PLAIN)
-    trace = run_episode(EgoDriver("a", planner=planner), scenario, V2XLinkConfig(), ClosedLoopConfig(pre_roll=6.0),
+    trace = run_episode(EgoDriver("a", planner=planner), scenario, V2XLinkConfig(), _LEGACY,
                         nets_dir=nets)
     assert not trace.failed, trace.reason
     assert max(kappa) <= cfg.lattice.max_curvature  # the smoothed reference is drivable everywhere
@@ -190,7 +192,7 @@ def test_oracle_scenes_hold_the_true_future_of_the_others(nets):
         return Trajectory(states=states, dt=scene.dt, t0=scene.timestamp)
 
     trace = run_episode(EgoDriver("o", planner, ground_truth_future=True), _straight(nets, "priority_4way"),
-                        V2XLinkConfig(delay=0.5), ClosedLoopConfig(duration=2.0, pre_roll=6.0), nets_dir=nets)
+                        V2XLinkConfig(delay=0.5), ClosedLoopConfig(duration=2.0, pre_roll=6.0, ego=EgoSpec()), nets_dir=nets)
     assert not trace.failed and trace.lookahead_times.size == len(seen) == 4
     truth, t0 = trace.truth, trace.truth.timestamps[0]
     checked = 0

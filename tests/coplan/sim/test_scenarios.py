@@ -190,3 +190,23 @@ def test_loading_a_state_with_walking_pedestrians_needs_the_inexact_flag(nets, t
         sim.load_state(tmp_path / "state.xml", token, inexact_pedestrians=True)
         assert sim.time == pytest.approx(15.0) and sim.libsumo.person.getIDCount() > 0
         sim.run_for(2.0)
+
+
+def test_scripted_road_users_leave_the_generated_demand_as_it_is(nets, tmp_path):
+    from coplan.sim.traffic import prepare_run
+
+    scenario = next(s for s in make_scenarios(12, 2, nets_dir=nets) if s.category == "occluded_left_turn")
+    files = network_files(scenario.net, nets)
+    kw = dict(demand=scenario.demand, drivers=ClosedLoopConfig().drivers, seed=scenario.seed, warmup=0.0, ego=None)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    actors = [dataclasses.replace(x, depart=max(0.0, 26.0 + x.depart)) for x in scenario.actors]
+    plain = prepare_run(files, 60.0, folder=tmp_path / "a", **kw)[0].read_text().splitlines()
+    scripted = prepare_run(files, 60.0, folder=tmp_path / "b", extra=actors, **kw)[0].read_text().splitlines()
+    assert [x for x in scripted if not any(f'"{a.id}"' in x or f'"t_{a.id}"' in x for a in actors)] == plain
+    vehicles = [x for x in plain if x.lstrip().startswith("<vehicle")]
+    assert vehicles and all('departPos="base"' in x for x in vehicles)  # generated traffic enters at the edge start
+    truck = next(x for x in scripted if 'id="parked_truck"' in x)
+    assert 'departLane="3"' in truck and '<stop lane="E_in_3"' in truck and 'departSpeed="0"' in truck
+    with pytest.raises(ConfigError, match="collides"):
+        prepare_run(files, 60.0, folder=tmp_path / "b", extra=actors + actors[:1], **kw)

@@ -32,6 +32,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import hashlib
+import inspect
 import json
 import logging
 import math
@@ -101,16 +102,30 @@ class Unconditioned:
                           agent_ids=pred.agent_ids, dt=pred.dt, t0=pred.t0)
 
 
+#: whether this build's ``plan`` keeps the previous plan's choice (``plan(..., previous=PlanResult)``,
+#: hysteresis, with the safety layer); resolved by name so that the benchmark runs on builds with and without it
+PLAN_TAKES_PREVIOUS = "previous" in inspect.signature(plan).parameters
+
+
 class ClosedLoopPlanFn:
     """``(scene, goal_xy) -> Trajectory``: ``plan`` with a fixed predictor and config (the
-    ``coplan.sim.closed_loop.PlannerFn`` of a benchmark row)."""
+    ``coplan.sim.closed_loop.PlannerFn`` of a benchmark row).
+
+    It holds the episode's last ``PlanResult`` and passes it as ``previous`` where ``plan``
+    takes one (``PLAN_TAKES_PREVIOUS``: hysteresis); so one instance drives one episode
+    (``closed_loop_planner`` builds a new one each time).
+    """
 
     def __init__(self, predictor: Predictor | None, config: PlanConfig):
         self.predictor = predictor
         self.config = config
+        self.previous = None  # the PlanResult of the previous call in this episode
 
     def __call__(self, scene: Scene, goal_xy: np.ndarray) -> Trajectory:
-        return plan(scene, self.predictor, self.config, goal_xy=goal_xy).trajectory
+        kw = {"previous": self.previous} if PLAN_TAKES_PREVIOUS else {}
+        result = plan(scene, self.predictor, self.config, goal_xy=goal_xy, **kw)
+        self.previous = result
+        return result.trajectory
 
 
 def plan_config_for(config: PlanConfig, safety: str) -> PlanConfig:
@@ -514,7 +529,7 @@ def per_row_timings(blob: dict) -> dict:
     return {k: {m: (v if m == "episodes" else v / d["episodes"]) for m, v in d.items()} for k, d in out.items()}
 
 
-__all__ = ["CLOSED_LOOP_ROWS", "COMTP_ROWS", "PLANNER_ROWS", "SAFETY_SETTINGS", "ALL", "ClosedLoopBenchmark",
-           "ClosedLoopPlanFn", "Unconditioned", "plan_config_for", "closed_loop_metrics", "closed_loop_planner",
+__all__ = ["CLOSED_LOOP_ROWS", "COMTP_ROWS", "PLANNER_ROWS", "SAFETY_SETTINGS", "ALL", "PLAN_TAKES_PREVIOUS",
+           "ClosedLoopBenchmark", "ClosedLoopPlanFn", "Unconditioned", "plan_config_for", "closed_loop_metrics", "closed_loop_planner",
            "deterministic_record", "ego_track_digest", "markdown_tables", "update_readme", "per_row_timings",
            "run_closed_loop_benchmark", "README_BEGIN", "README_END", "TIMING_KEY"]

@@ -392,7 +392,10 @@ class HardBrakingLead(ScenarioCategory):
 
     def actors(self, info, route, rng):
         pos = _approach_length(info, route) - self.ego_start + float(rng.uniform(20.0, 30.0))
-        lead = _vehicle("lead", "car", 0.0, route, depart_pos=pos, depart_lane=self.ego_depart_lane)
+        # the lead keeps its lane: braking, SUMO's speed-gain change would take it half into the left lane, where
+        # it stands turned ~30 deg (SUMO's angle mid-change at low speed), its box across the ego's lane
+        lead = _vehicle("lead", "car", 0.0, route, depart_pos=pos, depart_lane=self.ego_depart_lane,
+                        vtype={"lcKeepRight": "0", "lcSpeedGain": "0"})
         start = float(rng.uniform(5.0, 7.0))
         brake = BrakeEvent("lead", start=round(start, 1), decel=round(float(rng.uniform(6.0, 8.0)), 2),
                            release=round(start + 2.5 + float(rng.uniform(1.0, 2.0)), 1))

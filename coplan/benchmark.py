@@ -492,6 +492,9 @@ def markdown_tables(blob: dict, *, categories: bool = True) -> str:
     weights = sorted({str(x["weights"]) for x in blob.get("episodes", []) if x.get("weights")})
     if weights:
         legend.append("- Co-MTP weights: " + "; ".join(weights))
+    legend.append("- [low, high]: the seeded percentile-bootstrap 95 % interval over the episodes "
+                  "(planners.closed_loop_metrics.bootstrap_ci); a rate seen in none (or all) of N episodes reads "
+                  "[0, 0] (or [1, 1]): its one-sided 95 % bound is about 3 / N away (the rule of three)")
     return "\n".join(lines + [""] + legend)
 
 

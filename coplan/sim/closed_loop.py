@@ -38,21 +38,18 @@ One episode (``run_episode``)::
    so the ego follows one plan open-loop for 0.5 s, as a real stack between two planning
    cycles. A plan shorter than the time since it was made holds its last row.
 5. **Look-ahead** (``EgoDriver.intentions`` or ``EgoDriver.ground_truth_future``; no other
-   driver pays for it). At each replan SUMO's state is saved, the simulation runs
-   ``lookahead`` seconds ahead (the ego goes on at its current speed along its route: the
-   infrastructure does not know the ego's plan; everyone else reacts as SUMO makes them, the
-   scripted commands included), the recorded frames are the ``future_truth`` of the online
-   scene, and the state is loaded back (the ego's SUMO speed / lane-change modes are set
-   again: ``loadState`` resets them). With ``intentions`` they become the infrastructure's
-   intentions of the others (noisy, delayed, through the link); with ``ground_truth_future``
-   the scene's ``future`` holds them exactly (the oracle row of the benchmark). SUMO re-seeds
-   its random generators on a load, so an episode with a look-ahead does not replay the same
-   random draws as one without; all drivers (IDM, no dawdling) are deterministic given the
-   state, so this only touches departures and pedestrians. **Pedestrians** walk in every
-   category: SUMO 1.28 saves and loads them (``--save-state.transportables``), only not
-   exactly (``SumoSession.load_state``: two loads of one state put striping pedestrians up to
-   ~0.1 m apart a few seconds later), which a look-ahead tolerates; the episode as a whole
-   stays a pure function of its scenario and the planner's plans.
+   driver pays for it). At each replan a forked copy of the process (``os.fork``: SUMO's whole
+   state, its random generators included) runs ``lookahead`` seconds ahead (the ego goes on at
+   its current speed along its route: the infrastructure does not know the ego's plan; everyone
+   else reacts as SUMO makes them, the scripted commands included), sends the recorded frames
+   back, and exits; they are the ``future_truth`` of the online scene. With ``intentions`` they
+   become the infrastructure's intentions of the others (noisy, delayed, through the link);
+   with ``ground_truth_future`` the scene's ``future`` holds them exactly (the oracle row of
+   the benchmark). The episode's own simulation is never saved or loaded, so a driver with a
+   look-ahead meets the same traffic (the same random draws) as one without, up to its own
+   influence. (SUMO's ``saveState`` / ``loadState``, used before, re-seeded the generators, did
+   not restore walking pedestrians exactly and, with striping pedestrians, segfaulted SUMO
+   1.28 in some episodes.) **Pedestrians** walk in every category (striping model).
 6. **SUMO drives** (``EgoDriver.planner is None``, the IDM baseline): the ego is handed
    back to SUMO after the reset: its own car-following model (IDM with the ``EgoSpec``
    parameters), SUMO's junction model (right of way, gaps) and its red-light handling,
@@ -71,8 +68,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import shutil
-import tempfile
+import os
+import pickle
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -457,7 +454,6 @@ def run_episode(driver: EgoDriver, scenario: Scenario, link: V2XLinkConfig,
                                    depart_lane=scenario.ego_depart_lane, depart_pos=scenario.ego_depart_pos)
     actors = [dataclasses.replace(a, depart=round(max(0.0, origin + a.depart), 1)) for a in scenario.actors]
     script = ScenarioScript(scenario.events, origin, dt)
-    state_dir = Path(tempfile.mkdtemp(prefix="coplan-closed-loop-"))
     sim = CoSimulation(files, demand=scenario.demand, drivers=config.drivers, sumo=config.sumo, mode="xy",
                        plan_dt=dt, history_frames=history, max_step_displacement=config.max_step_displacement,
                        max_duration=config.max_duration)
@@ -496,7 +492,7 @@ def run_episode(driver: EgoDriver, scenario: Scenario, link: V2XLinkConfig,
                     t_look = time.perf_counter()
                     future = None
                     if driver.looks_ahead:
-                        future = _look_ahead(sim, eid, history, lookahead, state_dir / "state.xml")
+                        future = _look_ahead(sim, eid, history, lookahead)
                         look_times.append(time.perf_counter() - t_look)
                     t_scene = time.perf_counter()
                     n = len(rec.frames)
@@ -551,7 +547,6 @@ def run_episode(driver: EgoDriver, scenario: Scenario, link: V2XLinkConfig,
         ego_col = [c for c in truth.collisions if eid in c[1:]]
     finally:
         sim.close()
-        shutil.rmtree(state_dir, ignore_errors=True)
     n = truth.num_frames  # facts has one entry per frame the ego was in the net (possibly one less)
     numeric = np.full((n, 3), np.nan)  # tls distance, lateral offset, lane width
     letters = np.full(n, "", dtype="<U1")
@@ -568,14 +563,45 @@ def run_episode(driver: EgoDriver, scenario: Scenario, link: V2XLinkConfig,
                         lookahead_times=np.asarray(look_times), wall_time=clock["total"], timings=clock)
 
 
-def _look_ahead(sim: CoSimulation, ego_id: str, history: int, frames: int, path: Path) -> GroundTruth:
-    """Ground truth of the last ``history`` frames and ``frames`` simulated ahead, then back to now."""
+def _look_ahead(sim: CoSimulation, ego_id: str, history: int, frames: int) -> GroundTruth:
+    """Ground truth of the last ``history`` frames and ``frames`` simulated ahead, the simulation untouched.
+
+    The look-ahead runs in a forked copy of this process (``os.fork``: SUMO's whole state, its
+    random generators included, copied), which steps ``frames`` times, sends the recorded truth
+    back through a pipe and exits. No SUMO state is saved or loaded: ``loadState`` with walking
+    pedestrians (striping model) segfaults SUMO 1.28 in some episodes (e.g. scenario 24 of
+    ``make_scenarios(36, 1)`` under the oracle) and does not restore them exactly, and a load
+    re-seeds SUMO's generators, so a row with a look-ahead would drive through other random draws
+    than one without. A crash of the copy raises CoplanError here; this process carries on.
+    """
+    if not hasattr(os, "fork"):
+        raise ConfigError("the closed loop's look-ahead (intentions, the oracle) needs os.fork (POSIX)")
     session = sim.session
-    token = session.save_state(path)
-    try:
-        for _ in range(frames):
-            session.step()
-        return session.recorder.truth(last=history + frames, ego_id=ego_id, dt=sim.sumo.record_dt)
-    finally:
-        session.load_state(path, token, inexact_pedestrians=True)
-        _sumo_drives(sim, ego_id, False)
+    read_fd, write_fd = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the copy: step, send the truth, leave without running any exit handler (SUMO's, Python's)
+        code = 0
+        try:
+            os.close(read_fd)
+            for _ in range(frames):
+                session.step()
+            blob = pickle.dumps(session.recorder.truth(last=history + frames, ego_id=ego_id, dt=sim.sumo.record_dt),
+                                protocol=pickle.HIGHEST_PROTOCOL)
+        except BaseException as exc:  # noqa: BLE001 -- reported to the parent, which raises
+            blob, code = pickle.dumps(f"{type(exc).__name__}: {exc}"), 1
+        try:
+            with os.fdopen(write_fd, "wb") as out:
+                out.write(blob)
+        finally:
+            os._exit(code)
+    os.close(write_fd)
+    with os.fdopen(read_fd, "rb") as inp:
+        blob = inp.read()
+    _, status = os.waitpid(pid, 0)
+    if os.WIFSIGNALED(status) or not blob:
+        raise CoplanError(f"the look-ahead's copy of the simulation died (wait status {status}) at "
+                          f"t={session.time:.1f} s")
+    result = pickle.loads(blob)
+    if os.waitstatus_to_exitcode(status) != 0 or not isinstance(result, GroundTruth):
+        raise CoplanError(f"the look-ahead failed at t={session.time:.1f} s: {result}")
+    return result

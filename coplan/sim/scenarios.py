@@ -41,10 +41,12 @@ pre_roll)``) departs at the start (a truck parked for the whole episode).
 **The ego** departs ``ego_start`` metres before the stop line of its approach (on the lane
 ``ego_depart_lane``, at the speed limit); SUMO drives it for the pre-roll, so it is handed over
 some 40-50 m before the stop line. The roadside unit stands at the junction centre (as in the
-simulated dataset), on the arterial on a pole at its south-west corner (``RSU_OFFSETS``). The goal (``coplan.sim.closed_loop``) lies 20 m into the
-route's exit lane, which the route's lane chain reaches. Each category's ``duration`` (the
+simulated dataset), on the arterial on a pole at its south-west corner (``RSU_OFFSETS``). The
+goal (``coplan.sim.closed_loop``) lies 20 m into the route's exit lane, which the route's lane
+chain reaches. Each category's ``duration`` (the
 longest episode after the hand-over) is long enough for SUMO's own IDM driver to finish nearly
-every episode (``bench/bench_closed_loop.py --idm`` measures it per category).
+every episode (``coplan benchmark closed-loop --rows e`` measures it per category, with confidence
+intervals).
 """
 from __future__ import annotations
 

@@ -151,9 +151,10 @@ def _cruise(scene, goal_xy):
 
 
 def test_pedestrians_walk_through_look_aheads_and_the_episode_replays_bit_for_bit(nets):
-    """With pedestrians walking (striping model), the intentions' look-ahead saves and loads SUMO's
-    state at every replan; the pedestrians are carried over, and the whole episode is still a pure
-    function of its scenario and plans."""
+    """With pedestrians walking (striping model), the intentions' look-ahead runs at every replan
+    (in a forked copy of the simulation); the whole episode is a pure function of its scenario and
+    plans, and a driver with a look-ahead meets exactly the traffic of one without (nothing is
+    saved or loaded: SUMO's loadState re-seeded its generators and moved striping pedestrians)."""
     scenario = next(s for s in make_scenarios(12, 2, nets_dir=nets) if s.category == "occluded_pedestrian")
     config = ClosedLoopConfig(duration=3.0)
     seen = []
@@ -170,6 +171,10 @@ def test_pedestrians_walk_through_look_aheads_and_the_episode_replays_bit_for_bi
     peds = a.types == 2  # AgentType.PEDESTRIAN
     assert "crossing_ped" in a.ids[peds].tolist() and a.present[peds].all(axis=1).any()
     assert any(s.infra_prediction is not None for s in seen)
+    plain = run_episode(EgoDriver("plain", _cruise), scenario, V2XLinkConfig(), config, nets_dir=nets).truth
+    assert plain.ids.tolist() == a.ids.tolist() and runs[0].lookahead_times.size > 0
+    np.testing.assert_array_equal(plain.states, a.states)
+    np.testing.assert_array_equal(plain.present, a.present)
 
 
 def test_loading_a_state_with_walking_pedestrians_needs_the_inexact_flag(nets, tmp_path):

@@ -389,7 +389,7 @@ class HardBrakingLead(ScenarioCategory):
     net: str = "arterial_priority"
     routes: tuple[tuple[str, ...], ...] = (("W_approach", "W_in", "E_out"),)
     ego_start: float = 120.0  # [m] far enough that the braking happens before the junction
-    duration: float = 22.0
+    duration: float = 25.0  # 22 s: the IDM ego timed out in 1 of 30 (it needed 22.1 s)
     ego_depart_lane: str = "1"  # the right through lane, the lead's
 
     def actors(self, info, route, rng):
@@ -415,7 +415,7 @@ class DenseJunction(ScenarioCategory):
     name: str = "dense_junction"
     net: str = "arterial_priority"
     route_filter: tuple[tuple[str, ...], str] = (("N", "S"), "sl")
-    duration: float = 35.0
+    duration: float = 45.0  # 35 s: the IDM ego timed out in 2 of 30 (make_scenarios(180, 1): it needed 38 and 63 s)
     demand: DemandConfig = field(default_factory=lambda: dataclasses.replace(
         BACKGROUND, vehicle_rate=400.0, arm_vehicle_scale=(("N_end", 0.05), ("S_end", 0.05))))
 

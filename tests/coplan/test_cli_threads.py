@@ -94,14 +94,14 @@ def test_closed_loop_benchmark_passes_threads_to_its_workers(clean_threads, tmp_
 
     seen = {}
 
-    class Fake:
+    from planners.closed_loop_metrics import SUMMARY_COLUMNS
+
+    class Fake:  # the benchmark's result, one summary row: the CLI prints its table from the JSON
         records = []
 
-        def markdown(self):
-            return ""
-
         def as_json(self):
-            return {"config": {}}
+            row = {c: 0.0 for c in SUMMARY_COLUMNS}
+            return {"config": {}, "episodes": [], "summary": [dict(row, row="e", safety="-", delay=0.0, category="all")]}
 
     def fake(*args, **kwargs):
         seen.update(kwargs)

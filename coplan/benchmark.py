@@ -40,6 +40,7 @@ import re
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -48,7 +49,7 @@ import numpy as np
 from tqdm import tqdm
 
 from coplan.data.v2x import V2XLinkConfig
-from coplan.errors import ConfigError, ShapeError
+from coplan.errors import ConfigError, CoplanError, ShapeError
 from coplan.planning import PlanConfig, default_predictor, plan, reset_refiners
 from coplan.sim.closed_loop import (CATEGORIES, ClosedLoopConfig, EgoDriver, make_scenarios, network_files,
                                     online_context, run_episode)
@@ -378,6 +379,7 @@ def run_closed_loop_benchmark(scenarios: int, seed: int, *, rows=("a", "b", "c",
         ``ClosedLoopBenchmark`` (records in task order: scenario, row, safety, delay).
     Raises:
         ConfigError: bad rows / delays / safety / workers / checkpoints, a deadline.
+        CoplanError: a worker process died (an episode that raises is recorded, status "error").
     """
     rows = tuple(rows)
     bad = [r for r in rows if r not in CLOSED_LOOP_ROWS]
@@ -432,6 +434,11 @@ def run_closed_loop_benchmark(scenarios: int, seed: int, *, rows=("a", "b", "c",
     try:
         for rec in tqdm(results, total=len(tasks), disable=not progress, desc="closed loop", unit="episode"):
             records.append(rec)
+    except BrokenProcessPool as exc:  # a worker process died (a crash inside SUMO or torch, or the OOM killer)
+        task = tasks[len(records)]
+        raise CoplanError(f"a benchmark worker died after {len(records)} of {len(tasks)} episodes (the next in order: "
+                          f"scenario {task[3].index}, row {task[0]}, safety {task[1]}, delay {task[2]} s; the one "
+                          f"that crashed ran at about that point); rerun with workers=1 to find it") from exc
     finally:
         if pool is not None:
             pool.shutdown()

@@ -15,7 +15,8 @@ from coplan.planning.config import REFINERS, CreepConfig, PlanConfig
 from coplan.planning.plan import plan
 from coplan.planning.prediction import default_predictor, predict_conditioned
 from coplan.planning.sight import VehicleSight
+from coplan.planning.stages import reset_refiners
 from planners.safety import FollowingConfig, SafetyConfig
 
 __all__ = ["CreepConfig", "FollowingConfig", "PlanConfig", "REFINERS", "SafetyConfig", "default_predictor", "plan",
-           "predict_conditioned", "VehicleSight"]
+           "predict_conditioned", "reset_refiners", "VehicleSight"]

@@ -35,6 +35,8 @@ __all__ = [
 ]
 
 MIN_SPEED = 0.1  # [m/s] below this, heading is held and curvature is reported as 0
+MAX_EGO_SPEED = 150.0  # [m/s] ego_frenet_state refuses faster (a unit or file error; it would overflow)
+MAX_EGO_ACCEL = 1.0e4  # [m/s^2] likewise for the ego's acceleration (a velocity jump between two steps)
 
 
 # ------------------------------------------------------------------------ polynomials
@@ -642,12 +644,20 @@ def ego_frenet_state(scene: Scene, route: Route, *, accel: np.ndarray | None = N
         route: the ego's route.
         accel: [2] global acceleration [m/s^2]; None: the backward difference of the ego's
             last two valid fused velocities (zero when either is missing).
+    Raises:
+        ShapeError: the ego faster than ``MAX_EGO_SPEED`` (150 m/s) or accelerating at more than
+            ``MAX_EGO_ACCEL``, or a lateral offset where the Frenet frame is singular.
     """
     ego = np.asarray(scene.ego_state, dtype=np.float64)
     xy, heading, vel = ego[:2], float(ego[AgentState.HEADING]), ego[AgentState.VX:AgentState.VY + 1]
+    if not float(np.hypot(*vel)) <= MAX_EGO_SPEED:
+        raise ShapeError(f"scene {scene.scene_id}: ego velocity (v_x, v_y) = {vel.tolist()} m/s (fused track "
+                         f"{scene.fused.ids[scene.ego_index]!r}, field 'v_x'/'v_y'); expected a speed of at "
+                         f"most {MAX_EGO_SPEED:g} m/s")
     acc = _ego_acceleration(scene) if accel is None else np.asarray(accel, dtype=np.float64)
-    if acc.shape != (2,) or not np.all(np.isfinite(acc)):
-        raise ShapeError(f"accel must be 2 finite numbers [m/s^2], got {np.ravel(acc).tolist()}")
+    if acc.shape != (2,) or not np.all(np.isfinite(acc)) or not float(np.hypot(*acc)) <= MAX_EGO_ACCEL:
+        raise ShapeError(f"accel must be 2 finite numbers [m/s^2] of norm at most {MAX_EGO_ACCEL:g}, got "
+                         f"{np.ravel(acc).tolist()} (from the ego's last two fused velocities unless given)")
     s0, d0 = (float(v) for v in route.frenet.project(xy))
     theta = float(route.frenet.heading_at(s0))
     kappa = float(route.frenet.curvature_at(s0))

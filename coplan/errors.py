@@ -59,15 +59,16 @@ class MapError(DataFormatError):
 class CorruptSceneError(DataFormatError):
     """A scene whose content cannot give valid samples (no AV, no TARGET_AGENT).
 
-    ``reason`` is a short machine-readable code (``"no_av"``, ``"no_target_agent"``);
-    preprocessing counts these scenes and goes on, where a format error stops it.
+    ``reason`` is a short machine-readable code (``"no_av"``, ``"no_target_agent"``,
+    ``"several_target_agents"``); preprocessing counts these scenes and goes on, where a format
+    error stops it.
     """
 
     def __init__(self, message: str, *, scene_id: str, reason: str, path: str | Path | None = None,
-                 field: str | None = None):
+                 field: str | None = None, row: int | None = None):
         self.scene_id = scene_id
         self.reason = reason
-        super().__init__(message, path=path, field=field)
+        super().__init__(message, path=path, row=row, field=field)
 
 
 class CacheError(CoplanError):
@@ -103,3 +104,10 @@ class CoplanWarning(UserWarning):
 class RouteWarning(CoplanWarning):
     """The route went on with a substitute: e.g. a goal off the lane graph was projected onto the
     nearest lane point the ego can reach (``coplan.route.ego_route``)."""
+
+
+class DimensionWarning(CoplanWarning):
+    """A track's box size is implausible for its agent type (e.g. a car 1.8 m long and 4.5 m wide).
+
+    ``TFDDataset.load`` swaps length and width where that is unambiguous and says so; the message
+    names the file, the track id and the values (``coplan.data.tfd.repair_swapped_sizes``)."""

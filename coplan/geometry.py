@@ -28,6 +28,8 @@ __all__ = [
 ]
 
 EPS_LENGTH = 1e-9  # [m] segments shorter than this count as zero-length
+MAX_COORDINATE = 1.0e8  # [m] largest |x|, |y| the readers accept (UTM northings are < 1e7; farther is not on Earth)
+_MAX_PIECES = 1_000_000  # split_polyline: more pieces means a corrupt polyline, not a road
 _CHUNK_ELEMENTS = 2_000_000  # bound on P x L x (W-1) temporaries in the distance kernels
 
 
@@ -217,6 +219,8 @@ def split_polyline(points: np.ndarray, max_length: float, num_points: int) -> tu
                   :func:`resample_at` to cut a matching boundary (left/right lane border)
                   at the same places: ``resample_at(border, np.linspace(f0, f1, num_points))``.
     A polyline of length 0 gives one piece (its point repeated) with fractions [0, 1].
+    Raises ``ShapeError`` for non-finite points or a polyline that would cut into more than
+    ``_MAX_PIECES`` (1e6) pieces (a point at 1e300 m, not a road).
     """
     p = _polyline("points", points)
     if not max_length > 0:
@@ -224,7 +228,13 @@ def split_polyline(points: np.ndarray, max_length: float, num_points: int) -> tu
     if int(num_points) != num_points or num_points < 2:
         raise ShapeError(f"num_points must be an integer >= 2, got {num_points!r}")
     length = float(polyline_lengths(p)[-1])
-    pieces_count = max(1, math.ceil(length / max_length - 1e-9))
+    pieces = length / max_length
+    if not (math.isfinite(pieces) and pieces <= _MAX_PIECES):
+        far = int(np.argmax(np.abs(p).max(axis=1))) if np.isfinite(p).all() else int(np.argmax(~np.isfinite(p).all(axis=1)))
+        raise ShapeError(f"polyline of length {length:.6g} m cuts into more than {_MAX_PIECES} pieces of "
+                         f"{max_length:g} m; its point {far} is {p[far].tolist()} (coordinates beyond "
+                         f"+-{MAX_COORDINATE:g} m are not on a map)")
+    pieces_count = max(1, math.ceil(pieces - 1e-9))
     bounds = np.arange(pieces_count + 1, dtype=np.float64) / pieces_count
     fractions = np.stack([bounds[:-1], bounds[1:]], axis=-1)
     u = np.linspace(0.0, 1.0, int(num_points))

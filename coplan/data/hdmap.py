@@ -44,6 +44,7 @@ import numpy as np
 
 from coplan.data import schema
 from coplan.errors import MapError
+from coplan.geometry import MAX_COORDINATE
 from coplan.types import LaneType, TurnDirection
 
 logger = logging.getLogger(__name__)
@@ -281,6 +282,10 @@ def _check_points(arr: object, where: str, min_points: int, path: Path | None) -
     if not np.isfinite(arr).all():
         i = int(np.argwhere(~np.isfinite(arr))[0, 0])
         raise MapError(f"non-finite coordinate at point {i}", path=path, field=f"{where}[{i}]")
+    if arr.size and np.abs(arr).max() > MAX_COORDINATE:
+        i = int(np.argmax(np.abs(arr).max(axis=1)))
+        raise MapError(f"coordinate {arr[i].tolist()} at point {i} is beyond the plausible range "
+                       f"+-{MAX_COORDINATE:g} m", path=path, field=f"{where}[{i}]")
 
 
 # ------------------------------------------------------------------------------ points

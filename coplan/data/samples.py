@@ -33,10 +33,11 @@ import pandas as pd
 
 from coplan.candidates import fit_quintic_plans
 from coplan.config import JumpConfig, SampleConfig
-from coplan.errors import ShapeError
+from coplan.data import schema
+from coplan.errors import DataFormatError, ShapeError
 from coplan.data.fusion import FusionResult, frame_index, fuse
 from coplan.data.mapfeatures import element_distances, map_subset
-from coplan.data.tfd import Fragment
+from coplan.data.tfd import MAX_FRAGMENT_SPAN_S, Fragment
 from coplan.geometry import wrap_angle
 from coplan.types import (AgentState, AgentTracks, AgentType, LightColor, MapData, Provenance, Scene, Tag, TrafficLights,
                           Trajectory, V2XMeta)
@@ -440,6 +441,21 @@ class FragmentSamples:
         return Sample(scene=scene, ego_plan=plan, fragment=self.fragment, frame=t)
 
 
+def _check_span(fragment: Fragment, frames: np.ndarray, t0: float, raw_dt: float) -> None:
+    """The vehicle rows' raw frames [N] within the longest fragment (``MAX_FRAGMENT_SPAN_S``), so
+    that the ground-truth grid is bounded before it is allocated (a stray timestamp 0 among
+    real ones would ask for a 1.6e10-frame grid). ``Fragment.validate`` says the same earlier."""
+    limit = int(round(MAX_FRAGMENT_SPAN_S / raw_dt))
+    if frames.size and int(frames.max()) > limit:
+        i = int(np.argmax(frames))
+        line = fragment.vehicle[schema.LINE_COLUMN].iloc[i] if schema.LINE_COLUMN in fragment.vehicle else None
+        raise DataFormatError(
+            f"scene {fragment.scene_id}: timestamp {float(fragment.vehicle['timestamp'].iloc[i])!r} is "
+            f"{int(frames.max()) * raw_dt:.6g} s after the fragment's start {t0!r}; a fragment spans at most "
+            f"{MAX_FRAGMENT_SPAN_S:g} s", path=fragment.sources.get("vehicle"),
+            row=None if line is None else int(line), field="timestamp")
+
+
 def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = SampleConfig(), *,
                   require_target: bool = True, require_agents: bool = True,
                   t0: float | None = None) -> FragmentSamples:
@@ -477,6 +493,7 @@ def build_samples(fragment: Fragment, map_data: MapData, config: SampleConfig = 
     # Jumps: rows off the plausible part of their track take no part in fusion or history,
     # and are masked out of the ground truth (kept in ``future_jump``).
     raw_vehicle, veh_frames_all = vehicle, frame_index(vehicle["timestamp"].to_numpy(), t0, tc.raw_dt)
+    _check_span(fragment, veh_frames_all, t0, tc.raw_dt)
     keep_v = plausible_rows(vehicle, veh_frames_all, tc.raw_dt, config.jumps)
     infrastructure = fragment.infrastructure
     keep_i = plausible_rows(infrastructure, frame_index(infrastructure["timestamp"].to_numpy(), t0, tc.raw_dt),

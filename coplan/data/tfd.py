@@ -66,6 +66,7 @@ import csv
 import io
 import logging
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Mapping
@@ -77,6 +78,7 @@ from coplan.config import ReaderConfig
 from coplan.data import schema
 from coplan.data.hdmap import HDMap, read_hdmap
 from coplan.errors import ConfigError, CorruptSceneError, DataFormatError, LayoutError
+from coplan.geometry import MAX_COORDINATE
 from coplan.types import LightColor, Tag
 
 logger = logging.getLogger(__name__)
@@ -1101,8 +1103,13 @@ class Fragment:
         """Check the scene can give samples; returns self.
 
         Raises:
-            DataFormatError: no AV row in the vehicle table, more than one AV id, no
-                TARGET_AGENT row, or city / intersect_id differing within or between views.
+            CorruptSceneError: no AV row, no TARGET_AGENT row, or more than one id tagged
+                TARGET_AGENT (``reason`` "no_av", "no_target_agent", "several_target_agents").
+            DataFormatError: more than one AV id; city / intersect_id differing within or
+                between views; a view's timestamps spanning more than ``MAX_FRAGMENT_SPAN_S``
+                (20 s) or starting more than ``MAX_VIEW_OFFSET_S`` (2 s) from the vehicle
+                view's (a shifted clock); the AV faster than ``MAX_AV_SPEED`` (70 m/s); an x or
+                y beyond ``MAX_COORDINATE`` (1e8 m). Each names the file, line and field.
         """
         specs = {"vehicle": _TRAJECTORY_SPEC, "infrastructure": _TRAJECTORY_SPEC,
                  "cooperative": _COOPERATIVE_SPEC, "traffic_light": _TRAFFIC_LIGHT_SPEC}
@@ -1126,6 +1133,20 @@ class Fragment:
         if not (tags == int(Tag.TARGET_AGENT)).any():
             raise CorruptSceneError(f"scene {self.scene_id}: no TARGET_AGENT row in the vehicle table",
                                     scene_id=self.scene_id, reason="no_target_agent", path=vpath, field="tag")
+        target_ids = pd.unique(self.vehicle["id"].to_numpy()[tags == int(Tag.TARGET_AGENT)])
+        if target_ids.size > 1:
+            second = self.vehicle[self.vehicle["id"] == target_ids[1]]
+            raise CorruptSceneError(
+                f"scene {self.scene_id}: {target_ids.size} different ids are tagged TARGET_AGENT "
+                f"({_fmt_names(target_ids.tolist())}); the format has exactly one per scene",
+                scene_id=self.scene_id, reason="several_target_agents", path=vpath, field="tag",
+                row=_line_of(second, 0))
+        self._check_times()
+        self._check_av_speed(av_ids[0])
+        for view in ("vehicle", "infrastructure", "cooperative"):
+            table = self._table(view)
+            if table is not None:
+                _check_coordinates(table, self.sources.get(view))
         for column in ("city", "intersect_id"):
             seen = {view: sorted(set(self._table(view)[column].tolist())) for view in _VIEWS
                     if self._table(view) is not None and len(self._table(view))}
@@ -1137,6 +1158,130 @@ class Fragment:
                            f"({detail}); expected the single value {reference!r} of the vehicle "
                            f"view's first row", self.sources.get(bad[0]), None, column)
         return self
+
+
+    def _check_times(self) -> None:
+        """Every view's timestamps within ``MAX_FRAGMENT_SPAN_S`` and starting within
+        ``MAX_VIEW_OFFSET_S`` of the vehicle view's (a shifted clock, or a stray row at time 0)."""
+        vehicle = self.vehicle["timestamp"].to_numpy()
+        start = float(vehicle.min())
+        for view in _VIEWS:
+            table = self._table(view)
+            if table is None or len(table) == 0:
+                continue
+            path = self.sources.get(view)
+            ts = table["timestamp"].to_numpy()
+            if float(ts.max() - ts.min()) > MAX_FRAGMENT_SPAN_S:
+                # The row farthest from the median time is the odd one out.
+                i = int(np.argmax(np.abs(ts - np.median(ts))))
+                raise _err(f"scene {self.scene_id}: {view} timestamps span {float(ts.max() - ts.min()):.6g} s "
+                           f"({float(ts.min())!r} .. {float(ts.max())!r}); a fragment spans at most "
+                           f"{MAX_FRAGMENT_SPAN_S:g} s (10 s in V2X-Seq); timestamp {float(ts[i])!r} is the "
+                           f"farthest from the median {float(np.median(ts))!r}", path, _line_of(table, i),
+                           "timestamp")
+            if view != "vehicle" and abs(float(ts.min()) - start) > MAX_VIEW_OFFSET_S:
+                i = int(np.argmin(ts))
+                raise _err(f"scene {self.scene_id}: the {view} view starts at {float(ts.min())!r} s, "
+                           f"{float(ts.min()) - start:+.6g} s from the vehicle view's start {start!r}; "
+                           f"expected within {MAX_VIEW_OFFSET_S:g} s (are its timestamps shifted?)",
+                           path, _line_of(table, i), "timestamp")
+
+    def _check_av_speed(self, av_id: str) -> None:
+        """The AV's own speed ``hypot(v_x, v_y)`` at most ``MAX_AV_SPEED`` in every row."""
+        table = self.vehicle
+        rows = np.flatnonzero(table["id"].to_numpy() == av_id)
+        speed = np.hypot(table["v_x"].to_numpy()[rows], table["v_y"].to_numpy()[rows])
+        if speed.size and float(speed.max()) > MAX_AV_SPEED:
+            i = int(rows[np.argmax(speed)])
+            vx, vy = float(table["v_x"].iloc[i]), float(table["v_y"].iloc[i])
+            raise _err(f"scene {self.scene_id}: the AV {av_id!r} moves at {float(speed.max()):.6g} m/s "
+                       f"(v_x {vx!r}, v_y {vy!r}); expected at most {MAX_AV_SPEED:g} m/s",
+                       self.sources.get("vehicle"), _line_of(table, i), "v_x" if abs(vx) >= abs(vy) else "v_y")
+
+
+def _line_of(table: pd.DataFrame, i: int) -> int | None:
+    """File line of a table's i-th row (None for a table built in memory without lines)."""
+    if schema.LINE_COLUMN not in table.columns:
+        return None
+    return int(table[schema.LINE_COLUMN].iloc[i])
+
+
+def _check_coordinates(table: pd.DataFrame, path: Path | None) -> None:
+    """x, y within ``MAX_COORDINATE`` m (farther is not on Earth; it overflows arc lengths)."""
+    for name in ("x", "y"):
+        v = np.abs(table[name].to_numpy())
+        if v.size and float(v.max()) > MAX_COORDINATE:
+            i = int(np.argmax(v))
+            raise _err(f"{name} = {float(table[name].iloc[i])!r} m is beyond the plausible range "
+                       f"+-{MAX_COORDINATE:g} m", path, _line_of(table, i), name)
+
+
+# Widest plausible box per agent type [m] (``repair_swapped_sizes``); other types are not checked
+# (a pedestrian's box is about square, so its length and width cannot be told apart).
+MAX_WIDTH = {"VEHICLE": 3.5, "BICYCLE": 1.5}
+
+
+def repair_swapped_sizes(table: pd.DataFrame, path: Path | None = None) -> pd.DataFrame:
+    """Swap ``length`` and ``width`` of the tracks whose box is turned by 90 degrees.
+
+    A track (one id) is *swapped* when its median width is wider than any agent of its type
+    (``MAX_WIDTH``: 3.5 m for a VEHICLE, 1.5 m for a BICYCLE) while its median length is
+    shorter than its width and would itself be a plausible width: then swapping is the only
+    reading that makes sense (a car 1.8 m long and 4.5 m wide is a car 4.5 m long and 1.8 m
+    wide), and it is done in every row of the track. A track too wide whichever way round
+    (both sides wider than ``MAX_WIDTH``) is kept as it is. Either case issues one
+    ``DimensionWarning`` per file naming the file, the track ids and their median sizes.
+    Left as they are, such boxes block the neighbouring lanes and make every plan an
+    emergency stop. Returns ``table`` itself when nothing is swapped, else a copy.
+    """
+    if len(table) == 0:
+        return table
+    codes, ids = pd.factorize(table["id"].to_numpy())
+    types = table["type"].to_numpy()
+    length, width = table["length"].to_numpy(), table["width"].to_numpy()
+    med = pd.DataFrame({"c": codes, "l": length, "w": width}).groupby("c")[["l", "w"]].median()
+    first_type = pd.Series(types).groupby(codes).first()
+    swap, odd = [], []
+    for name, limit in MAX_WIDTH.items():
+        of_type = first_type.index[first_type.to_numpy() == schema.TYPE_CODES[name]]
+        m = med.loc[of_type]
+        too_wide = m["w"].to_numpy() > limit
+        turned = too_wide & (m["l"].to_numpy() < m["w"].to_numpy()) & (m["l"].to_numpy() <= limit)
+        swap += [(int(c), name) for c in of_type[turned]]
+        odd += [(int(c), name) for c in of_type[too_wide & ~turned]]
+    if not swap and not odd:
+        return table
+
+    def describe(items):
+        shown = ", ".join(f"{ids[c]!r} ({name}, {med.at[c, 'l']:.3g} m long, {med.at[c, 'w']:.3g} m wide)"
+                          for c, name in items[:5])
+        return shown + (f" and {len(items) - 5} more" if len(items) > 5 else "")
+
+    from coplan.errors import DimensionWarning
+
+    where = f"{path}: " if path is not None else ""
+    if swap:
+        warnings.warn(DimensionWarning(
+            f"{where}{len(swap)} track(s) with length and width swapped: {describe(swap)}; wider than any "
+            f"agent of the type (MAX_WIDTH {MAX_WIDTH}), so length and width were exchanged in every row"),
+            stacklevel=3)
+    if odd:
+        warnings.warn(DimensionWarning(
+            f"{where}{len(odd)} track(s) too wide for their type whichever way round: {describe(odd)}; "
+            f"kept as written"), stacklevel=3)
+    if not swap:
+        return table
+    rows = np.isin(codes, [c for c, _ in swap])
+    out = table.copy()
+    out.loc[rows, "length"], out.loc[rows, "width"] = width[rows], length[rows]
+    out.attrs = dict(table.attrs)
+    return out
+
+
+# Plausibility limits of a fragment (``Fragment.validate``).
+MAX_FRAGMENT_SPAN_S = 20.0  # [s] V2X-Seq fragments span 10 s; the simulator's too
+MAX_VIEW_OFFSET_S = 2.0  # [s] a view's first timestamp vs the vehicle view's (V2X-Seq: a few ms)
+MAX_AV_SPEED = 70.0  # [m/s] 252 km/h: faster is a unit or a file error
 
 
 # ------------------------------------------------------------------------------ dataset
@@ -1336,18 +1481,25 @@ class TFDDataset:
     def load(self, scene_id: str, split: str, *, validate: bool = True, cooperative: bool = True) -> Fragment:
         """Read one scene's files into a ``Fragment`` (validated unless ``validate=False``).
 
+        With ``validate`` (the default) tracks whose length and width are swapped are repaired
+        first, with a ``DimensionWarning`` (``repair_swapped_sizes``), then ``Fragment.validate``
+        runs; ``validate=False`` returns the tables exactly as read.
+
         ``cooperative=False`` skips the cooperative-view file (reference only; the sample
         builder does not read it), leaving ``Fragment.cooperative`` None.
         """
         paths = self.paths(scene_id, split)
         if not cooperative:
             paths.pop("cooperative", None)
+        def trajectories(view: str, cooperative: bool = False) -> pd.DataFrame:
+            table = read_trajectory_csv(paths[view], cooperative=cooperative, reader=self.reader)
+            return repair_swapped_sizes(table, paths[view]) if validate else table
+
         frag = Fragment(
             scene_id=scene_id, split=split,
-            vehicle=read_trajectory_csv(paths["vehicle"], reader=self.reader),
-            infrastructure=read_trajectory_csv(paths["infrastructure"], reader=self.reader),
-            cooperative=(read_trajectory_csv(paths["cooperative"], cooperative=True, reader=self.reader)
-                         if "cooperative" in paths else None),
+            vehicle=trajectories("vehicle"),
+            infrastructure=trajectories("infrastructure"),
+            cooperative=trajectories("cooperative", True) if "cooperative" in paths else None,
             traffic_lights=(read_traffic_light_csv(paths["traffic_light"])
                             if "traffic_light" in paths else None),
             sources=dict(paths))

@@ -387,7 +387,8 @@ def test_fast_path_values_equal_python_float(tmp_path, monkeypatch):
 
     monkeypatch.setattr(hdmap_module, "_parse_polyline_slow", no_slow_path)
     rng = np.random.default_rng(3)
-    xs = np.concatenate([rng.uniform(-1e6, 5e6, 200), rng.normal(0, 1e-3, 50), [0.0, -0.0, 1e-300, 5e15]]).tolist()
+    # Largest magnitude 9.9e7: read_hdmap refuses coordinates beyond MAX_COORDINATE (1e8 m).
+    xs = np.concatenate([rng.uniform(-1e6, 5e6, 200), rng.normal(0, 1e-3, 50), [0.0, -0.0, 1e-300, 9.9e7]]).tolist()
     texts = [f"({x!r}, {y:.15g})" for x, y in zip(xs, xs[::-1])]
     texts += [f"({x:.6e}, {y:+.3E})" for x, y in zip(xs[:40], xs[40:80])]
     texts += ["(5., .5)", "(00012, 1e0001)", "(-7, +8)"]

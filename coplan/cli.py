@@ -3,8 +3,8 @@
     coplan data inspect ROOT [--split S ...] [--maps DIR] [--strict] [--no-cooperative] [--json] [--limit N]
     coplan data preprocess ROOT --split train [--workers N] [--cache DIR] [--maps DIR] [--strict] [--limit N]
     coplan simulate --scenes N --out DIR [--seed S] [--net NAME|PATH] [--workers N] [--render K]
-    coplan render ROOT SCENE [--split S] [--out FILE.gif]
-    coplan demo [--out demo.png] [--predictor comtp|cv]
+    coplan render ROOT SCENE [--split S] [--out FILE.gif] [--no-progress]
+    coplan demo [--out demo.png] [--predictor comtp|cv] [--no-progress]
     coplan benchmark closed-loop --scenarios N [--seed S] [--workers W] [--out DIR] [--rows a,b,...] [--delays 0,0.5]
 
 Commands that run torch (train, evaluate, demo, benchmark) take ``--threads N``: torch intra-op
@@ -20,7 +20,7 @@ import os
 import sys
 
 from coplan import __version__
-from coplan.errors import ConfigError, CoplanError
+from coplan.errors import ConfigError, CoplanError, LayoutError
 
 log = logging.getLogger("coplan")
 
@@ -75,9 +75,19 @@ def threads_report() -> str:
 def _cmd_data_inspect(args: argparse.Namespace) -> int:
     from coplan.data.inspect import format_summary, inspect_dataset
 
+    import time
+
+    start = time.perf_counter()
     summary = inspect_dataset(args.root, splits=args.split, limit=args.limit, maps=args.maps, strict=args.strict,
                               against_cooperative=not args.no_cooperative, progress=not args.no_progress)
-    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(format_summary(summary))
+    splits = summary["splits"].values()
+    print(f"\ninspected {sum(s['scenes'] for s in splits)} scenes ({sum(len(s['bad_scenes']) for s in splits)} bad, "
+          f"{sum(len(s['corrupt_scenes']) for s in splits)} corrupt) -> {sum(s['samples'] for s in splits)} samples "
+          f"in {time.perf_counter() - start:.1f} s")
     return 0
 
 
@@ -104,6 +114,22 @@ def _cmd_data_preprocess(args: argparse.Namespace) -> int:
     return 0
 
 
+def simulate_scenes_per_run(scenes: int, most: int, val_fraction: float) -> int:
+    """Scenes per SUMO run for ``coplan simulate --scenes N`` without ``--scenes-per-run``.
+
+    The simulator splits by run: every k-th run (k = round(1 / val_fraction), 5 by default) is
+    the val split, the rest train (``coplan.sim.dataset``), so validation scenes come from other
+    seeds. With ``most`` (12) scenes per run, fewer than 5 x 12 scenes would all be train; so
+    runs get fewer scenes, at least 1, until there are k runs: ``min(most, max(1, N // k))``.
+    N = 10 gives 5 runs of 2 scenes (8 train, 2 val); N >= 60 keeps 12 per run. Below k scenes
+    there is no val split (the command says so).
+    """
+    if val_fraction <= 0:
+        return most
+    k = max(2, int(round(1.0 / val_fraction)))
+    return min(most, max(1, scenes // k))
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -114,11 +140,14 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
     config = SimDatasetConfig(net=args.net, link=V2XLinkConfig(delay=args.delay, position_noise=args.v2x_noise,
                                                                packet_loss=args.packet_loss))
-    if args.scenes_per_run:
-        config = dataclasses.replace(config, scenes_per_run=args.scenes_per_run)
+    config = dataclasses.replace(config, scenes_per_run=args.scenes_per_run or
+                                 simulate_scenes_per_run(args.scenes, config.scenes_per_run, config.val_fraction))
     report = simulate_dataset(args.out, args.scenes, seed=args.seed, config=config, workers=args.workers,
                               progress=not args.no_progress)
     total = sum(report.scenes.values())
+    if total and not report.scenes.get("val"):
+        print(f"note: no val split ({report.runs} SUMO run(s); every {round(1 / config.val_fraction)}th run is "
+              f"validation): coplan evaluate needs --split train here, or simulate more scenes")
     speeds, accels = np.asarray(report.speeds), np.asarray(report.accels)
     print(f"wrote {total} scenes ({', '.join(f'{k} {v}' for k, v in sorted(report.scenes.items()))}) from "
           f"{report.runs} SUMO runs to {report.out} in {report.seconds:.1f} s "
@@ -153,13 +182,32 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from coplan.data.mapfeatures import segment_map
     from coplan.viz import render_fragment
 
+    import time
+
+    start = time.perf_counter()
     ds = TFDDataset(args.root)
-    split = args.split or next(s for s in ds.splits if args.scene in ds.scene_ids(s))
+    split = args.split or next((s for s in ds.splits if args.scene in ds.scene_ids(s, require_infrastructure=False)),
+                               None)
+    if split is None or args.scene not in ds.scene_ids(split, require_infrastructure=False):
+        raise LayoutError(f"no scene {args.scene!r} in {args.root} ({'split ' + split if split else 'any split'}); "
+                          f"it has {_scene_id_hint(ds, [split] if split else ds.splits)}")
     fragment = ds.load(args.scene, split)
     out = Path(args.out or f"{args.scene}.gif")
-    render_fragment(fragment, segment_map(ds.hdmap(fragment.intersect_id)), out, stride=args.stride)
-    print(f"wrote {out}")
+    render_fragment(fragment, segment_map(ds.hdmap(fragment.intersect_id)), out, stride=args.stride,
+                    progress=not args.no_progress)
+    print(f"wrote {out}: scene {args.scene} ({split}), {len(fragment.vehicle)} vehicle and "
+          f"{len(fragment.infrastructure)} infrastructure rows, in {time.perf_counter() - start:.1f} s")
     return 0
+
+
+def _scene_id_hint(ds, splits, shown: int = 5) -> str:
+    """'train: 12 scenes (10001, 10002, ... 10012); val: 3 scenes (...)' for an error message."""
+    parts = []
+    for split in splits:
+        ids = ds.scene_ids(split, require_infrastructure=False)
+        head = ", ".join(ids[:shown]) + (f", ... {ids[-1]}" if len(ids) > shown else "")
+        parts.append(f"{split}: {len(ids)} scene(s) ({head})")
+    return "; ".join(parts) or "no splits"
 
 
 def _model_config(preset: str, variant: str):
@@ -201,6 +249,21 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_data_splits(roots, splits) -> None:
+    """Every ``--data`` root has the V2X-Seq layout and every split asked for; else a
+    ``LayoutError`` saying which splits each root has (before any preprocessing)."""
+    from coplan.data import TFDDataset
+
+    for root in roots:
+        ds = TFDDataset(root)
+        missing = [s for s in splits if s not in ds.splits]
+        if missing:
+            have = ", ".join(ds.splits) or "none"
+            raise LayoutError(f"--data {root}: no {'/'.join(missing)} split; it has {have} "
+                              f"(choose with --split {ds.splits[0] if ds.splits else 'train'}; "
+                              f"`coplan simulate` writes val only from 5 scenes on)")
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from predictors.baselines import ConstantVelocity
     from predictors.comtp.checkpoint import load_pretrained
@@ -219,6 +282,16 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         raise ConfigError(f"--protocol: {exc}; or both (devkit-windows and comtp-paper) or all") from None
     splits = ("train", "val") if "all" in (args.split or []) else tuple(dict.fromkeys(args.split or ["val"]))
+    _check_data_splits(args.data, splits)
+    # Every input is checked before the long preprocessing: the checkpoints load now.
+    predictor = infra = None
+    if args.ckpt != "cv":
+        predictor = load_pretrained(path=None if args.ckpt == "pretrained" else args.ckpt)
+        if args.others_future == "infra_model":
+            infra = load_pretrained("infra_only", path=args.infra_ckpt)
+            if infra.config.variant != "infra_only":
+                raise CoplanError(f"--infra-ckpt {args.infra_ckpt}: variant {infra.config.variant!r}, "
+                                  f"expected 'infra_only'")
     link = None
     if args.noise or args.delay:
         link = V2XLinkConfig(delay=args.delay, position_noise=args.noise)
@@ -234,15 +307,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         report = {p: evaluate_predictor(ConstantVelocity(6), data, p) for p in protocols}
         title = "constant velocity"
     else:
-        predictor = load_pretrained(path=None if args.ckpt == "pretrained" else args.ckpt)
         others = args.others_future
         if others == "infra_model":
             from predictors.comtp.predictor import InfraModelSource
 
-            infra = load_pretrained("infra_only", path=args.infra_ckpt)
-            if infra.config.variant != "infra_only":
-                raise CoplanError(f"--infra-ckpt {args.infra_ckpt}: variant {infra.config.variant!r}, "
-                                  f"expected 'infra_only'")
             others = InfraModelSource(infra)
         report = evaluate_model(predictor, data, protocols=protocols, batch_size=args.batch_size,
                                 others=others, plans=args.condition, progress=not args.no_progress)
@@ -268,8 +336,18 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from coplan.types import Tag
     from coplan.viz import hidden_from_vehicle, plot_plan_panels, save_figure
 
+    from tqdm import tqdm
+
     t0 = time.perf_counter()
-    scene, result, predictor, seconds = run_demo(args.predictor, fresh_weights=args.fresh_weights)
+    bar = tqdm(total=4, desc="demo", unit="stage", disable=args.no_progress, leave=False)
+
+    def stage(name: str) -> None:
+        if bar.n or name != "load predictor":
+            bar.update(1)
+        bar.set_postfix_str(name)
+
+    scene, result, predictor, seconds = run_demo(args.predictor, fresh_weights=args.fresh_weights, on_stage=stage)
+    stage("draw")
     m = demo_manifest()
     sim = m.get("simulation", {})
     hidden = hidden_from_vehicle(scene)
@@ -306,6 +384,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     fig = plot_plan_panels(scene, result, radius=args.radius,
                            title=f"coplan demo: {scene.scene_id}, {predictor_label(predictor)}")
     out = save_figure(fig, Path(args.out))
+    bar.update(1)
+    bar.close()
     print(f"\nwrote {out} (load + plan {seconds:.1f} s, total {time.perf_counter() - t0:.1f} s)")
     return 0
 
@@ -395,7 +475,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--net", default="signalised_4way",
                      help="signalised_4way, t_junction, priority_4way, or a path to a SUMO .net.xml")
     sim.add_argument("--workers", type=int, default=1, help="processes, one SUMO instance each")
-    sim.add_argument("--scenes-per-run", type=int, default=None, help="10 s scenes cut from one SUMO run")
+    sim.add_argument("--scenes-per-run", type=int, default=None, help="10 s scenes cut from one SUMO run (default 12, fewer below 60 scenes so "
+                     "that every 5th run gives a val split: simulate_scenes_per_run)")
     sim.add_argument("--delay", type=float, default=0.0, help="[s] V2X delay of what the infrastructure shares")
     sim.add_argument("--v2x-noise", type=float, default=0.0, help="[m] V2X position noise")
     sim.add_argument("--packet-loss", type=float, default=0.0, help="V2X message loss probability")
@@ -409,6 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     ren.add_argument("--split", default=None, choices=("train", "val", "test_obs"))
     ren.add_argument("--out", default=None, help="output GIF (default SCENE.gif)")
     ren.add_argument("--stride", type=int, default=2, help="raw frames per GIF frame")
+    ren.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     ren.set_defaults(func=_cmd_render)
     tr = sub.add_parser("train", help="train Co-MTP on TFD data (simulated or V2X-Seq); torchrun for several processes")
     tr.add_argument("--config", default="small", choices=("small", "paper"), help="model size preset")
@@ -470,6 +552,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="with --predictor comtp: an UNTRAINED small Co-MTP (plumbing checks only)")
     demo.add_argument("--top", type=int, default=5, help="candidate rows printed (plus the chosen one)")
     demo.add_argument("--radius", type=float, default=45.0, help="[m] half-size of the view around the ego")
+    demo.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     add_threads_option(demo)
     demo.set_defaults(func=_cmd_demo)
     bench = sub.add_parser("benchmark", help="benchmarks that print figures")

@@ -82,6 +82,11 @@ class CacheError(CoplanError):
         self.kind = kind
         super().__init__(message)
 
+    def __reduce__(self):  # picklable across worker processes despite the keyword-only ``kind``
+        import functools
+
+        return functools.partial(type(self), kind=self.kind), self.args
+
 
 class RouteError(CoplanError, ValueError):
     """The ego has no route: it is off the map, no lane fits its heading, or the goal is unreachable."""

@@ -330,11 +330,12 @@ def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
 
 
 def render_fragment(fragment, map_data: MapData, path: str | Path, *, fps: int = 10, stride: int = 2,
-                    radius: float = 70.0) -> Path:
+                    radius: float = 70.0, progress: bool = False) -> Path:
     """Animate a raw TFD fragment into a GIF: vehicle view (blue), infrastructure view (orange),
     and objects only the infrastructure sees at that frame (filled red: hidden from the vehicle).
 
-    ``stride`` raw frames per GIF frame. The view follows the AV.
+    ``stride`` raw frames per GIF frame. The view follows the AV. ``progress``: a tqdm bar
+    over the GIF frames (the CLI's ``coplan render``).
     """
     plt = _plt()
     from matplotlib.animation import FuncAnimation, PillowWriter
@@ -391,6 +392,9 @@ def render_fragment(fragment, map_data: MapData, path: str | Path, *, fps: int =
     anim = FuncAnimation(fig, draw, frames=frames, interval=1000 / fps)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    anim.save(path, writer=PillowWriter(fps=fps))
+    from tqdm import tqdm
+
+    with tqdm(total=len(frames), desc=f"render {fragment.scene_id}", unit="frame", disable=not progress) as bar:
+        anim.save(path, writer=PillowWriter(fps=fps), progress_callback=lambda i, n: bar.update(1))
     plt.close(fig)
     return path

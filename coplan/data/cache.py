@@ -8,8 +8,11 @@ and the code version (a hash of the data-path modules' source). A file whose key
 is *stale*; a file that is truncated or fails its checksum is *partial*. Both are
 detected, logged and rebuilt, never read silently.
 
-Files are written to a temporary name and renamed into place, so an interrupted run
-leaves no half-written entry under the final name. Entries are Python pickles: only read
+Files are written to a temporary name (``.<name>.<pid>.tmp``) and renamed into place, so an
+interrupted run leaves no half-written entry under the final name; ``preprocess`` removes the
+temporary files a crashed run left (their process is gone, or they are older than an hour:
+``remove_stale_tmp``). A directory where an entry should be, or a file where a cache folder
+should be, is a ``CacheError`` naming it (never deleted: it is not ours). Entries are Python pickles: only read
 caches you (or your own jobs) wrote.
 """
 from __future__ import annotations
@@ -19,6 +22,7 @@ import hashlib
 import logging
 import os
 import pickle
+import re
 import struct
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -58,16 +62,88 @@ def cache_key(config: SampleConfig, sources: dict[str, Path]) -> bytes:
     return h.digest()
 
 
+def _check_folder(folder: Path) -> None:
+    """Make ``folder`` (and its parents); ``CacheError`` naming it when a file is in the way."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as exc:
+        blocker = next((p for p in [folder, *folder.parents] if p.exists() and not p.is_dir()), folder)
+        raise CacheError(f"{blocker} is a file where the cache folder {folder} should be; move it away or "
+                         f"choose another cache folder (--cache)", kind="foreign") from exc
+
+
 def write_entry(path: Path, key: bytes, result: FragmentSamples) -> None:
-    """Atomically write one fragment's samples under ``path``."""
+    """Atomically write one fragment's samples under ``path``.
+
+    Raises:
+        CacheError (kind "foreign"): a directory is where the entry should be, a file is where
+            one of its folders should be, or the entry cannot be written (the message says which).
+    """
     payload = pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL)
     header = _HEADER.pack(_MAGIC, key, len(payload), hashlib.sha256(payload).digest())
-    path.parent.mkdir(parents=True, exist_ok=True)
+    _check_folder(path.parent)
+    if path.is_dir():
+        raise CacheError(f"{path} is a directory where a cache entry should be; remove it or choose another "
+                         f"cache folder (--cache)", kind="foreign")
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(header)
-        fh.write(payload)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(header)
+            fh.write(payload)
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise CacheError(f"{path}: cannot write the cache entry ({type(exc).__name__}: {exc})",
+                         kind="foreign") from exc
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+STALE_TMP_S = 3600.0  # [s] a temporary file older than this is left over from a crashed run
+
+
+_TMP_PID = re.compile(r"\.(\d+)(?:\.\d+)?\.tmp$")  # ".<name>.<pid>[.<thread>].tmp"
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process
+    except (OverflowError, ValueError):
+        return False  # not a pid this system can have
+    return True
+
+
+def remove_stale_tmp(folder: Path, *, max_age_s: float = STALE_TMP_S) -> int:
+    """Remove the temporary files an interrupted write left in ``folder``; returns how many.
+
+    Entries are written as ``.<name>.<pid>[.<thread>].tmp`` and renamed into place
+    (``write_entry``, ``coplan.data.mapcache``). One is stale when the process ``pid`` is not
+    running on this machine or the file is older than ``max_age_s`` (1 h): a live writer renames
+    its file within seconds. ``preprocess`` calls this on the split's folder and on ``maps/``.
+    """
+    import time
+
+    removed = 0
+    if not folder.is_dir():
+        return 0
+    now = time.time()
+    for tmp in folder.glob(".*.tmp"):
+        pid = _TMP_PID.search(tmp.name)
+        try:
+            stale = (now - tmp.stat().st_mtime > max_age_s) or (pid is not None and not _pid_alive(int(pid[1])))
+            if stale and tmp.is_file():
+                tmp.unlink()
+                removed += 1
+        except OSError:
+            continue  # gone meanwhile, or not ours to remove
+    if removed:
+        log.info("removed %d stale temporary file(s) from %s", removed, folder)
+    return removed
 
 
 def read_entry(path: Path, key: bytes | None = None) -> FragmentSamples:
@@ -146,14 +222,19 @@ def _segmented_map(intersect_id: str):
 def _map_path(ds, scene_id: str, split: str) -> Path:
     """The map file of a scene, from the intersect_id of its vehicle file's first row (no full parse)."""
     vehicle = Path(ds.paths(scene_id, split)["vehicle"])
-    with open(vehicle, newline="") as fh:
-        reader = csv.reader(fh)
-        header = [h.strip() for h in next(reader, [])]
-        row = next(reader, None)
-    if row is None or "intersect_id" not in header:
-        # Let the reader produce its precise error for this file.
-        return ds.map_path(ds.load(scene_id, split).intersect_id)
-    return ds.map_path(row[header.index("intersect_id")].strip())
+    try:
+        with open(vehicle, newline="", encoding="utf-8") as fh:
+            reader = csv.reader(fh)
+            header = [h.strip() for h in next(reader, [])]
+            row = next(reader, None)
+        column = header.index("intersect_id") if "intersect_id" in header else None
+        if row is not None and column is not None and column < len(row):
+            return ds.map_path(row[column].strip())
+    except (UnicodeDecodeError, csv.Error):
+        pass
+    # Not UTF-8, no data row, no intersect_id column or a short first row: the reader names
+    # the file, line and field (and, if the file reads after all, gives the intersect_id).
+    return ds.map_path(ds.load(scene_id, split).intersect_id)
 
 
 def _process_one(args: tuple[str, str, str, bool]) -> tuple[str, str, FragmentSamples | dict]:
@@ -224,6 +305,9 @@ def preprocess(root: str | Path, split: str, *, cache_dir: str | Path | None = N
     ids = ds.scene_ids(split, require_infrastructure=strict)[:limit]
     report = PreprocessReport(split=split, cache_dir=cache_dir, scenes=len(ids))
     jobs = [(split, sid, str(cache_dir), strict) for sid in ids]
+    _check_folder(cache_dir / split)
+    for folder in (cache_dir / split, cache_dir / "maps"):
+        remove_stale_tmp(folder)
     maps = None if maps is None else str(maps)
     if workers <= 1:
         _worker_init(str(root), config, maps, str(cache_dir))

@@ -44,6 +44,7 @@ GIDS = {
     "chosen": "the chosen candidate",
     "plan": "the refined plan",
     "prediction": "one predicted mode of one agent (opacity = probability)",
+    "target": "the TARGET_AGENT's marker",
 }
 
 
@@ -56,21 +57,46 @@ def _plt():
     return plt
 
 
-def plot_map(ax, map_data: MapData) -> None:
-    """Lane centre lines and boundaries, crosswalks, stop lines and junction outlines."""
-    for seg in map_data.lane_left:
-        ax.plot(seg[:, 0], seg[:, 1], color="0.75", lw=0.6, zorder=1)
-    for seg in map_data.lane_right:
-        ax.plot(seg[:, 0], seg[:, 1], color="0.75", lw=0.6, zorder=1)
+def plot_map(ax, map_data: MapData, *, labels: bool = False) -> None:
+    """Lane centre lines and boundaries, crosswalks, stop lines and junction outlines.
+
+    ``labels``: give the first artist of each kind a legend label (the demo picture's legend
+    names everything drawn)."""
+    named: set[str] = set()
+
+    def label(name: str) -> str | None:
+        if not labels or name in named:
+            return None
+        named.add(name)
+        return name
+
+    for seg in list(map_data.lane_left) + list(map_data.lane_right):
+        ax.plot(seg[:, 0], seg[:, 1], color="0.75", lw=0.6, zorder=1, label=label("lane boundary"))
     for seg in map_data.lane_segments:
-        ax.plot(seg[:, 0], seg[:, 1], color="0.88", lw=0.5, ls="--", zorder=1)
+        ax.plot(seg[:, 0], seg[:, 1], color="0.88", lw=0.5, ls="--", zorder=1, label=label("lane centre line"))
     for poly, kind in zip(map_data.polygons, map_data.polygon_type):
         if kind == PolygonType.CROSSWALK:
-            ax.fill(poly[:, 0], poly[:, 1], facecolor="none", edgecolor="0.6", hatch="////", lw=0.5, zorder=1)
+            ax.fill(poly[:, 0], poly[:, 1], facecolor="none", edgecolor="0.6", hatch="////", lw=0.5, zorder=1,
+                    label=label("crosswalk"))
         elif kind == PolygonType.STOP_LINE:
-            ax.plot(poly[:, 0], poly[:, 1], color="#b22222", lw=1.5, zorder=2)
+            ax.plot(poly[:, 0], poly[:, 1], color="#b22222", lw=1.5, zorder=2, label=label("stop line"))
         else:
-            ax.fill(poly[:, 0], poly[:, 1], facecolor="0.96", edgecolor="0.85", lw=0.5, zorder=0)
+            ax.fill(poly[:, 0], poly[:, 1], facecolor="0.96", edgecolor="0.85", lw=0.5, zorder=0,
+                    label=label("junction"))
+
+
+def _axes_relative_to(ax, origin: np.ndarray, centre: np.ndarray, radius: float) -> None:
+    """Ticks and labels in metres relative to ``origin`` [2] (the ego), the artists staying in
+    map coordinates (so ``artists_by_gid`` still gives map positions)."""
+    from matplotlib.ticker import FixedLocator, FuncFormatter
+
+    step = next(s for s in (5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1e3, 1e4, 1e5, 1e6, 1e7) if radius / s <= 5)
+    for axis, o, c in ((ax.xaxis, origin[0], centre[0]), (ax.yaxis, origin[1], centre[1])):
+        lo, hi = np.floor((c - o - radius) / step), np.ceil((c - o + radius) / step)
+        axis.set_major_locator(FixedLocator(o + step * np.arange(lo, hi + 1)))
+        axis.set_major_formatter(FuncFormatter(lambda v, _, o=o: f"{round(v - o):d}"))
+    ax.set_xlabel(f"x relative to the ego [m] (ego at x = {origin[0]:.1f} m)")
+    ax.set_ylabel(f"y relative to the ego [m] (ego at y = {origin[1]:.1f} m)")
 
 
 def _boxes(ax, xy, heading, sizes, *, colour, fill=False, ls="-", lw=1.0, alpha=1.0, zorder=4, label=None,
@@ -154,15 +180,18 @@ def plot_scene(scene: Scene, ax=None, *, candidates: np.ndarray | None = None, s
         fig, ax = plt.subplots(figsize=(8, 8))
     else:
         fig = ax.figure
-    plot_map(ax, scene.map)
+    plot_map(ax, scene.map, labels=legend)
     fused, cur = scene.fused, -1
     e = scene.ego_index
     centre = fused.xy[e, cur] if centre is None else np.asarray(centre, dtype=np.float64)
     if history:
+        trail_label = f"history ({fused.timestamps[-1] - fused.timestamps[0]:.1f} s, fused)"
         for a in range(fused.num_agents):
             ok = fused.valid[a]
             if ok.any() and _in_view(fused.xy[a, ok][-1:], centre, radius * 1.2)[0]:
-                ax.plot(fused.xy[a, ok, 0], fused.xy[a, ok, 1], color="0.55", lw=0.7, zorder=3, gid="history")
+                ax.plot(fused.xy[a, ok, 0], fused.xy[a, ok, 1], color="0.55", lw=0.7, zorder=3, gid="history",
+                        label=trail_label)
+                trail_label = None
     if views:
         for tracks, colour, label, gid, style in (
                 (scene.vehicle, VEHICLE_COLOUR, "vehicle view", "vehicle_box", dict(lw=1.8)),
@@ -182,6 +211,8 @@ def plot_scene(scene: Scene, ax=None, *, candidates: np.ndarray | None = None, s
     _boxes(ax, fused.xy[[e], cur], fused.heading[[e], cur], fused.sizes[[e]], colour=EGO_COLOUR, fill=True,
            alpha=0.85, label="ego", zorder=9, gid="ego_box")
     for t in scene.target_indices[:1]:
+        ax.plot(*fused.xy[t, cur], marker="*", ms=9, color="k", ls="none", zorder=10, gid="target",
+                label="target agent")
         ax.annotate("target", fused.xy[t, cur], textcoords="offset points", xytext=(6, 6), fontsize=8, zorder=10)
 
     if candidates is not None:
@@ -192,10 +223,11 @@ def plot_scene(scene: Scene, ax=None, *, candidates: np.ndarray | None = None, s
         order = np.argsort(s, kind="stable")
         if max_candidates is not None:
             order = order[-max_candidates:]
-        for i in order:
+        for i in order[::-1]:  # best first, so that the labelled line has the best score's colour
             zero = s[i] <= 0
             ax.plot(cand[i, :, 0], cand[i, :, 1], color=cmap(norm(s[i])), lw=0.5 if zero else 1.2,
-                    alpha=0.25 if zero else 0.9, zorder=7, gid="candidate")
+                    alpha=0.25 if zero else 0.9, zorder=7, gid="candidate",
+                    label=f"candidates ({len(order)}; colour: score, faint: gated to 0)" if i == order[-1] else None)
         if chosen is not None:
             ax.plot(cand[chosen, :, 0], cand[chosen, :, 1], color="k", lw=2.2, zorder=8, gid="chosen",
                     label=f"chosen candidate (score {s[chosen]:.2f})")
@@ -230,10 +262,8 @@ def plot_scene(scene: Scene, ax=None, *, candidates: np.ndarray | None = None, s
     ax.set_xlim(centre[0] - radius, centre[0] + radius)
     ax.set_ylim(centre[1] - radius, centre[1] + radius)
     ax.set_aspect("equal")
-    ax.ticklabel_format(useOffset=False, style="plain")
+    _axes_relative_to(ax, fused.xy[e, cur], centre, radius)
     ax.tick_params(labelsize=7)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
     if legend:
         ax.legend(loc="upper right", fontsize=7, framealpha=0.85)
     ax.set_title(title or scene.scene_id, fontsize=10)

@@ -1103,8 +1103,10 @@ class Fragment:
         """Check the scene can give samples; returns self.
 
         Raises:
-            CorruptSceneError: no AV row, no TARGET_AGENT row, or more than one id tagged
-                TARGET_AGENT (``reason`` "no_av", "no_target_agent", "several_target_agents").
+            CorruptSceneError: no AV row, no TARGET_AGENT row, or two ids tagged TARGET_AGENT
+                at the same timestamp (``reason`` "no_av", "no_target_agent",
+                "several_target_agents"); several target ids one after the other are one target
+                re-identified, and accepted.
             DataFormatError: more than one AV id; city / intersect_id differing within or
                 between views; a view's timestamps spanning more than ``MAX_FRAGMENT_SPAN_S``
                 (20 s) or starting more than ``MAX_VIEW_OFFSET_S`` (2 s) from the vehicle
@@ -1133,14 +1135,7 @@ class Fragment:
         if not (tags == int(Tag.TARGET_AGENT)).any():
             raise CorruptSceneError(f"scene {self.scene_id}: no TARGET_AGENT row in the vehicle table",
                                     scene_id=self.scene_id, reason="no_target_agent", path=vpath, field="tag")
-        target_ids = pd.unique(self.vehicle["id"].to_numpy()[tags == int(Tag.TARGET_AGENT)])
-        if target_ids.size > 1:
-            second = self.vehicle[self.vehicle["id"] == target_ids[1]]
-            raise CorruptSceneError(
-                f"scene {self.scene_id}: {target_ids.size} different ids are tagged TARGET_AGENT "
-                f"({_fmt_names(target_ids.tolist())}); the format has exactly one per scene",
-                scene_id=self.scene_id, reason="several_target_agents", path=vpath, field="tag",
-                row=_line_of(second, 0))
+        self._check_one_target()
         self._check_times()
         self._check_av_speed(av_ids[0])
         for view in ("vehicle", "infrastructure", "cooperative"):
@@ -1159,6 +1154,34 @@ class Fragment:
                            f"view's first row", self.sources.get(bad[0]), None, column)
         return self
 
+
+    def _check_one_target(self) -> None:
+        """One TARGET_AGENT: ids tagged TARGET_AGENT never seen at the same timestamp.
+
+        Several ids one after the other are one target the vehicle's sensor re-identified
+        after losing it (the simulator writes them so; the sample builder treats every
+        TARGET_AGENT row as the target); two ids at the same time are two targets."""
+        table = self.vehicle
+        target = table[table["tag"].to_numpy() == int(Tag.TARGET_AGENT)]
+        ids = pd.unique(target["id"].to_numpy())
+        if ids.size < 2:
+            return
+        stamp = np.round(target["timestamp"].to_numpy() * 1000.0)  # [ms]: one file, one clock
+        pairs = pd.DataFrame({"t": stamp, "id": target["id"].to_numpy()}).drop_duplicates()
+        clash = pairs["t"].duplicated(keep=False).to_numpy()
+        if not clash.any():
+            logger.info("%s: scene %s: the TARGET_AGENT has %d ids one after the other (%s): re-identified",
+                        self.sources.get("vehicle"), self.scene_id, ids.size, _fmt_names(ids.tolist()))
+            return
+        both = pairs[clash]
+        t = both["t"].iloc[0]
+        at = both[both["t"] == t]["id"].tolist()
+        i = int(np.flatnonzero((stamp == t) & (target["id"].to_numpy() == at[1]))[0])
+        raise CorruptSceneError(
+            f"scene {self.scene_id}: {len(at)} different ids are tagged TARGET_AGENT at timestamp {t / 1000.0!r} "
+            f"({_fmt_names(at)}); the format has one target per scene",
+            scene_id=self.scene_id, reason="several_target_agents", path=self.sources.get("vehicle"),
+            field="tag", row=_line_of(target, i))
 
     def _check_times(self) -> None:
         """Every view's timestamps within ``MAX_FRAGMENT_SPAN_S`` and starting within

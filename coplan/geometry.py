@@ -227,7 +227,8 @@ def split_polyline(points: np.ndarray, max_length: float, num_points: int) -> tu
         raise ShapeError(f"max_length must be > 0 m, got {max_length!r}")
     if int(num_points) != num_points or num_points < 2:
         raise ShapeError(f"num_points must be an integer >= 2, got {num_points!r}")
-    length = float(polyline_lengths(p)[-1])
+    with np.errstate(over="ignore", invalid="ignore"):  # a point at 1e300 m: refused just below
+        length = float(polyline_lengths(p)[-1])
     pieces = length / max_length
     if not (math.isfinite(pieces) and pieces <= _MAX_PIECES):
         far = int(np.argmax(np.abs(p).max(axis=1))) if np.isfinite(p).all() else int(np.argmax(~np.isfinite(p).all(axis=1)))

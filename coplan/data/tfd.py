@@ -460,8 +460,10 @@ def _convert(columns: dict[str, np.ndarray], lines: np.ndarray, spec: tuple[_Col
     return out
 
 
-def _check_time_order(ids: np.ndarray, ts: np.ndarray, lines: np.ndarray, path: Path | None) -> None:
-    """Duplicated (id, timestamp) pairs and per-id timestamps that do not increase in file order."""
+def _check_time_order(ids: np.ndarray, ts: np.ndarray, lines: np.ndarray, path: Path | None,
+                      key: str = "id") -> None:
+    """Duplicated (key, timestamp) pairs and per-key timestamps that do not increase in file order
+    (``key``: the track ``id``, or a traffic-light file's ``lane_id``)."""
     n = ids.shape[0]
     if n < 2:
         return
@@ -473,7 +475,7 @@ def _check_time_order(ids: np.ndarray, ts: np.ndarray, lines: np.ndarray, path: 
         first, second = order[k], order[k + 1]
         j = int(np.argmin(second))
         a, b = int(first[j]), int(second[j])
-        raise _err(f"duplicated (id, timestamp) = ({ids[a]!r}, {float(ts[a])!r}) at lines {int(lines[a])} "
+        raise _err(f"duplicated ({key}, timestamp) = ({ids[a]!r}, {float(ts[a])!r}) at lines {int(lines[a])} "
                    f"and {int(lines[b])} ({k.size} duplicate row(s) in the file)",
                    path, int(lines[b]), "timestamp")
     order = np.argsort(idc, kind="stable")  # by id, file order kept within an id
@@ -484,7 +486,7 @@ def _check_time_order(ids: np.ndarray, ts: np.ndarray, lines: np.ndarray, path: 
         later, earlier = order[k + 1], order[k]
         j = int(np.argmin(later))
         a, b = int(earlier[j]), int(later[j])
-        raise _err(f"timestamps of id {ids[b]!r} are not increasing in file order: {float(ts[b])!r} "
+        raise _err(f"timestamps of {key} {ids[b]!r} are not increasing in file order: {float(ts[b])!r} "
                    f"comes after {float(ts[a])!r} (line {int(lines[a])}); {k.size} such row(s)",
                    path, int(lines[b]), "timestamp")
 
@@ -563,10 +565,13 @@ def read_traffic_light_csv(path: str | Path, *, _exact: bool = False) -> pd.Data
     Raises:
         DataFormatError: naming the file, line and field, for a 0-byte file, bad header,
             wrong field counts, unknown colour names, unparseable or infinite remain values,
-            and non-finite timestamp / x / y.
+            non-finite timestamp / x / y, a (lane_id, timestamp) pair twice, or a lane's
+            timestamps not increasing in file order.
     """
-    table, _ = _read_table(path, _TRAFFIC_LIGHT_SPEC, what="traffic-light", allow_no_rows=True,
+    table, p = _read_table(path, _TRAFFIC_LIGHT_SPEC, what="traffic-light", allow_no_rows=True,
                            exact=_exact)
+    _check_time_order(table["lane_id"].to_numpy(), table["timestamp"].to_numpy(), table["line"].to_numpy(), p,
+                      key="lane_id")
     return table
 
 

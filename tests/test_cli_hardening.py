@@ -25,9 +25,9 @@ def test_render_of_an_unknown_scene_names_the_ids_that_exist(capsys, tmp_path):
 
 def test_render_shows_progress_and_a_summary(capsys, tmp_path):
     out = tmp_path / "r.gif"
-    assert main(["render", str(FIXTURE), "10004", "--out", str(out), "--stride", "10"]) == 0
+    assert main(["render", str(FIXTURE), "10004", "--out", str(out), "--stride", "25"]) == 0
     captured = capsys.readouterr()
-    assert "render 10004" in captured.err and "10/10" in captured.err  # the tqdm bar over the GIF frames
+    assert "render 10004" in captured.err and "4/4" in captured.err  # the tqdm bar over the GIF frames
     assert f"wrote {out}: scene 10004 (val), 776 vehicle and 800 infrastructure rows, in" in captured.out
 
 

@@ -80,6 +80,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,7 +96,7 @@ from coplan.data.mapfeatures import element_distances, segment_map
 from coplan.data.samples import index_in
 from coplan.data.tfd import as_trajectory_table
 from coplan.errors import ConfigError, DataFormatError, MapError, RouteError, ShapeError
-from coplan.geometry import polyline_lengths, wrap_angle
+from coplan.geometry import MAX_COORDINATE, polyline_lengths, wrap_angle
 from coplan.types import (AgentState, AgentTracks, AgentType, LaneType, LightColor, MapData, PlanResult, PlanState,
                           SubType, Tag, Trajectory, TurnDirection)
 
@@ -180,7 +181,10 @@ def read_scenario(path: str | Path):
         raise DataFormatError("no such CommonRoad scenario file" + (" (it is a folder)" if path.is_dir() else ""),
                               path=path)
     try:
-        with _quiet_reader():
+        with _quiet_reader(), warnings.catch_warnings():
+            # shapely warns ("invalid value encountered") while commonroad-io builds lanelet
+            # polygons from NaN vertices; the checks after reading name the bad vertex instead.
+            warnings.simplefilter("ignore", RuntimeWarning)
             scenario, problems = cr["reader"](str(path)).open()
     except Exception as exc:  # the reader raises bare lxml / assertion / value errors
         raise DataFormatError(f"not a readable CommonRoad scenario: {type(exc).__name__}: {exc}", path=path) from exc
@@ -605,6 +609,10 @@ def _scenario_hdmap(scenario, where: str) -> HDMap:
                              MapError)
             if not np.isfinite(arr).all():
                 raise _error(f"{name} has non-finite coordinates", where, f"{fld}/{name}", MapError)
+            if np.abs(arr[:, :2]).max() > MAX_COORDINATE:
+                i = int(np.argmax(np.abs(arr[:, :2]).max(axis=1)))
+                raise _error(f"{name} point {i} {arr[i, :2].tolist()} is beyond the plausible range "
+                             f"+-{MAX_COORDINATE:g} m", where, f"{fld}/{name}[{i}]", MapError)
             pts[name] = arr[:, :2]
         kinds = _lanelet_types(lanelet)
         if "crosswalk" in kinds:

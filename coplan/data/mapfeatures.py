@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 
 from coplan.config import MapConfig
 from coplan.data.hdmap import HDMap
-from coplan.errors import ConfigError
+from coplan.errors import ConfigError, MapError
 from coplan.geometry import (EPS_LENGTH, point_segment_distance, polyline_heading, polyline_lengths, resample_at,
                              resample_polygon, resample_polyline, split_polyline)
 from coplan.types import LaneRelation, MapData, PolygonType
@@ -27,6 +27,7 @@ from coplan.types import LaneRelation, MapData, PolygonType
 log = logging.getLogger(__name__)
 
 DEFAULT_HALF_WIDTH = 1.75  # [m] used only for lanes whose file gives no boundary
+_MAX_LANE_LENGTH = 1.0e6  # [m] a longer centre line is a corrupt map (a point at 1e300 m), not a lane
 _BATCH_ELEMENTS = 4_000_000  # bound on G x M x N in one batched resample (the [G,M,N] comparison)
 
 
@@ -152,7 +153,14 @@ def segment_map(hdmap: HDMap, cfg: MapConfig = MapConfig()) -> MapData:
     for c in centres:
         if c.ndim != 2 or c.shape[1] != 2 or c.shape[0] < 1:
             split_polyline(c, cfg.segment_length, w)  # raises its ShapeError, naming the shape
-    counts, fractions = _piece_fractions(_total_lengths(centres), cfg)
+    lengths = _total_lengths(centres)
+    too_long = ~(lengths <= _MAX_LANE_LENGTH)
+    if too_long.any():
+        i = int(np.flatnonzero(too_long)[0])
+        raise MapError(f"lane {lane_list[i].id!r}: centre line {lengths[i]:.6g} m long (a point at "
+                       f"{centres[i][np.argmax(np.abs(centres[i]).max(axis=1))].tolist()}); expected at most "
+                       f"{_MAX_LANE_LENGTH:g} m", path=hdmap.source, field=f"LANE/{lane_list[i].id}/centerline")
+    counts, fractions = _piece_fractions(lengths, cfg)
     owner_idx = np.repeat(np.arange(len(lane_list)), counts)
     first_piece = np.cumsum(counts) - counts
     last_piece = first_piece + counts - 1

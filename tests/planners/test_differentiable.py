@@ -314,6 +314,7 @@ def stopping_problem(f=8, v0=4.0, stop_at=3.0) -> RefineProblem:
                                 obstacles=np.repeat(obstacle[None], f, axis=1), obstacle_radii=1.0)
 
 
+@pytest.mark.slow  # ~18 s; the default run keeps the smaller gradchecks and the finite-difference checks
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")  # cvxpylayers' own numpy-2 copy warning
 def test_cvxpylayer_gradcheck_with_the_heading_band_and_the_stop_hold_active():
     """cvxpylayers solves the statement, heading band and stop hold included, and its gradients are right."""

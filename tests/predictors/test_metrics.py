@@ -250,6 +250,7 @@ def _reduce_worker(rank, world, init_file, queue):
         dist.destroy_process_group()
 
 
+@pytest.mark.slow  # ~12 s: starts two torch.distributed processes
 def test_reduce_across_processes_sums_two_ranks(tmp_path):
     """Two gloo ranks holding 4 and 6 agents agree with one process holding all 10."""
     import torch.multiprocessing as mp

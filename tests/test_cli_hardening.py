@@ -120,3 +120,12 @@ def test_demo_picture_axes_are_relative_to_the_ego_and_the_legend_names_everythi
 
     plt.close(fig)
     assert np.isfinite(result.total).all()
+
+
+def test_demo_shows_its_stages_and_ends_with_a_summary(capsys, tmp_path):
+    out = tmp_path / "demo.png"
+    assert main(["demo", "--predictor", "cv", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "demo" in captured.err and "4/4" in captured.err and "plan" in captured.err
+    assert captured.out.strip().splitlines()[-1].startswith(f"wrote {out} (load + plan ")
+    assert out.stat().st_size > 10_000

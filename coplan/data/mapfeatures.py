@@ -153,7 +153,8 @@ def segment_map(hdmap: HDMap, cfg: MapConfig = MapConfig()) -> MapData:
     for c in centres:
         if c.ndim != 2 or c.shape[1] != 2 or c.shape[0] < 1:
             split_polyline(c, cfg.segment_length, w)  # raises its ShapeError, naming the shape
-    lengths = _total_lengths(centres)
+    with np.errstate(over="ignore", invalid="ignore"):  # a point at 1e300 m: refused just below
+        lengths = _total_lengths(centres)
     too_long = ~(lengths <= _MAX_LANE_LENGTH)
     if too_long.any():
         i = int(np.flatnonzero(too_long)[0])

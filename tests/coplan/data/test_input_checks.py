@@ -188,3 +188,34 @@ def test_ego_frenet_state_refuses_an_overflowing_speed(fixture_samples):
     bad = dataclasses.replace(scene, fused=dataclasses.replace(scene.fused, states=states))
     with pytest.raises(ShapeError, match=r"ego velocity.*1e\+200.*'v_x'"):
         ego_frenet_state(bad, route)
+
+
+def test_segment_map_refuses_a_lane_reaching_1e300():
+    # An HDMap built in memory skips read_hdmap's checks; segmenting it asked numpy for a negative
+    # repeat count (ValueError) before.
+    from coplan.data.hdmap import read_hdmap
+    import dataclasses
+
+    m = read_hdmap(FIXTURE / "maps" / "yizhuang_hdmap1.json")
+    lane_id = sorted(m.lanes)[0]
+    lane = m.lanes[lane_id]
+    far = lane.centerline.copy()
+    far[-1] = [1e300, 0.0]
+    bad = dataclasses.replace(m, lanes={**m.lanes, lane_id: dataclasses.replace(lane, centerline=far)})
+    with pytest.raises(MapError, match=rf"yizhuang_hdmap1\.json, field 'LANE/{lane_id}/centerline'.*1e\+300"):
+        segment_map(bad)
+
+
+def test_a_commonroad_vertex_at_1e300_is_a_map_error(tmp_path):
+    pytest.importorskip("commonroad")
+    import re
+
+    from coplan.data.commonroad import recorded_scenario
+
+    src = FIXTURE.parent / "commonroad" / "USA_Peach-4_1_T-1_trimmed.xml"
+    raw = src.read_bytes()
+    m = re.search(rb"<lanelet id=\"(\d+)\">\s*<leftBound>\s*<point>\s*<x>([^<]+)</x>", raw)
+    path = tmp_path / src.name
+    path.write_bytes(raw[:m.start(2)] + b"1e300" + raw[m.end(2):])
+    with pytest.raises(MapError, match=rf"{src.name}.*lanelet {m[1].decode()}/\w+_vertices\[0\].*beyond"):
+        recorded_scenario(path)

@@ -638,7 +638,11 @@ def _scenario_hdmap(scenario, where: str) -> HDMap:
         if sl is not None:
             start = pts["left_vertices"][-1] if sl.start is None else np.asarray(sl.start, dtype=np.float64)[:2]
             end = pts["right_vertices"][-1] if sl.end is None else np.asarray(sl.end, dtype=np.float64)[:2]
-            stop_lines[f"stop_{lid}"] = np.stack([start, end])
+            line = np.stack([start, end])
+            if not (np.isfinite(line).all() and np.abs(line).max() <= MAX_COORDINATE):
+                raise _error(f"stop line points {line.tolist()} must be finite and within +-{MAX_COORDINATE:g} m",
+                             where, f"{fld}/stopLine", MapError)
+            stop_lines[f"stop_{lid}"] = line
     for inter in network.intersections:
         for lid in getattr(inter, "crossings", None) or ():
             lanelet = network.find_lanelet_by_id(lid)

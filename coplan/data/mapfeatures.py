@@ -263,10 +263,15 @@ def _with_polygons(base: MapData, hdmap: HDMap, cfg: MapConfig) -> MapData:
         grids += [closed_grid if closed else open_grid] * len(pts)
         types += [kind] * len(pts)
         ids += list(items)
+    polygons = _resample_many(outlines, grids).reshape(-1, w, 2) if outlines else np.zeros((0, w, 2))
+    bad = ~np.isfinite(polygons).all(axis=(1, 2))
+    if bad.any():  # an HDMap built in memory (e.g. from CommonRoad lanelets) skipped read_hdmap's checks
+        i = int(np.flatnonzero(bad)[0])
+        raise MapError(f"{PolygonType(types[i]).name.lower()} {ids[i]!r} has non-finite or overflowing points "
+                       f"({outlines[i].tolist()[:4]}...)", path=hdmap.source,
+                       field=f"{PolygonType(types[i]).name}/{ids[i]}")
     return dataclasses.replace(
-        base,
-        polygons=_resample_many(outlines, grids).reshape(-1, w, 2) if outlines else np.zeros((0, w, 2)),
-        polygon_type=np.asarray(types, dtype=np.int8),
+        base, polygons=polygons, polygon_type=np.asarray(types, dtype=np.int8),
         polygon_ids=np.asarray(ids, dtype=str) if ids else np.zeros(0, dtype=str),
     ).validate("segment_map")
 

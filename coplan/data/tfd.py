@@ -77,7 +77,7 @@ import pandas as pd
 from coplan.config import ReaderConfig
 from coplan.data import schema
 from coplan.data.hdmap import HDMap, read_hdmap
-from coplan.errors import ConfigError, CorruptSceneError, DataFormatError, LayoutError
+from coplan.errors import ConfigError, CorruptSceneError, DataFormatError, DimensionWarning, LayoutError
 from coplan.geometry import MAX_COORDINATE
 from coplan.types import LightColor, Tag
 
@@ -1284,8 +1284,6 @@ def repair_swapped_sizes(table: pd.DataFrame, path: Path | None = None) -> pd.Da
         shown = ", ".join(f"{ids[c]!r} ({name}, {med.at[c, 'l']:.3g} m long, {med.at[c, 'w']:.3g} m wide)"
                           for c, name in items[:5])
         return shown + (f" and {len(items) - 5} more" if len(items) > 5 else "")
-
-    from coplan.errors import DimensionWarning
 
     where = f"{path}: " if path is not None else ""
     if swap:

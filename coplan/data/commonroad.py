@@ -324,9 +324,16 @@ def _error(message: str, where: str, field: str | None = None, cls: type[DataFor
     return cls(message, path=where, field=field)
 
 
-def _number(value, where: str, name: str) -> float:
+_MAX_SPEED = 1000.0  # [m/s] a recorded speed beyond this is a file error (it would overflow the fusion)
+_MAX_ANGLE = 1.0e6  # [rad] orientations beyond this lose all precision when wrapped
+
+
+def _number(value, where: str, name: str, limit: float = math.inf) -> float:
+    """An exact finite number with ``|value| <= limit``; else a ``DataFormatError`` naming ``name``."""
     if isinstance(value, (int, float, np.number)) and not isinstance(value, bool) and math.isfinite(float(value)):
-        return float(value)
+        if abs(float(value)) <= limit:
+            return float(value)
+        raise _error(f"{float(value)!r} is beyond the plausible range +-{limit:g}", where, name)
     raise _error(f"must be an exact finite number (intervals and shapes are not supported), got {value!r}",
                  where, name)
 
@@ -373,20 +380,20 @@ def _obstacle_states(obstacle, dt: float, where: str) -> tuple[np.ndarray, np.nd
         pos = getattr(st, "position", None)
         if not isinstance(pos, (np.ndarray, list, tuple)) or len(pos) not in (2, 3):
             raise _error(f"position must be an exact point, got {pos!r}", where, f"{fld}/position")
-        x, y = (_number(v, where, f"{fld}/position") for v in list(pos)[:2])
+        x, y = (_number(v, where, f"{fld}/position", MAX_COORDINATE) for v in list(pos)[:2])
         # Only fields the state really has: commonroad-io derives ``velocity_y`` / ``orientation``
         # as properties for some state classes, with other meanings.
         attrs = set(st.attributes)
         h = getattr(st, "orientation", None) if "orientation" in attrs else None
-        h = None if h is None else _number(h, where, f"{fld}/orientation")
+        h = None if h is None else _number(h, where, f"{fld}/orientation", _MAX_ANGLE)
         v = getattr(st, "velocity", None) if "velocity" in attrs else None
         vy = getattr(st, "velocity_y", None) if "velocity_y" in attrs else None
         vel = None
         if v is not None and vy is not None:  # point-mass state: global x / y components
-            vel = (_number(v, where, f"{fld}/velocity"), _number(vy, where, f"{fld}/velocity_y"))
+            vel = (_number(v, where, f"{fld}/velocity", _MAX_SPEED), _number(vy, where, f"{fld}/velocity_y", _MAX_SPEED))
             h = math.atan2(vel[1], vel[0]) if h is None else h
         elif v is not None and h is not None:
-            speed = _number(v, where, f"{fld}/velocity")
+            speed = _number(v, where, f"{fld}/velocity", _MAX_SPEED)
             vel = (speed * math.cos(h), speed * math.sin(h))
         steps.append(int(ts))
         rows.append([x, y, 0.0 if h is None else h, *(vel or (0.0, 0.0))])
@@ -944,9 +951,9 @@ def recorded_scenario(source, planning_problem_id: int | None = None, *, config:
         pos = getattr(init, "position", None)
         if not isinstance(pos, (np.ndarray, list, tuple)) or len(pos) < 2:
             raise _error(f"position must be an exact point, got {pos!r}", where, f"{fld}/position")
-        x, y = (_number(v, where, f"{fld}/position") for v in list(pos)[:2])
-        h = _number(getattr(init, "orientation", None), where, f"{fld}/orientation")
-        v = _number(getattr(init, "velocity", None), where, f"{fld}/velocity")
+        x, y = (_number(v, where, f"{fld}/position", MAX_COORDINATE) for v in list(pos)[:2])
+        h = _number(getattr(init, "orientation", None), where, f"{fld}/orientation", _MAX_ANGLE)
+        v = _number(getattr(init, "velocity", None), where, f"{fld}/velocity", _MAX_SPEED)
         ts = init.time_step
         if isinstance(ts, bool) or not isinstance(ts, (int, np.integer)):
             raise _error(f"time_step must be an exact integer, got {ts!r}", where, f"{fld}/time")

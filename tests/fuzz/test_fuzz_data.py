@@ -63,14 +63,23 @@ def _cell_value(draw) -> str:
 @st.composite
 def csv_mutations(draw, header: list[str], num_rows: int):
     """A list of edits to a CSV's lines (applied by ``_apply_csv``)."""
-    kinds = st.sampled_from(["cell", "cell", "cell", "delete", "duplicate", "swap", "truncate", "bytes",
-                             "column", "shift", "stray_time", "header"])
+    # About half the edits keep the file well-formed (numbers stay numbers), so that the checks
+    # after parsing and the sample builder see odd but readable data.
+    kinds = st.sampled_from(["nudge"] * 6 + ["tag"] * 2 + ["delete", "swap", "shift", "column"]
+                            + ["cell", "cell", "duplicate", "truncate", "bytes", "stray_time", "header"])
     edits = []
     for _ in range(draw(st.integers(1, 3))):
         kind = draw(kinds)
         row = draw(st.integers(1, max(1, num_rows)))
         if kind == "cell":
             edits.append((kind, row, draw(st.integers(0, len(header) - 1)), _cell_value(draw)))
+        elif kind == "nudge":  # a number scaled or moved, still a number
+            edits.append((kind, row, draw(st.integers(0, len(header) - 1)),
+                          draw(st.sampled_from([0.0, -1.0, 0.5, 2.0, 10.0, 1e3, 1e6])),
+                          draw(st.sampled_from([0.0, 0.01, -0.1, 1.0, 5.0, 50.0, -300.0, 1e4]))))
+        elif kind == "tag":
+            edits.append((kind, row, draw(st.sampled_from(["AV", "TARGET_AGENT", "AGENT_1", "OTHERS"])),
+                          draw(st.booleans())))
         elif kind in ("delete", "duplicate"):
             edits.append((kind, row))
         elif kind == "swap":
@@ -106,6 +115,26 @@ def _apply_csv(raw: bytes, edits) -> bytes:
             cells = rows[(r - 1) % len(rows)].split(",")
             cells[min(c, len(cells) - 1)] = v
             rows[(r - 1) % len(rows)] = ",".join(cells)
+        elif kind == "nudge":
+            _, r, c, scale, offset = edit
+            cells = rows[(r - 1) % len(rows)].split(",")
+            c = min(c, len(cells) - 1)
+            try:
+                cells[c] = repr(float(cells[c]) * scale + offset)
+            except ValueError:
+                continue  # a text column
+            rows[(r - 1) % len(rows)] = ",".join(cells)
+        elif kind == "tag":
+            _, r, tag, whole_track = edit
+            if "tag" not in header or "id" not in header:
+                continue
+            t, k = header.index("tag"), header.index("id")
+            who = rows[(r - 1) % len(rows)].split(",")
+            for i, line in enumerate(rows):
+                cells = line.split(",")
+                if max(t, k) < len(cells) and (i == (r - 1) % len(rows) or (whole_track and cells[k] == who[k])):
+                    cells[t] = tag
+                    rows[i] = ",".join(cells)
         elif kind == "delete":
             del rows[(edit[1] - 1) % len(rows)]
         elif kind == "duplicate":
@@ -197,7 +226,27 @@ def _check_scene(scene) -> None:
         _finite("future", scene.future, scene.future_valid)
 
 
-def _run(paths: list[Path], body) -> str:
+# Outcomes per target ("result", "error: <class>", "warning: <class>"), written as JSON to the file
+# named by $COPLAN_FUZZ_REPORT at the end of the module (for the counts in a report).
+OUTCOMES: dict[str, dict[str, int]] = {}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _outcome_report():
+    yield
+    import os
+
+    out = os.environ.get("COPLAN_FUZZ_REPORT")
+    if out and OUTCOMES:
+        Path(out).write_text(json.dumps(OUTCOMES, indent=1, sort_keys=True))
+
+
+def _count(target: str, key: str) -> None:
+    OUTCOMES.setdefault(target, {})
+    OUTCOMES[target][key] = OUTCOMES[target].get(key, 0) + 1
+
+
+def _run(paths: list[Path], body, target: str) -> str:
     """Run ``body()``; returns "result" or "error" and fails on anything the module docstring
     does not allow."""
     with warnings.catch_warnings(record=True) as caught:
@@ -205,9 +254,13 @@ def _run(paths: list[Path], body) -> str:
         try:
             body()
             outcome = "result"
+            _count(target, "result")
         except CoplanError as exc:
             assert _located(exc, paths), f"{type(exc).__name__} without file/line/field: {exc}"
             outcome = "error"
+            _count(target, f"error: {type(exc).__name__}")
+    for w in caught:
+        _count(target, f"warning: {w.category.__name__}")
     foreign = [w for w in caught if not issubclass(w.category, CoplanWarning)]
     assert not foreign, f"foreign warning(s): {[f'{w.category.__name__}: {w.message}' for w in foreign]}"
     return outcome
@@ -256,7 +309,7 @@ def _tfd_case(fixture: str, split: str, scene: str, data) -> None:
             for i in range(len(samples)):
                 _check_scene(samples.sample(i).scene)
 
-        _run(paths, body)
+        _run(paths, body, f"tfd {fixture}")
 
 
 def _tfd_sim(data):
@@ -290,7 +343,8 @@ def map_mutations(draw, doc: dict):
         key = draw(st.sampled_from(sorted(doc[section])))
         element = doc[section][key]
         fields = sorted(element) if isinstance(element, dict) else []
-        kind = draw(st.sampled_from(["point", "point", "value", "delete", "points", "far", "duplicate"]))
+        kind = draw(st.sampled_from(["nudge"] * 5 + ["far", "reverse", "duplicate", "point", "point", "value",
+                                                    "delete", "points"]))
         name = draw(st.sampled_from(fields)) if fields else None
         edits.append((kind, section, key, name, draw(st.integers(0, 50)),
                       draw(st.sampled_from(_POINT_VALUES)), draw(st.sampled_from(_JSON_VALUES)),
@@ -312,6 +366,15 @@ def _apply_map(doc: dict, edits) -> dict:
             element[name] = points[: i % 3]
         elif kind == "far" and isinstance(points, list) and points:  # a plausible number, far away
             points[i % len(points)] = f"({425944.0 + offset!r}, {4735998.25 - offset!r})"
+        elif kind == "nudge" and isinstance(points, list) and points:  # a point moved by up to 1 km
+            j = i % len(points)
+            try:
+                x, y = (float(v) for v in str(points[j]).strip("()").split(",")[:2])
+            except ValueError:
+                continue
+            points[j] = f"({x + offset * 1e-6!r}, {y - offset * 1e-6!r})"
+        elif kind == "reverse" and isinstance(points, list):
+            element[name] = points[::-1]
         elif kind == "duplicate" and isinstance(points, list) and points:
             element[name] = [points[0]] * len(points)
         elif kind == "delete":
@@ -342,7 +405,7 @@ def _map_case(data):
             for name in ("lane_segments", "lane_left", "lane_right", "polygons"):
                 _finite(name, getattr(m, name))
 
-        _run([path], body)
+        _run([path], body, "map json")
 
 
 test_map_json_short = _settings(SHORT["map"])(given(data=st.data())(_map_case))
@@ -359,7 +422,7 @@ _XML_VALUES = [b"nan", b"inf", b"-inf", b"1e300", b"-1e300", b"0", b"-1", b"", b
 def xml_mutations(draw, count: int):
     edits = []
     for _ in range(draw(st.integers(1, 4))):
-        kind = draw(st.sampled_from(["number", "number", "number", "delete_line", "truncate", "bytes"]))
+        kind = draw(st.sampled_from(["number"] * 6 + ["delete_line"] * 2 + ["truncate", "bytes"]))
         edits.append((kind, draw(st.integers(0, count - 1)), draw(st.sampled_from(_XML_VALUES)),
                       draw(st.floats(0, 1)), draw(st.sampled_from(_WEIRD_BYTES))))
     return edits
@@ -401,7 +464,7 @@ def _commonroad_case(data):
         def body():
             _check_scene(load_recording(path).scene())
 
-        _run([path], body)
+        _run([path], body, "commonroad xml")
 
 
 test_commonroad_xml_short = _settings(SHORT["commonroad"])(given(data=st.data())(_commonroad_case))

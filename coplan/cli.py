@@ -475,8 +475,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--net", default="signalised_4way",
                      help="signalised_4way, t_junction, priority_4way, or a path to a SUMO .net.xml")
     sim.add_argument("--workers", type=int, default=1, help="processes, one SUMO instance each")
-    sim.add_argument("--scenes-per-run", type=int, default=None, help="10 s scenes cut from one SUMO run (default 12, fewer below 60 scenes so "
-                     "that every 5th run gives a val split: simulate_scenes_per_run)")
+    sim.add_argument("--scenes-per-run", type=int, default=None,
+                     help="10 s scenes cut from one SUMO run (default 12, fewer below 60 scenes so that every "
+                          "5th run gives a val split: simulate_scenes_per_run)")
     sim.add_argument("--delay", type=float, default=0.0, help="[s] V2X delay of what the infrastructure shares")
     sim.add_argument("--v2x-noise", type=float, default=0.0, help="[m] V2X position noise")
     sim.add_argument("--packet-loss", type=float, default=0.0, help="V2X message loss probability")

@@ -1114,8 +1114,8 @@ class Fragment:
                 re-identified, and accepted.
             DataFormatError: more than one AV id; city / intersect_id differing within or
                 between views; a view's timestamps spanning more than ``MAX_FRAGMENT_SPAN_S``
-                (20 s) or starting more than ``MAX_VIEW_OFFSET_S`` (2 s) from the vehicle
-                view's (a shifted clock); the AV faster than ``MAX_AV_SPEED`` (70 m/s); an x or
+                (20 s) or lying more than ``MAX_VIEW_OFFSET_S`` (2 s) outside the vehicle
+                view's time range (a shifted clock); the AV faster than ``MAX_AV_SPEED`` (70 m/s); an x or
                 y beyond ``MAX_COORDINATE`` (1e8 m). Each names the file, line and field.
         """
         specs = {"vehicle": _TRAJECTORY_SPEC, "infrastructure": _TRAJECTORY_SPEC,
@@ -1189,10 +1189,11 @@ class Fragment:
             field="tag", row=_line_of(target, i))
 
     def _check_times(self) -> None:
-        """Every view's timestamps within ``MAX_FRAGMENT_SPAN_S`` and starting within
-        ``MAX_VIEW_OFFSET_S`` of the vehicle view's (a shifted clock, or a stray row at time 0)."""
+        """Every view's timestamps spanning at most ``MAX_FRAGMENT_SPAN_S`` (a stray row at time 0)
+        and lying within the vehicle view's time range widened by ``MAX_VIEW_OFFSET_S`` on each
+        side (a shifted clock). A view may start late or end early (missing frames)."""
         vehicle = self.vehicle["timestamp"].to_numpy()
-        start = float(vehicle.min())
+        start, end = float(vehicle.min()), float(vehicle.max())
         for view in _VIEWS:
             table = self._table(view)
             if table is None or len(table) == 0:
@@ -1207,11 +1208,12 @@ class Fragment:
                            f"{MAX_FRAGMENT_SPAN_S:g} s (10 s in V2X-Seq); timestamp {float(ts[i])!r} is the "
                            f"farthest from the median {float(np.median(ts))!r}", path, _line_of(table, i),
                            "timestamp")
-            if view != "vehicle" and abs(float(ts.min()) - start) > MAX_VIEW_OFFSET_S:
-                i = int(np.argmin(ts))
-                raise _err(f"scene {self.scene_id}: the {view} view starts at {float(ts.min())!r} s, "
-                           f"{float(ts.min()) - start:+.6g} s from the vehicle view's start {start!r}; "
-                           f"expected within {MAX_VIEW_OFFSET_S:g} s (are its timestamps shifted?)",
+            outside = np.maximum(start - ts, ts - end)  # [s] > 0: before or after the vehicle view
+            if view != "vehicle" and float(outside.max()) > MAX_VIEW_OFFSET_S:
+                i = int(np.argmax(outside))
+                raise _err(f"scene {self.scene_id}: the {view} view has timestamp {float(ts[i])!r} s, "
+                           f"{float(outside[i]):.6g} s outside the vehicle view's {start!r} .. {end!r}; "
+                           f"expected within {MAX_VIEW_OFFSET_S:g} s of it (are its timestamps shifted?)",
                            path, _line_of(table, i), "timestamp")
 
     def _check_av_speed(self, av_id: str) -> None:
@@ -1306,7 +1308,7 @@ def repair_swapped_sizes(table: pd.DataFrame, path: Path | None = None) -> pd.Da
 
 # Plausibility limits of a fragment (``Fragment.validate``).
 MAX_FRAGMENT_SPAN_S = 20.0  # [s] V2X-Seq fragments span 10 s; the simulator's too
-MAX_VIEW_OFFSET_S = 2.0  # [s] a view's first timestamp vs the vehicle view's (V2X-Seq: a few ms)
+MAX_VIEW_OFFSET_S = 2.0  # [s] how far a view's timestamps may lie outside the vehicle view's range (V2X-Seq: ms)
 MAX_AV_SPEED = 70.0  # [m/s] 252 km/h: faster is a unit or a file error
 
 

@@ -124,8 +124,22 @@ def test_an_av_at_300_m_per_s_names_line_and_field(root):
 def test_a_shifted_infrastructure_clock_is_refused(root):
     path = _csv(root, "infrastructure")
     _edit(path, lambda c: {**c, "timestamp": f"{float(c['timestamp']) + 3600.0:.2f}"})
-    with pytest.raises(DataFormatError, match=r"infrastructure.*10001\.csv, line 2, field 'timestamp'.*shifted"):
+    with pytest.raises(DataFormatError,
+                       match=r"infrastructure.*10001\.csv, line \d+, field 'timestamp'.*3600.* s outside.*shifted"):
         TFDDataset(root).load("10001", "train")
+
+
+def test_a_view_that_starts_late_is_not_a_shifted_clock(root):
+    # The infrastructure missed the first 3 s (and the lights the last 3 s): missing frames, not a shift.
+    t0 = float(_csv(root).read_text().splitlines()[1].split(",")[1])
+    path = _csv(root, "infrastructure")
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:1] + [x for x in lines[1:] if float(x.split(",")[1]) >= t0 + 3.0]) + "\n")
+    lights = root / VIEWS / "traffic-light" / "train" / "10001.csv"
+    lines = lights.read_text().splitlines()
+    lights.write_text("\n".join(lines[:1] + [x for x in lines[1:] if float(x.split(",")[1]) < t0 + 7.0]) + "\n")
+    fragment = TFDDataset(root).load("10001", "train")
+    assert fragment.infrastructure["timestamp"].min() >= t0 + 3.0
 
 
 def test_a_traffic_light_lane_going_back_in_time_is_refused(root):

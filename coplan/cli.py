@@ -339,7 +339,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     t0 = time.perf_counter()
-    bar = tqdm(total=4, desc="demo", unit="stage", disable=args.no_progress, leave=False)
+    bar = tqdm(total=4, desc="demo", unit="stage", disable=args.no_progress, mininterval=0)
 
     def stage(name: str) -> None:
         if bar.n or name != "load predictor":

@@ -80,6 +80,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,7 +96,7 @@ from coplan.data.mapfeatures import element_distances, segment_map
 from coplan.data.samples import index_in
 from coplan.data.tfd import as_trajectory_table
 from coplan.errors import ConfigError, DataFormatError, MapError, RouteError, ShapeError
-from coplan.geometry import polyline_lengths, wrap_angle
+from coplan.geometry import MAX_COORDINATE, polyline_lengths, wrap_angle
 from coplan.types import (AgentState, AgentTracks, AgentType, LaneType, LightColor, MapData, PlanResult, PlanState,
                           SubType, Tag, Trajectory, TurnDirection)
 
@@ -180,7 +181,10 @@ def read_scenario(path: str | Path):
         raise DataFormatError("no such CommonRoad scenario file" + (" (it is a folder)" if path.is_dir() else ""),
                               path=path)
     try:
-        with _quiet_reader():
+        with _quiet_reader(), warnings.catch_warnings():
+            # shapely warns ("invalid value encountered") while commonroad-io builds lanelet
+            # polygons from NaN vertices; the checks after reading name the bad vertex instead.
+            warnings.simplefilter("ignore", RuntimeWarning)
             scenario, problems = cr["reader"](str(path)).open()
     except Exception as exc:  # the reader raises bare lxml / assertion / value errors
         raise DataFormatError(f"not a readable CommonRoad scenario: {type(exc).__name__}: {exc}", path=path) from exc
@@ -320,9 +324,16 @@ def _error(message: str, where: str, field: str | None = None, cls: type[DataFor
     return cls(message, path=where, field=field)
 
 
-def _number(value, where: str, name: str) -> float:
+_MAX_SPEED = 1000.0  # [m/s] a recorded speed beyond this is a file error (it would overflow the fusion)
+_MAX_ANGLE = 1.0e6  # [rad] orientations beyond this lose all precision when wrapped
+
+
+def _number(value, where: str, name: str, limit: float = math.inf) -> float:
+    """An exact finite number with ``|value| <= limit``; else a ``DataFormatError`` naming ``name``."""
     if isinstance(value, (int, float, np.number)) and not isinstance(value, bool) and math.isfinite(float(value)):
-        return float(value)
+        if abs(float(value)) <= limit:
+            return float(value)
+        raise _error(f"{float(value)!r} is beyond the plausible range +-{limit:g}", where, name)
     raise _error(f"must be an exact finite number (intervals and shapes are not supported), got {value!r}",
                  where, name)
 
@@ -369,20 +380,20 @@ def _obstacle_states(obstacle, dt: float, where: str) -> tuple[np.ndarray, np.nd
         pos = getattr(st, "position", None)
         if not isinstance(pos, (np.ndarray, list, tuple)) or len(pos) not in (2, 3):
             raise _error(f"position must be an exact point, got {pos!r}", where, f"{fld}/position")
-        x, y = (_number(v, where, f"{fld}/position") for v in list(pos)[:2])
+        x, y = (_number(v, where, f"{fld}/position", MAX_COORDINATE) for v in list(pos)[:2])
         # Only fields the state really has: commonroad-io derives ``velocity_y`` / ``orientation``
         # as properties for some state classes, with other meanings.
         attrs = set(st.attributes)
         h = getattr(st, "orientation", None) if "orientation" in attrs else None
-        h = None if h is None else _number(h, where, f"{fld}/orientation")
+        h = None if h is None else _number(h, where, f"{fld}/orientation", _MAX_ANGLE)
         v = getattr(st, "velocity", None) if "velocity" in attrs else None
         vy = getattr(st, "velocity_y", None) if "velocity_y" in attrs else None
         vel = None
         if v is not None and vy is not None:  # point-mass state: global x / y components
-            vel = (_number(v, where, f"{fld}/velocity"), _number(vy, where, f"{fld}/velocity_y"))
+            vel = (_number(v, where, f"{fld}/velocity", _MAX_SPEED), _number(vy, where, f"{fld}/velocity_y", _MAX_SPEED))
             h = math.atan2(vel[1], vel[0]) if h is None else h
         elif v is not None and h is not None:
-            speed = _number(v, where, f"{fld}/velocity")
+            speed = _number(v, where, f"{fld}/velocity", _MAX_SPEED)
             vel = (speed * math.cos(h), speed * math.sin(h))
         steps.append(int(ts))
         rows.append([x, y, 0.0 if h is None else h, *(vel or (0.0, 0.0))])
@@ -605,6 +616,10 @@ def _scenario_hdmap(scenario, where: str) -> HDMap:
                              MapError)
             if not np.isfinite(arr).all():
                 raise _error(f"{name} has non-finite coordinates", where, f"{fld}/{name}", MapError)
+            if np.abs(arr[:, :2]).max() > MAX_COORDINATE:
+                i = int(np.argmax(np.abs(arr[:, :2]).max(axis=1)))
+                raise _error(f"{name} point {i} {arr[i, :2].tolist()} is beyond the plausible range "
+                             f"+-{MAX_COORDINATE:g} m", where, f"{fld}/{name}[{i}]", MapError)
             pts[name] = arr[:, :2]
         kinds = _lanelet_types(lanelet)
         if "crosswalk" in kinds:
@@ -630,7 +645,11 @@ def _scenario_hdmap(scenario, where: str) -> HDMap:
         if sl is not None:
             start = pts["left_vertices"][-1] if sl.start is None else np.asarray(sl.start, dtype=np.float64)[:2]
             end = pts["right_vertices"][-1] if sl.end is None else np.asarray(sl.end, dtype=np.float64)[:2]
-            stop_lines[f"stop_{lid}"] = np.stack([start, end])
+            line = np.stack([start, end])
+            if not (np.isfinite(line).all() and np.abs(line).max() <= MAX_COORDINATE):
+                raise _error(f"stop line points {line.tolist()} must be finite and within +-{MAX_COORDINATE:g} m",
+                             where, f"{fld}/stopLine", MapError)
+            stop_lines[f"stop_{lid}"] = line
     for inter in network.intersections:
         for lid in getattr(inter, "crossings", None) or ():
             lanelet = network.find_lanelet_by_id(lid)
@@ -932,9 +951,9 @@ def recorded_scenario(source, planning_problem_id: int | None = None, *, config:
         pos = getattr(init, "position", None)
         if not isinstance(pos, (np.ndarray, list, tuple)) or len(pos) < 2:
             raise _error(f"position must be an exact point, got {pos!r}", where, f"{fld}/position")
-        x, y = (_number(v, where, f"{fld}/position") for v in list(pos)[:2])
-        h = _number(getattr(init, "orientation", None), where, f"{fld}/orientation")
-        v = _number(getattr(init, "velocity", None), where, f"{fld}/velocity")
+        x, y = (_number(v, where, f"{fld}/position", MAX_COORDINATE) for v in list(pos)[:2])
+        h = _number(getattr(init, "orientation", None), where, f"{fld}/orientation", _MAX_ANGLE)
+        v = _number(getattr(init, "velocity", None), where, f"{fld}/velocity", _MAX_SPEED)
         ts = init.time_step
         if isinstance(ts, bool) or not isinstance(ts, (int, np.integer)):
             raise _error(f"time_step must be an exact integer, got {ts!r}", where, f"{fld}/time")

@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 
 from coplan.config import MapConfig
 from coplan.data.hdmap import HDMap
-from coplan.errors import ConfigError
+from coplan.errors import ConfigError, MapError
 from coplan.geometry import (EPS_LENGTH, point_segment_distance, polyline_heading, polyline_lengths, resample_at,
                              resample_polygon, resample_polyline, split_polyline)
 from coplan.types import LaneRelation, MapData, PolygonType
@@ -27,6 +27,7 @@ from coplan.types import LaneRelation, MapData, PolygonType
 log = logging.getLogger(__name__)
 
 DEFAULT_HALF_WIDTH = 1.75  # [m] used only for lanes whose file gives no boundary
+_MAX_LANE_LENGTH = 1.0e6  # [m] a longer centre line is a corrupt map (a point at 1e300 m), not a lane
 _BATCH_ELEMENTS = 4_000_000  # bound on G x M x N in one batched resample (the [G,M,N] comparison)
 
 
@@ -152,7 +153,15 @@ def segment_map(hdmap: HDMap, cfg: MapConfig = MapConfig()) -> MapData:
     for c in centres:
         if c.ndim != 2 or c.shape[1] != 2 or c.shape[0] < 1:
             split_polyline(c, cfg.segment_length, w)  # raises its ShapeError, naming the shape
-    counts, fractions = _piece_fractions(_total_lengths(centres), cfg)
+    with np.errstate(over="ignore", invalid="ignore"):  # a point at 1e300 m: refused just below
+        lengths = _total_lengths(centres)
+    too_long = ~(lengths <= _MAX_LANE_LENGTH)
+    if too_long.any():
+        i = int(np.flatnonzero(too_long)[0])
+        raise MapError(f"lane {lane_list[i].id!r}: centre line {lengths[i]:.6g} m long (a point at "
+                       f"{centres[i][np.argmax(np.abs(centres[i]).max(axis=1))].tolist()}); expected at most "
+                       f"{_MAX_LANE_LENGTH:g} m", path=hdmap.source, field=f"LANE/{lane_list[i].id}/centerline")
+    counts, fractions = _piece_fractions(lengths, cfg)
     owner_idx = np.repeat(np.arange(len(lane_list)), counts)
     first_piece = np.cumsum(counts) - counts
     last_piece = first_piece + counts - 1
@@ -254,10 +263,15 @@ def _with_polygons(base: MapData, hdmap: HDMap, cfg: MapConfig) -> MapData:
         grids += [closed_grid if closed else open_grid] * len(pts)
         types += [kind] * len(pts)
         ids += list(items)
+    polygons = _resample_many(outlines, grids).reshape(-1, w, 2) if outlines else np.zeros((0, w, 2))
+    bad = ~np.isfinite(polygons).all(axis=(1, 2))
+    if bad.any():  # an HDMap built in memory (e.g. from CommonRoad lanelets) skipped read_hdmap's checks
+        i = int(np.flatnonzero(bad)[0])
+        raise MapError(f"{PolygonType(types[i]).name.lower()} {ids[i]!r} has non-finite or overflowing points "
+                       f"({outlines[i].tolist()[:4]}...)", path=hdmap.source,
+                       field=f"{PolygonType(types[i]).name}/{ids[i]}")
     return dataclasses.replace(
-        base,
-        polygons=_resample_many(outlines, grids).reshape(-1, w, 2) if outlines else np.zeros((0, w, 2)),
-        polygon_type=np.asarray(types, dtype=np.int8),
+        base, polygons=polygons, polygon_type=np.asarray(types, dtype=np.int8),
         polygon_ids=np.asarray(ids, dtype=str) if ids else np.zeros(0, dtype=str),
     ).validate("segment_map")
 

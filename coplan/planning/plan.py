@@ -8,6 +8,7 @@ import numpy as np
 
 from coplan.planning.config import PlanConfig
 from coplan.planning.stages import assemble_result, refine_problem, refiner_for, run_stages, skip_reason
+from coplan.planning.validate import check_plan_arguments
 from coplan.types import PlanResult, Scene
 from predictors.base import Predictor
 
@@ -31,9 +32,11 @@ def plan(scene: Scene, predictor: Predictor | None = None, config: PlanConfig = 
 
     Args:
         scene: the current scene (global frame), e.g. a ``Sample.scene`` or a simulator step.
-        predictor: any ``predictors.base.Predictor``; default constant velocity (6 modes).
-        config: ``PlanConfig``.
-        goal_xy: [2] a point to route towards (chooses the branch at forks); default: keep
+        predictor: any ``predictors.base.Predictor``, or the name of a built-in one
+            (``predictors.named.PREDICTOR_NAMES``: "cv", "comtp"); default constant velocity (6 modes).
+        config: ``PlanConfig``; ``Scene.dt`` must equal its ``lattice.dt`` [s].
+        goal_xy: [2] (or [G,2], a set of goals) a point to route towards (chooses the branch at
+            forks); default: keep
             the lane, straight ahead where it can.
         differentiable: True returns :func:`plan_differentiable`'s ``DifferentiablePlan``
             (torch tensors of the QP-refined plan with gradients; its ``.result`` is the
@@ -43,8 +46,13 @@ def plan(scene: Scene, predictor: Predictor | None = None, config: PlanConfig = 
         ``solver.fallback_reason`` says so.
     Raises:
         RouteError: the ego is off the map or has no route.
-        ShapeError: a malformed scene or NaN predictions.
+        ShapeError: a malformed scene (a ``Scene.dt`` or time grid other than the lattice's
+            step), a goal that is not [2] / [G,2] finite, or NaN predictions.
+        ConfigError: a config that is not a valid ``PlanConfig`` (e.g. ``deadline_ms`` NaN, inf
+            or <= 0), an unknown predictor name (the message lists the built-in ones).
+    Arguments are checked before any work (``coplan.planning.validate``).
     """
+    predictor = check_plan_arguments(scene, predictor, config, goal_xy, differentiable)
     if differentiable:
         from coplan.planning.differentiable import plan_differentiable
 

@@ -119,8 +119,19 @@ VEL_SCALE = 0.1  # [s/m] plan-token velocities
 PLAN_TOKEN_FEATURES = 7  # x, y, vx, vy, cos, sin of the heading, distance; all in the target's frame
 
 
-def _output(stages: list[torch.Tensor], logits: torch.Tensor, tgt: torch.Tensor, c: int) -> CoMTPOutput:
-    """Decoder outputs [G,N_t,K,F,2] / [G,N_t,K] (G = 1 or c) -> the candidate-major ``CoMTPOutput``."""
+def _output(stages: list[torch.Tensor] | None, logits: torch.Tensor | None, tgt: torch.Tensor, c: int,
+            empty: tuple[int, int, int] | None = None) -> CoMTPOutput:
+    """Decoder outputs [G,N_t,K,F,2] / [G,N_t,K] (G = 1 or c) -> the candidate-major ``CoMTPOutput``.
+
+    ``stages``/``logits`` None: no target was decoded (a scene with no agent but the ego, N_t = 0);
+    ``empty`` = (K, F, number of stages) then gives the shapes of the empty output.
+    """
+    if stages is None:
+        if empty is None or tgt.numel() != 0:
+            raise ValueError("_output: decoder outputs missing for a non-empty target set")
+        k, f, num_stages = empty
+        zeros = tgt.new_zeros((c, 0, k, f, 2), dtype=torch.float32)
+        stages, logits = [zeros] * num_stages, tgt.new_zeros((c, 0, k), dtype=torch.float32)
     n_t, k, f = stages[0].shape[1:4]
     stages = [s.expand(c, n_t, k, f, 2).reshape(c * n_t, k, f, 2) for s in stages]
     logits = logits.expand(c, n_t, k).reshape(c * n_t, k)
@@ -294,7 +305,8 @@ class CoMTPModel(nn.Module):
             for full, part in zip(stages, s_stages):
                 full[:, idx] = part
             logits[:, idx] = s_logits
-        return _output(stages, logits, tgt, c)
+        return _output(stages, logits, tgt, c, (self.config.num_modes, self.config.future_steps,
+                                                1 + (self.config.refine_stages if refine else 0)))
 
     def _plan_tokens(self, plan: PlanInputs, graph: GraphBatch, tgt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The C plans' states in each target's frame as decoder tokens.

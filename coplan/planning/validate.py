@@ -1,0 +1,131 @@
+"""Stage 0 of ``coplan.plan``: its arguments checked before any work, with errors that name them.
+
+    predictor = check_plan_arguments(scene, predictor, config, goal_xy, differentiable)
+
+Every rejection names the argument (``scene``, ``Scene.dt``, ``predictor``, ``config``,
+``PlanConfig.deadline_ms``, ``goal_xy``, ``differentiable``) and the value received; ``plan``
+never goes on with an argument it would ignore or misread.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import lru_cache
+
+import numpy as np
+
+from coplan.errors import ConfigError, ShapeError
+from coplan.planning.config import PlanConfig
+from coplan.types import Scene
+from predictors.base import Predictor
+from predictors.named import PREDICTOR_NAMES, load_predictor
+
+DT_TOLERANCE = 1e-6  # [s] Scene.dt / time-grid steps this close to the lattice's step are the same step
+
+
+@lru_cache(maxsize=None)
+def predictor_by_name(name: str) -> Predictor:
+    """The built-in predictor ``name`` (``predictors.named.PREDICTOR_NAMES``), built once per process.
+
+    Raises:
+        ConfigError: an unknown name (the message lists the names), or "comtp" without its checkpoint.
+    """
+    return load_predictor(name)
+
+
+def resolve_predictor(predictor) -> Predictor | None:
+    """``predictor`` as ``plan`` uses it: None (the default), a Predictor, or a built-in's name.
+
+    Raises:
+        ConfigError: a name that is not built in, or an object without a ``predict`` method.
+    """
+    if predictor is None:
+        return None
+    if isinstance(predictor, str):
+        if predictor not in PREDICTOR_NAMES:
+            raise ConfigError(f"predictor must be a Predictor or one of the built-in names {list(PREDICTOR_NAMES)}, "
+                              f"got {predictor!r}")
+        return predictor_by_name(predictor)
+    if not callable(getattr(predictor, "predict", None)):
+        raise ConfigError(f"predictor must be a Predictor (an object with predict(scene, ego_plans)) or one of the "
+                          f"built-in names {list(PREDICTOR_NAMES)}, got {type(predictor).__name__}")
+    return predictor
+
+
+def check_scene_step(scene: Scene, config: PlanConfig) -> None:
+    """``Scene.dt`` and the scene's time grid must be the lattice's step ``config.lattice.dt`` [s].
+
+    The candidates, the predictors and the scoring all step at ``config.lattice.dt``; a scene
+    sampled at another step would be read at the wrong times, so it is refused (resample the
+    scene, or set ``LatticeConfig.dt``).
+    """
+    dt = scene.dt
+    if isinstance(dt, bool) or not isinstance(dt, (int, float, np.floating, np.integer)) or not math.isfinite(dt) \
+            or dt <= 0:
+        raise ShapeError(f"Scene.dt must be a finite number of seconds > 0, got {dt!r}")
+    step = config.lattice.dt
+    if abs(float(dt) - step) > DT_TOLERANCE:
+        raise ShapeError(f"Scene.dt is {float(dt):g} s but the plan steps at LatticeConfig.dt = {step:g} s: resample "
+                         f"the scene to {step:g} s steps (or configure the lattice's dt)")
+    stamps = np.asarray(scene.fused.timestamps, dtype=np.float64)
+    if stamps.size > 1:
+        steps = np.diff(stamps)
+        bad = np.flatnonzero(~(np.abs(steps - step) <= 1e3 * DT_TOLERANCE))
+        if bad.size:
+            i = int(bad[0])
+            raise ShapeError(f"Scene.fused.timestamps must step by Scene.dt = {float(dt):g} s, but history steps "
+                             f"{i} -> {i + 1} are {steps[i]:.3f} s apart ({bad.size} such steps)")
+
+
+def check_plan_config(config) -> PlanConfig:
+    """``config`` must be a ``PlanConfig`` whose fields pass its own checks (re-run here, so that a
+    config changed behind the frozen dataclass's back is refused too)."""
+    if not isinstance(config, PlanConfig):
+        raise ConfigError(f"config must be a PlanConfig, got {type(config).__name__}")
+    deadline = config.deadline_ms
+    if isinstance(deadline, bool):
+        raise ConfigError(f"PlanConfig.deadline_ms must be a finite number > 0 [ms] or None, got {deadline!r}")
+    config.__post_init__()
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"PlanConfig.{f.name} must be finite, got {value!r}")
+    return config
+
+
+def check_goal(goal_xy) -> None:
+    """``goal_xy``: None, [2] or [G,2] finite numbers [m] (the route's goal points)."""
+    if goal_xy is None:
+        return
+    try:
+        goal = np.asarray(goal_xy, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ShapeError(f"goal_xy must be 2 finite numbers [m] (or [G,2] for a set of goals), got "
+                         f"{type(goal_xy).__name__} {goal_xy!r:.80}") from exc
+    if not (goal.shape == (2,) or (goal.ndim == 2 and goal.shape[0] >= 1 and goal.shape[1] == 2)) \
+            or not np.all(np.isfinite(goal)):
+        raise ShapeError(f"goal_xy must be 2 finite numbers [m] (or [G,2] for a set of goals), got shape "
+                         f"{goal.shape}: {np.ravel(goal)[:6].tolist()}")
+
+
+def check_plan_arguments(scene, predictor, config, goal_xy, differentiable) -> Predictor | None:
+    """Check every argument of ``plan`` (see the module doc); returns the predictor to use (None: default).
+
+    Raises:
+        ShapeError: ``scene`` is not a Scene, its ``dt`` or time grid differs from the lattice's
+            step, or ``goal_xy`` is not [2] / [G,2] finite.
+        ConfigError: ``config`` is not a valid PlanConfig, ``predictor`` is neither a Predictor nor
+            a built-in name, ``differentiable`` is not a bool.
+    """
+    if not isinstance(scene, Scene):
+        raise ShapeError(f"scene must be a coplan.types.Scene, got {type(scene).__name__}")
+    config = check_plan_config(config)
+    if not isinstance(differentiable, (bool, np.bool_)):
+        raise ConfigError(f"differentiable must be True or False, got {differentiable!r}")
+    check_scene_step(scene, config)
+    check_goal(goal_xy)
+    return resolve_predictor(predictor)
+
+
+__all__ = ["check_plan_arguments", "check_plan_config", "check_goal", "check_scene_step", "predictor_by_name",
+           "resolve_predictor"]

@@ -13,19 +13,25 @@ A checkpoint is a ``torch.save`` dict of plain types and tensors, read back with
                     of its inputs change; a checkpoint of another version is refused
     config          ``CoMTPConfig.to_dict()``; ``fingerprint`` its hash (integrity check)
     state_dict      the model's weights
+    weights_sha256  ``weights_checksum(state_dict)``: SHA-256 over every tensor's name, dtype,
+                    shape and bytes, names sorted (integrity check of the weights). A file
+                    without it (saved before it existed) loads with a ``CheckpointWarning``;
+                    ``python bench/stamp_checkpoint.py CKPT...`` adds it in place
     meta            training config, data (roots, seeds), metrics, evaluation report ...
     training        optional: optimiser / scheduler / RNG states, epoch, step (for resume)
 """
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import torch
 
-from coplan.errors import ConfigError
+from coplan.errors import ConfigError, CoplanWarning
 from predictors.comtp.config import CoMTPConfig
 from predictors.comtp.model import CoMTPModel
 
@@ -38,7 +44,29 @@ PRETRAINED = {"small": "comtp_small_sim.pt", "infra_only": "comtp_infra_only_sim
 
 
 class CheckpointError(ConfigError):
-    """A checkpoint that cannot be used: unreadable, another format version, config or weights mismatch."""
+    """A checkpoint that cannot be used: unreadable, another format version, config or weights mismatch,
+    weights that fail their checksum or have another dtype than the model's."""
+
+
+class CheckpointWarning(CoplanWarning):
+    """A checkpoint was loaded without a weights checksum to verify (saved before ``weights_sha256``
+    existed): stamp it with ``python bench/stamp_checkpoint.py CKPT``."""
+
+
+def weights_checksum(state_dict: Mapping[str, torch.Tensor]) -> str:
+    """SHA-256 (hex) of a state dict: for each tensor, names sorted, its name, dtype, shape and raw bytes.
+
+    Independent of the device and of the dict's order; any changed bit of any weight changes it.
+    """
+    digest = hashlib.sha256()
+    for name in sorted(state_dict):
+        tensor = state_dict[name]
+        if not isinstance(tensor, torch.Tensor):
+            raise CheckpointError(f"state_dict entry {name!r} is a {type(tensor).__name__}, not a tensor")
+        t = tensor.detach().cpu().contiguous()
+        digest.update(f"{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def save_checkpoint(path: str | Path, model: CoMTPModel, *, meta: dict | None = None,
@@ -51,6 +79,7 @@ def save_checkpoint(path: str | Path, model: CoMTPModel, *, meta: dict | None = 
             "fingerprint": model.config.fingerprint(),
             "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
             "meta": json.loads(json.dumps(meta or {}, default=str))}
+    blob["weights_sha256"] = weights_checksum(blob["state_dict"])
     if training is not None:
         blob["training"] = training
     tmp = path.with_suffix(path.suffix + ".tmp")
@@ -60,7 +89,15 @@ def save_checkpoint(path: str | Path, model: CoMTPModel, *, meta: dict | None = 
 
 
 def read_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Load and check a checkpoint's header (format, version, config integrity); see ``load_model``."""
+    """Load and check a checkpoint: format, version, config fingerprint and weights checksum; see ``load_model``.
+
+    Raises:
+        CheckpointError: unreadable or foreign file, another format version, a missing field, a
+            config that fails its fingerprint, weights that fail ``weights_sha256``.
+    Warns:
+        CheckpointWarning: the file has no ``weights_sha256`` (saved before it existed): its
+            weights cannot be verified.
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
@@ -86,8 +123,29 @@ def read_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
     if config.fingerprint() != blob["fingerprint"]:
         raise CheckpointError(f"{path}: field 'fingerprint' {blob['fingerprint']} does not match its config "
                               f"({config.fingerprint()}): the file was edited or corrupted")
+    _check_weights(path, blob)
     blob["config_object"] = config
     return blob
+
+
+def _check_weights(path: Path, blob: dict) -> None:
+    """The state dict's tensors against the stored ``weights_sha256`` (a warning where there is none)."""
+    state = blob["state_dict"]
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: field 'state_dict' is a {type(state).__name__}, expected a dict of tensors")
+    stored = blob.get("weights_sha256")
+    if stored is None:
+        warnings.warn(f"{path}: no 'weights_sha256' checksum (saved before checksums existed), so its weights "
+                      f"cannot be verified; add one with: python bench/stamp_checkpoint.py {path}",
+                      CheckpointWarning, stacklevel=3)
+        return
+    try:
+        actual = weights_checksum(state)
+    except CheckpointError as exc:
+        raise CheckpointError(f"{path}: field 'state_dict': {exc}") from None
+    if actual != stored:
+        raise CheckpointError(f"{path}: field 'weights_sha256' is {str(stored)[:16]}... but the weights hash to "
+                              f"{actual[:16]}...: the weights were changed or corrupted after saving")
 
 
 def load_model(path: str | Path, *, expect: CoMTPConfig | None = None, map_location: str | torch.device = "cpu"
@@ -95,8 +153,10 @@ def load_model(path: str | Path, *, expect: CoMTPConfig | None = None, map_locat
     """(model with the checkpoint's weights, the checkpoint dict).
 
     ``expect``: refuse a checkpoint whose config differs (the differing fields are named).
-    Raises ``CheckpointError`` on another format version, a config mismatch, or weights that
-    do not fit the model built from the config (missing / unexpected / misshapen tensors).
+    Raises ``CheckpointError`` on everything ``read_checkpoint`` refuses, a config mismatch, or
+    weights that do not fit the model built from the config (missing / unexpected / misshapen
+    tensors, or another dtype than the model's: nothing is cast). Warns ``CheckpointWarning``
+    for a file without a weights checksum.
     """
     blob = read_checkpoint(path, map_location=map_location)
     config: CoMTPConfig = blob["config_object"]
@@ -112,8 +172,41 @@ def load_model(path: str | Path, *, expect: CoMTPConfig | None = None, map_locat
     if missing or unexpected or misshapen:
         raise CheckpointError(f"{path}: field 'state_dict' does not fit CoMTPModel({config.variant}): missing "
                               f"{missing[:5]}, unexpected {unexpected[:5]}, misshapen {misshapen[:5]}")
+    # load_state_dict would cast silently (float16 -> float32 loses nothing visible, int64 -> float32 is garbage)
+    retyped = sorted(k for k in own if own[k].dtype != state[k].dtype)
+    if retyped:
+        k = retyped[0]
+        raise CheckpointError(f"{path}: field 'state_dict' tensor {k!r} is {state[k].dtype} but CoMTPModel has "
+                              f"{own[k].dtype} ({len(retyped)} such tensors: {retyped[:5]})")
     model.load_state_dict(state)
     return model.eval(), blob
+
+
+def stamp_checkpoint(path: str | Path) -> bool:
+    """Add ``weights_sha256`` to a checkpoint saved without it, in place (atomically); True if it was added.
+
+    The file must pass every other check first (format, version, config fingerprint, weights that
+    fit the model with its dtypes): a checksum only vouches for weights that were already right.
+    A file that has a checksum is verified and left as it is (False).
+
+    Raises:
+        CheckpointError: what ``load_model`` refuses, including a stored checksum that does not match.
+    """
+    path = Path(path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", CheckpointWarning)
+        load_model(path)
+    if not any(issubclass(w.category, CheckpointWarning) for w in caught):
+        return False
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    blob["weights_sha256"] = weights_checksum(blob["state_dict"])
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CheckpointWarning)
+        load_model(path)  # the stamped file verifies
+    return True
 
 
 def pretrained_path(name: str = "small") -> Path:
@@ -145,5 +238,5 @@ def load_pretrained(name: str = "small", *, path: str | Path | None = None, devi
     return predictor
 
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "CheckpointError", "save_checkpoint", "read_checkpoint", "load_model",
-           "load_pretrained", "pretrained_path"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "CheckpointError", "CheckpointWarning", "save_checkpoint", "read_checkpoint",
+           "load_model", "load_pretrained", "pretrained_path", "stamp_checkpoint", "weights_checksum"]

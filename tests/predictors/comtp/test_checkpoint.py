@@ -1,12 +1,19 @@
-"""Checkpoints: round trip, and clear errors for another version, config or set of weights."""
+"""Checkpoints: round trip, and clear errors for another version, config, set of weights, weights checksum or dtype."""
 import dataclasses
+import subprocess
+import sys
+import warnings
+from pathlib import Path
 
 import pytest
 import torch
 
 from predictors.comtp import CoMTPConfig, CoMTPModel
-from predictors.comtp.checkpoint import (FORMAT_VERSION, CheckpointError, load_model, load_pretrained,
-                                         pretrained_path, read_checkpoint, save_checkpoint)
+from predictors.comtp.checkpoint import (FORMAT_VERSION, PRETRAINED, CheckpointError, CheckpointWarning, load_model,
+                                         load_pretrained, pretrained_path, read_checkpoint, save_checkpoint,
+                                         stamp_checkpoint, weights_checksum)
+
+ROOT = Path(__file__).resolve().parents[3]
 
 TINY = CoMTPConfig.small(hidden=16, num_heads=2, num_layers=1, refine_channels=8)
 
@@ -63,6 +70,7 @@ def test_weights_that_do_not_fit_are_named(saved, tmp_path):
     other = CoMTPModel(CoMTPConfig.variant("vehicle_only", base=TINY))
     blob = torch.load(path, weights_only=True)
     blob["state_dict"] = other.state_dict()
+    blob["weights_sha256"] = weights_checksum(blob["state_dict"])  # a consistent file of another model
     torch.save(blob, path)
     with pytest.raises(CheckpointError, match="does not fit"):
         load_model(path)
@@ -119,3 +127,84 @@ def test_the_shipped_infrastructure_model_feeds_the_full_model(fixture_samples):
     assert pred.trajectories.shape == (len(rows), 6, 25, 2) and torch.isfinite(torch.from_numpy(pred.trajectories)).all()
     with pytest.raises(CheckpointError, match="no pretrained Co-MTP named 'paper'"):
         pretrained_path("paper")
+
+
+# ---------------------------------------------------------------------- weights integrity (issue 15)
+def _largest_weight(path):
+    blob = torch.load(path, weights_only=True)
+    name = max(blob["state_dict"], key=lambda k: blob["state_dict"][k].numel())
+    return name, blob["state_dict"][name]
+
+
+def test_saved_checkpoints_carry_the_checksum_of_their_weights(saved):
+    model, path = saved
+    blob = torch.load(path, weights_only=True)
+    assert blob["weights_sha256"] == weights_checksum(model.state_dict())
+    # the checksum does not depend on the dict's order, and changes with any weight
+    reordered = dict(reversed(list(model.state_dict().items())))
+    assert weights_checksum(reordered) == blob["weights_sha256"]
+    name, weight = _largest_weight(path)
+    changed = dict(model.state_dict(), **{name: weight.clone().index_put_((torch.tensor([0]),), weight[0] * 1.0001)})
+    assert weights_checksum(changed) != blob["weights_sha256"]
+
+
+def test_a_bit_flipped_weight_in_the_file_fails_the_checksum(saved):
+    _, path = saved
+    name, weight = _largest_weight(path)
+    raw = bytearray(path.read_bytes())
+    at = bytes(raw).find(weight.contiguous().view(torch.uint8).numpy().tobytes())
+    assert at >= 0  # torch stores tensor data uncompressed in its zip archive
+    raw[at + weight.numel() * 2 + 1] ^= 0x08  # one bit of one float32 in the middle of the tensor
+    path.write_bytes(bytes(raw))
+    blob = torch.load(path, weights_only=True)  # the file still reads: only the checksum can tell
+    assert not torch.equal(blob["state_dict"][name], weight)
+    with pytest.raises(CheckpointError, match=rf"{path.name}: field 'weights_sha256' .* changed or corrupted"):
+        load_model(path)
+
+
+@pytest.mark.parametrize("dtype", [torch.int64, torch.float16, torch.float64])
+def test_weights_of_another_dtype_are_refused_not_cast(saved, dtype):
+    _, path = saved
+    name, weight = _largest_weight(path)
+    blob = torch.load(path, weights_only=True)
+    blob["state_dict"][name] = weight.to(dtype)
+    blob["weights_sha256"] = weights_checksum(blob["state_dict"])  # consistent: only the dtype is wrong
+    torch.save(blob, path)
+    with pytest.raises(CheckpointError, match=rf"tensor '{name}' is {dtype} but CoMTPModel has torch.float32"):
+        load_model(path)
+
+
+def test_a_checkpoint_without_checksum_warns_and_the_stamp_adds_it(saved):
+    model, path = saved
+    blob = torch.load(path, weights_only=True)
+    del blob["weights_sha256"]
+    torch.save(blob, path)
+    with pytest.warns(CheckpointWarning, match="no 'weights_sha256' checksum.*bench/stamp_checkpoint.py"):
+        load_model(path)
+    assert stamp_checkpoint(path) is True
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CheckpointWarning)
+        loaded, blob2 = load_model(path)
+    assert blob2["weights_sha256"] == weights_checksum(model.state_dict()) and blob2["meta"] == blob["meta"]
+    assert stamp_checkpoint(path) is False  # already stamped: verified, left as it is
+
+
+def test_the_stamp_refuses_a_corrupt_checkpoint_and_leaves_it(saved):
+    _, path = saved
+    blob = torch.load(path, weights_only=True)
+    del blob["weights_sha256"]
+    blob["config"]["hidden"] = 24  # fails the fingerprint: the stamp must not vouch for it
+    torch.save(blob, path)
+    before = path.read_bytes()
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / "stamp_checkpoint.py"), str(path)],
+                          capture_output=True, text=True, cwd=ROOT, env={"PYTHONPATH": str(ROOT), "PATH": ""})
+    assert done.returncode == 1 and "fingerprint" in done.stderr, done.stderr
+    assert path.read_bytes() == before
+
+
+@pytest.mark.parametrize("name", sorted(PRETRAINED))
+def test_the_shipped_checkpoints_are_stamped(name):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CheckpointWarning)
+        blob = read_checkpoint(pretrained_path(name))
+    assert blob["weights_sha256"] == weights_checksum(blob["state_dict"])

@@ -8,9 +8,19 @@ returns the reference with ``SolverInfo.fallback_reason`` set; nothing raises fr
 solver.
 
 osqp 1.1.3: ``OSQP.update`` with data that fails OSQP's validation (l > u once it has clipped the
-bounds to +-1e30, e.g. a lower bound of +inf) prints an error, keeps the old data, and the next
-solve reports "solved" (the old problem's solution). So every update is validated first
-(:func:`osqp_data_error`), and invalid data becomes a fallback, never a stale solution.
+bounds to +-1e30, e.g. a lower bound of +inf; or matrix values of another length) prints an error,
+keeps the old data, and the next solve reports "solved" (the old problem's solution). So:
+
+* the bounds are clipped to [-OSQP_INFINITY, OSQP_INFINITY] as OSQP clips them, for setup and
+  update alike (:func:`osqp_bounds`);
+* every setup and update is validated first as OSQP validates it (:func:`osqp_data_error`: sizes
+  against the layout, finite P, q, A, no NaN bound, l <= u after clipping, P upper triangular), and
+  invalid data becomes a fallback with the reason;
+* a workspace only takes data of its own layout (F, dt and obstacle slots: sizes and patterns);
+  data of another layout gets a workspace of its own;
+* the update's return codes are read from OSQP's extension; where it still refuses, the
+  workspace is set up afresh from the new data (and a setup that refuses raises, which becomes
+  a fallback). A refused update never leaves a stale solution.
 """
 from __future__ import annotations
 
@@ -29,20 +39,40 @@ from planners.refine.problem import (
     same_frame, solution,
 )
 
-__all__ = ["QPRefiner", "osqp_data_error", "OSQP_INFINITY"]
+__all__ = ["QPRefiner", "osqp_bounds", "osqp_data_error", "OSQP_INFINITY"]
 
 logger = logging.getLogger(__name__)
 
 OSQP_INFINITY = float(osqp.constant("OSQP_INFTY"))  # OSQP clips l to >= -this and u to <= this
 
 
+def osqp_bounds(data: QPData) -> tuple[np.ndarray, np.ndarray]:
+    """(l, u) [rows] as OSQP holds them: l raised to >= -OSQP_INFINITY, u lowered to <= OSQP_INFINITY.
+
+    OSQP's own update clips so (its setup does not): passing the clipped bounds to both keeps a
+    workspace's data the same whichever way it was set.
+    """
+    return np.maximum(data.l, -OSQP_INFINITY), np.minimum(data.u, OSQP_INFINITY)
+
+
 def osqp_data_error(data: QPData) -> str | None:
     """Why OSQP would reject ``data`` (None: it accepts it); checked before every setup and update.
 
-    Non-finite P, q or A numbers, NaN bounds, and bounds with l > u: as given, or once OSQP has
-    clipped them to [-OSQP_INFINITY, OSQP_INFINITY] (a lower bound of +inf or above 1e30, an upper
-    bound of -inf or below -1e30).
+    As OSQP's ``validate_data`` and ``osqp_update_data_vec`` / ``_mat`` check, on the sizes of
+    ``data.layout``: q [n], l and u [rows], the P and A values [nnzP], [nnzA] (a shorter or longer
+    update is refused); P upper triangular. Beyond OSQP (which would accept them and solve
+    nonsense): non-finite P, q or A numbers and NaN bounds. Bounds with l > u: as given, or once
+    clipped (:func:`osqp_bounds`: a lower bound of +inf or above 1e30, an upper bound of -inf or
+    below -1e30).
     """
+    layout = data.layout
+    sizes = (("q", data.q, layout.n), ("l", data.l, layout.num_rows), ("u", data.u, layout.num_rows),
+             ("p_values", data.p_values, len(layout.p_rows)), ("a_values", data.a_values, len(layout.a_rows)))
+    for name, values, size in sizes:
+        if np.ndim(values) != 1 or len(values) != size:
+            return f"QP data {name} has shape {np.shape(values)}, the layout needs ({size},)"
+    if np.any(layout.p_rows > layout.p_cols):
+        return "QP matrix P is not upper triangular"
     for name in ("p_values", "q", "a_values"):
         if not np.all(np.isfinite(getattr(data, name))):
             return f"non-finite QP data in {name}"
@@ -51,7 +81,8 @@ def osqp_data_error(data: QPData) -> str | None:
     if np.any(data.l > data.u):
         rows = np.flatnonzero(data.l > data.u)
         return f"QP bounds inconsistent (l > u) in {rows.size} rows, first row {int(rows[0])}"
-    clipped = np.maximum(data.l, -OSQP_INFINITY) > np.minimum(data.u, OSQP_INFINITY)
+    lo, hi = osqp_bounds(data)
+    clipped = lo > hi
     if np.any(clipped):
         rows = np.flatnonzero(clipped)
         return (f"QP bounds beyond OSQP's infinity ({OSQP_INFINITY:g}: l >= +{OSQP_INFINITY:g} or "
@@ -59,38 +90,64 @@ def osqp_data_error(data: QPData) -> str | None:
     return None
 
 
+def _layout_key(layout: Layout) -> tuple[int, float, int]:
+    return layout.f, round(layout.dt, 12), layout.m
+
+
 class _Workspace:
     """One OSQP solver on a fixed layout, and what it last solved."""
 
     def __init__(self, layout: Layout, data: QPData, settings: dict):
         self.layout = layout
-        self.solver = osqp.OSQP()
-        self.solver.setup(data.p_matrix(), data.q, data.a_matrix(), data.l, data.u, **settings)
-        self.p_values = data.p_values.copy()
-        self.a_values = data.a_values.copy()
+        self.settings = settings
+        self.setups = 0  # how many times the solver was set up (1 + updates OSQP refused)
+        self._setup(data)
         self.last_frame: FrenetFrame | None = None  # the frame of the last successful solve
         self.primal_valid = False  # the solver's current iterate is that solve's solution
         self.cold = False  # reset(): the next solve starts from zero, not from the reference
+
+    def _setup(self, data: QPData) -> None:
+        """A fresh OSQP solver on ``data`` (raises OSQP's exception when it refuses the data)."""
+        l, u = osqp_bounds(data)
+        solver = osqp.OSQP()
+        solver.setup(data.p_matrix(), data.q, data.a_matrix(), l, u, **self.settings)
+        self.solver, self.setups = solver, self.setups + 1
+        self.p_values = data.p_values.copy()
+        self.a_values = data.a_values.copy()
 
     def same_frame(self, frame: FrenetFrame | None) -> bool:
         """Whether ``frame`` is (by value) the frame of the last successful solve (its primal is a valid warm start)."""
         return self.primal_valid and same_frame(frame, self.last_frame)
 
-    def update(self, data: QPData) -> None:
+    def update(self, data: QPData) -> bool:
         """Vectors always; matrices only when their numbers changed (a matrix update refactorises).
 
-        ``data`` must have passed :func:`osqp_data_error` (``QPRefiner.solve_data`` checks it before
-        any setup or update): OSQP's own validation would keep the old data and report the next
-        solve as solved.
+        ``data`` must be of this workspace's layout and have passed :func:`osqp_data_error`
+        (``QPRefiner.solve_data`` sees to both). OSQP's return codes are checked (its Python
+        ``update`` drops them); where it refused the update anyway, the solver is set up afresh
+        from ``data``. Returns True when it was (the warm start is then lost).
         """
-        kwargs = dict(q=data.q, l=data.l, u=data.u)
-        if not np.array_equal(data.p_values, self.p_values):
-            kwargs["Px"] = data.p_values
-        if not np.array_equal(data.a_values, self.a_values):
-            kwargs["Ax"] = data.a_values
-        self.solver.update(**kwargs)
+        if data.layout is not self.layout and _layout_key(data.layout) != _layout_key(self.layout):
+            raise ValueError("QP data of another layout: it needs a workspace of its own")
+        l, u = osqp_bounds(data)
+        low = getattr(self.solver, "_solver", None)  # the extension object behind osqp.OSQP (osqp >= 1.0)
+        update_p = not np.array_equal(data.p_values, self.p_values)
+        update_a = not np.array_equal(data.a_values, self.a_values)
+        if low is None or not hasattr(low, "update_data_vec") or not hasattr(low, "update_data_mat"):
+            refused = True  # cannot read OSQP's verdict: set up afresh rather than trust it
+        else:
+            refused = bool(low.update_data_vec(q=data.q, l=l, u=u))
+            if not refused and (update_p or update_a):
+                refused = bool(low.update_data_mat(P_x=data.p_values if update_p else None, P_i=None,
+                                                   A_x=data.a_values if update_a else None, A_i=None))
+        if refused:
+            logger.info("OSQP refused an update; setting its workspace up afresh")
+            self._setup(data)
+            self.primal_valid = False
+            return True
         self.p_values = data.p_values.copy()
         self.a_values = data.a_values.copy()
+        return False
 
 
 def _osqp_settings(config: RefineConfig) -> dict:
@@ -124,7 +181,7 @@ class QPRefiner:
             raise ConfigError(f"QPRefiner expects a RefineConfig, got {type(self.config).__name__}")
         self._settings = _osqp_settings(self.config)
         self._layouts: dict[tuple[int, float], Layout] = {}
-        self._workspaces: dict[tuple[int, float], _Workspace] = {}
+        self._workspaces: dict[tuple[int, float, int], _Workspace] = {}  # (F, dt, obstacle slots) -> workspace
 
     def layout(self, num_steps: int, dt: float) -> Layout:
         """The (cached) :class:`~planners.refine.problem.Layout` of F = ``num_steps`` steps of ``dt`` [s]."""
@@ -149,7 +206,7 @@ class QPRefiner:
     def solve_data(self, data: QPData, frame: FrenetFrame | None = None):
         """Solve assembled QP data on the cached workspace: (z [n], y [rows], SolverInfo, polished)."""
         layout = data.layout
-        key = (layout.f, round(layout.dt, 12))
+        key = _layout_key(layout)
         t_start = time.perf_counter()
         reason = osqp_data_error(data)
         if reason is not None:

@@ -337,6 +337,77 @@ def test_bounds_beyond_osqp_infinity_fall_back_instead_of_a_stale_solution(rows,
     assert refiner.solve(make_problem(speed=8.0)).ok  # the workspace is still usable
 
 
+def _fresh(config, data):
+    """The solution of ``data`` by a solver that never saw another problem."""
+    return QPRefiner(config).solve_data(data)
+
+
+def test_warm_workspace_matches_a_fresh_solver_through_changing_data():
+    # a sequence of updates that change the bounds (infinite on the open side, and beyond OSQP's infinity
+    # there, which OSQP clips), the obstacles (A values) and the weights (P values): each warm solution must be
+    # the fresh solver's, never a previous problem's
+    frame = straight_frame()
+    refiner = QPRefiner(TIGHT)
+    problems = [make_problem(frame), make_problem(frame, speed=8.0, obstacles=static_obstacle(frame, 30.0, 1.0),
+                                                  obstacle_radii=1.0),
+                make_problem(frame, speed=12.0, left=0.8, right=2.5),
+                make_problem(frame, speed=9.0, obstacles=static_obstacle(frame, 25.0, -0.5), obstacle_radii=1.5)]
+    for i, problem in enumerate(problems * 2):
+        weights = TIGHT.weight_vector() * (1.0 + 0.5 * (i % 3))
+        data = refiner.assemble(problem, weights=weights)
+        open_upper = np.flatnonzero(np.isposinf(data.u))
+        data.u[open_upper[::2]] = 5e30  # "no bound" written as a huge number: OSQP clips it to its infinity
+        warm = refiner.solve_data(data, frame=problem.frame)
+        fresh = _fresh(TIGHT, data)
+        assert warm[2].converged and fresh[2].converged, (i, warm[2], fresh[2])
+        np.testing.assert_allclose(warm[0], fresh[0], atol=1e-4, err_msg=f"update {i}")  # a stale solution is metres off
+    assert len(refiner._workspaces) == 1  # one workspace served them all
+
+
+def test_data_of_another_layout_gets_its_own_workspace_not_a_refused_update():
+    # one refiner, data assembled for another obstacle-slot count on the same (F, dt): OSQP refused the matrix
+    # update ("new number of elements out of bounds"), kept the old matrices and solved a mix of two problems
+    refiner = QPRefiner(dataclasses.replace(TIGHT, obstacles_per_step=1))
+    assert refiner.solve(make_problem()).ok
+    other = dataclasses.replace(TIGHT, obstacles_per_step=3)
+    data = QPRefiner(other).assemble(make_problem(speed=8.0, obstacles=static_obstacle(straight_frame(), 30.0, 1.0),
+                                                  obstacle_radii=1.0))
+    z, y, info, _ = refiner.solve_data(data)
+    fresh = _fresh(other, data)
+    assert info.converged and z.shape == fresh[0].shape == (data.layout.n,)
+    np.testing.assert_allclose(z, fresh[0], atol=1e-4)
+
+
+def test_qp_data_of_the_wrong_size_falls_back_with_the_field():
+    refiner = QPRefiner()
+    assert refiner.solve(make_problem()).ok
+    data = refiner.assemble(make_problem(speed=8.0))
+    short = dataclasses.replace(data, a_values=data.a_values[:-3])
+    z, y, info, _ = refiner.solve_data(short)
+    assert not info.converged and np.isnan(z).all()
+    assert info.fallback_reason == f"QP data a_values has shape ({data.a_values.size - 3},), the layout needs " \
+                                   f"({data.a_values.size},)"
+
+
+def test_an_update_osqp_refuses_sets_the_workspace_up_afresh():
+    # the workspace reads OSQP's return code: data that OSQP refuses (here l > u, which solve_data would have
+    # caught before) is not kept silently; the workspace is set up afresh, and OSQP's setup refuses it loudly
+    from osqp.interface import OSQPException
+
+    from planners.refine.osqp import _Workspace
+
+    refiner = QPRefiner(TIGHT)
+    good = refiner.assemble(make_problem())
+    ws = _Workspace(good.layout, good, refiner._settings)
+    bad = refiner.assemble(make_problem(speed=8.0))
+    bad.l[0], bad.u[0] = 1.0, 0.0
+    with pytest.raises(OSQPException):  # the update was refused (return code 1), the fresh setup raised
+        ws.update(bad)
+    ws2 = _Workspace(good.layout, good, refiner._settings)
+    nxt = refiner.assemble(make_problem(speed=8.0))
+    assert ws2.update(nxt) is False and ws2.setups == 1  # an accepted update keeps the workspace
+
+
 def test_given_frenet_coordinates_skip_the_projection_and_give_the_same_plan():
     frame = curved_frame()
     p = make_problem(frame, d_of_t=lambda t: 0.5 * np.sin(t), obstacles=static_obstacle(frame, 30.0, 1.5),

@@ -112,7 +112,7 @@ import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import dijkstra
 
 from coplan.errors import ConfigError, RouteError, RouteWarning, ShapeError
-from coplan.geometry import FrenetFrame, points_in_polygon, polyline_lengths, relative_heading
+from coplan.geometry import EPS_LENGTH, FrenetFrame, points_in_polygon, polyline_lengths, relative_heading
 from coplan.types import AgentState, LaneRelation, LaneType, LightColor, MapData, PolygonType, Scene, TurnDirection
 
 log = logging.getLogger(__name__)
@@ -944,6 +944,12 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
             virtual = virtual[:cut]
         cum = polyline_lengths(poly)
         map_end = min(map_end, float(cum[-1]))
+    # FrenetFrame drops vertices within EPS_LENGTH of the previous one (a cut or an extension step landing on a
+    # vertex): drop them here too, so that the corridor widths stay one per frame vertex
+    keep = np.concatenate([[True], np.hypot(*np.diff(poly, axis=0).T) > EPS_LENGTH])
+    if not keep.all():
+        poly, left_w, right_w, offset, virtual = (a[keep] for a in (poly, left_w, right_w, offset, virtual))
+        cum = polyline_lengths(poly)
     if poly.shape[0] < 2:
         raise RouteError(f"scene {scene.scene_id}: no route: the route polyline has fewer than 2 points")
     frame = FrenetFrame(poly)

@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 
 import coplan
+import coplan.route
 from coplan.candidates import LatticeConfig
 from coplan.data import TFDDataset, build_samples, segment_map
 from coplan.errors import ConfigError, ShapeError
+from coplan.types import AgentState
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "tfd_mini"
 COMPACT = coplan.PlanConfig(lattice=LatticeConfig.compact(), refine="none")
@@ -149,3 +151,16 @@ def test_plan_plans_in_an_ego_only_scene(scene, name):
     assert np.isfinite(result.trajectory.states).all()
     assert result.predictions.trajectories.shape[1] == 0
     assert result.solver.fallback_reason is None  # nobody to avoid: no emergency stop, the QP solves
+
+
+def test_route_cut_a_hair_past_a_vertex_plans(scene):
+    # found by tests/fuzz: the lookahead cut left a point 1e-9 m from the previous vertex; FrenetFrame dropped it
+    # and the corridor widths had one entry more than the route's s (ValueError in Route.width_at)
+    alone = ego_only(scene)
+    states = alone.fused.states.copy()
+    states[0, -1, AgentState.Y] += 1e-9
+    nudged = dataclasses.replace(alone, fused=dataclasses.replace(alone.fused, states=states))
+    config = coplan.PlanConfig(lattice=LatticeConfig.compact(), refined_candidates=0, route_lookahead=30.0)
+    route = coplan.route.ego_route(nudged, lookahead=30.0)
+    assert route.left_width.shape == route.right_width.shape == route.s.shape
+    assert np.isfinite(coplan.plan(nudged, config=config).trajectory.states).all()

@@ -16,11 +16,14 @@ import numpy as np
 
 from coplan.errors import ConfigError, ShapeError
 from coplan.planning.config import PlanConfig
-from coplan.types import Scene
+from coplan.types import AgentState, Scene
 from predictors.base import Predictor
 from predictors.named import PREDICTOR_NAMES, load_predictor
 
 DT_TOLERANCE = 1e-6  # [s] Scene.dt / time-grid steps this close to the lattice's step are the same step
+MAX_SPEED = 150.0  # [m/s] (540 km/h) beyond any road user: a faster track is a data error, not traffic
+MIN_LOOKAHEAD, MAX_LOOKAHEAD = 1.0, 5000.0  # [m] the route lengths PlanConfig.route_lookahead may ask for
+MAX_COORDINATE = 1e8  # [m] |x|, |y| beyond any map frame (UTM northings are < 1e7 m)
 
 
 @lru_cache(maxsize=None)
@@ -77,6 +80,23 @@ def check_scene_step(scene: Scene, config: PlanConfig) -> None:
                              f"{i} -> {i + 1} are {steps[i]:.3f} s apart ({bad.size} such steps)")
 
 
+def check_scene_magnitudes(scene: Scene) -> None:
+    """Every valid fused state must be physically possible: |x|, |y| <= ``MAX_COORDINATE`` [m] and
+    speed <= ``MAX_SPEED`` [m/s] (``Scene.validate`` has checked they are finite). A track beyond
+    them is a data error that would overflow the geometry, so it is refused with its agent id."""
+    fused = scene.fused
+    xy = fused.states[..., AgentState.X:AgentState.Y + 1]
+    speed = np.hypot(fused.states[..., AgentState.VX], fused.states[..., AgentState.VY])
+    for what, bad in ((f"a position beyond +-{MAX_COORDINATE:g} m", np.any(np.abs(xy) > MAX_COORDINATE, axis=-1)),
+                      (f"a speed above {MAX_SPEED:g} m/s", speed > MAX_SPEED)):
+        bad &= fused.valid
+        if bad.any():
+            a, t = (int(i) for i in np.argwhere(bad)[0])
+            role = "the ego" if a == scene.ego_index else "agent"
+            raise ShapeError(f"Scene.fused: {role} id {fused.ids[a]!r} has {what} at history step {t} "
+                             f"(x, y = {xy[a, t, 0]:.6g}, {xy[a, t, 1]:.6g} m; speed {speed[a, t]:.6g} m/s)")
+
+
 def check_plan_config(config) -> PlanConfig:
     """``config`` must be a ``PlanConfig`` whose fields pass its own checks (re-run here, so that a
     config changed behind the frozen dataclass's back is refused too)."""
@@ -90,6 +110,11 @@ def check_plan_config(config) -> PlanConfig:
         value = getattr(config, f.name)
         if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(f"PlanConfig.{f.name} must be finite, got {value!r}")
+    lookahead = config.route_lookahead
+    if isinstance(lookahead, bool) or not isinstance(lookahead, (int, float)) \
+            or not MIN_LOOKAHEAD <= lookahead <= MAX_LOOKAHEAD:
+        raise ConfigError(f"PlanConfig.route_lookahead must be a number in [{MIN_LOOKAHEAD:g}, {MAX_LOOKAHEAD:g}] m, "
+                          f"got {lookahead!r}")
     return config
 
 
@@ -112,8 +137,9 @@ def check_plan_arguments(scene, predictor, config, goal_xy, differentiable) -> P
     """Check every argument of ``plan`` (see the module doc); returns the predictor to use (None: default).
 
     Raises:
-        ShapeError: ``scene`` is not a Scene, its ``dt`` or time grid differs from the lattice's
-            step, or ``goal_xy`` is not [2] / [G,2] finite.
+        ShapeError: ``scene`` is not a Scene, is malformed (``Scene.validate``), its ``dt`` or
+            time grid differs from the lattice's step, a track is beyond ``MAX_COORDINATE`` /
+            ``MAX_SPEED``, or ``goal_xy`` is not [2] / [G,2] finite.
         ConfigError: ``config`` is not a valid PlanConfig, ``predictor`` is neither a Predictor nor
             a built-in name, ``differentiable`` is not a bool.
     """
@@ -123,9 +149,11 @@ def check_plan_arguments(scene, predictor, config, goal_xy, differentiable) -> P
     if not isinstance(differentiable, (bool, np.bool_)):
         raise ConfigError(f"differentiable must be True or False, got {differentiable!r}")
     check_scene_step(scene, config)
+    scene.validate()  # finite, consistent arrays (plan's stage 0 runs it too; the checks below need it)
+    check_scene_magnitudes(scene)
     check_goal(goal_xy)
     return resolve_predictor(predictor)
 
 
-__all__ = ["check_plan_arguments", "check_plan_config", "check_goal", "check_scene_step", "predictor_by_name",
-           "resolve_predictor"]
+__all__ = ["MAX_COORDINATE", "MAX_SPEED", "MAX_LOOKAHEAD", "MIN_LOOKAHEAD", "check_plan_arguments", "check_plan_config", "check_goal",
+           "check_scene_magnitudes", "check_scene_step", "predictor_by_name", "resolve_predictor"]

@@ -50,7 +50,8 @@ class CheckpointError(ConfigError):
 
 class CheckpointWarning(CoplanWarning):
     """A checkpoint was loaded without a weights checksum to verify (saved before ``weights_sha256``
-    existed): stamp it with ``python bench/stamp_checkpoint.py CKPT``."""
+    existed): stamp it with ``python bench/stamp_checkpoint.py CKPT``. Also carries what ``torch.load``
+    warned about while reading a file (e.g. an unexpected pickle protocol), naming the file."""
 
 
 def weights_checksum(state_dict: Mapping[str, torch.Tensor]) -> str:
@@ -101,10 +102,14 @@ def read_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
-    try:
-        blob = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # torch raises several types for corrupt or foreign files
-        raise CheckpointError(f"{path}: not a readable Co-MTP checkpoint ({type(exc).__name__}: {exc})") from exc
+    with warnings.catch_warnings(record=True) as torch_warnings:  # e.g. "pickle protocol 88" of a damaged file
+        warnings.simplefilter("always")
+        try:
+            blob = torch.load(path, map_location=map_location, weights_only=True)
+        except Exception as exc:  # torch raises several types for corrupt or foreign files
+            raise CheckpointError(f"{path}: not a readable Co-MTP checkpoint ({type(exc).__name__}: {exc})") from exc
+    for w in torch_warnings:  # the checks below decide; the caller still hears what torch said
+        warnings.warn(f"{path}: torch.load warned: {w.message}", CheckpointWarning, stacklevel=2)
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise CheckpointError(f"{path}: field 'format' is {blob.get('format') if isinstance(blob, dict) else None!r}, "
                               f"expected {FORMAT!r} (not a coplan Co-MTP checkpoint)")
@@ -118,8 +123,9 @@ def read_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
             raise CheckpointError(f"{path}: field {name!r} is missing")
     try:
         config = CoMTPConfig.from_dict(blob["config"])
-    except (ConfigError, TypeError) as exc:
-        raise CheckpointError(f"{path}: field 'config' does not describe a CoMTPConfig of this version: {exc}") from exc
+    except Exception as exc:  # noqa: BLE001 -- untrusted file content: any value may fail CoMTPConfig's checks
+        raise CheckpointError(f"{path}: field 'config' does not describe a CoMTPConfig of this version "
+                              f"({type(exc).__name__}: {exc})") from exc
     if config.fingerprint() != blob["fingerprint"]:
         raise CheckpointError(f"{path}: field 'fingerprint' {blob['fingerprint']} does not match its config "
                               f"({config.fingerprint()}): the file was edited or corrupted")
@@ -155,7 +161,7 @@ def load_model(path: str | Path, *, expect: CoMTPConfig | None = None, map_locat
     ``expect``: refuse a checkpoint whose config differs (the differing fields are named).
     Raises ``CheckpointError`` on everything ``read_checkpoint`` refuses, a config mismatch, or
     weights that do not fit the model built from the config (missing / unexpected / misshapen
-    tensors, or another dtype than the model's: nothing is cast). Warns ``CheckpointWarning``
+    tensors, another dtype than the model's: nothing is cast; NaN or infinite values). Warns ``CheckpointWarning``
     for a file without a weights checksum.
     """
     blob = read_checkpoint(path, map_location=map_location)
@@ -178,6 +184,10 @@ def load_model(path: str | Path, *, expect: CoMTPConfig | None = None, map_locat
         k = retyped[0]
         raise CheckpointError(f"{path}: field 'state_dict' tensor {k!r} is {state[k].dtype} but CoMTPModel has "
                               f"{own[k].dtype} ({len(retyped)} such tensors: {retyped[:5]})")
+    non_finite = sorted(k for k in own if state[k].is_floating_point() and not bool(torch.isfinite(state[k]).all()))
+    if non_finite:
+        raise CheckpointError(f"{path}: field 'state_dict' tensor {non_finite[0]!r} holds NaN or infinite values "
+                              f"({len(non_finite)} such tensors: {non_finite[:5]})")
     model.load_state_dict(state)
     return model.eval(), blob
 

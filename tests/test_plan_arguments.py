@@ -82,6 +82,29 @@ def test_config_of_the_wrong_type_is_refused(scene):
         coplan.plan(scene, config=COMPACT, differentiable="yes")
 
 
+# ---------------------------------------------------------------------------------- impossible tracks, routes
+@pytest.mark.parametrize("column, value, match", [
+    (AgentState.VX, 1e200, r"the ego id '.*' has a speed above 150 m/s at history step 15"),
+    (AgentState.VX, 300.0, r".*has a speed above 150 m/s"),
+    (AgentState.X, 1e300, r".*has a position beyond \+-1e\+08 m"),
+])
+def test_impossible_ego_state_is_refused_with_the_agent(scene, column, value, match):
+    # before: v_x = 1e200 raised OverflowError in coplan.candidates.ego_frenet_state
+    states = scene.fused.states.copy()
+    states[scene.ego_index, -1, column] = value
+    bad = dataclasses.replace(scene, fused=dataclasses.replace(scene.fused, states=states))
+    with pytest.raises(ShapeError, match=r"Scene.fused: " + match):
+        coplan.plan(bad, config=COMPACT)
+
+
+@pytest.mark.parametrize("lookahead", [0.0, -5.0, 1e30, float("nan"), float("inf")])
+def test_route_lookahead_outside_its_range_is_refused(scene, lookahead):
+    # before: 1e30 asked numpy for an array beyond its maximum size (ValueError), NaN was not checked at all
+    with pytest.raises(ConfigError, match=r"PlanConfig.route_(lookahead must be a number in \[1, 5000\] m|"
+                                          r"lookahead must be finite)"):
+        coplan.plan(scene, config=dataclasses.replace(COMPACT, route_lookahead=lookahead))
+
+
 # ---------------------------------------------------------------------------------- goals
 @pytest.mark.parametrize("goal, match", [
     (np.zeros(3), r"got shape \(3,\)"),
@@ -89,10 +112,11 @@ def test_config_of_the_wrong_type_is_refused(scene):
     (np.zeros((0, 2)), r"got shape \(0, 2\)"),
     (np.array([np.nan, 0.0]), r"\[nan, 0.0\]"),
     (np.array([1e3, np.inf]), r"inf"),
+    (np.array([4.26e5, 1e200]), r"within \+-1e\+08 m"),
     ("north", r"got str 'north'"),
 ])
 def test_bad_goal_is_refused_with_its_shape(scene, goal, match):
-    with pytest.raises(ShapeError, match=r"goal_xy must be 2 finite numbers \[m\].*" + match):
+    with pytest.raises(ShapeError, match=r"goal_xy must (be 2 finite numbers \[m\]|lie).*" + match):
         coplan.plan(scene, config=COMPACT, goal_xy=goal)
 
 

@@ -93,7 +93,7 @@ def check_scene_magnitudes(scene: Scene) -> None:
         if bad.any():
             a, t = (int(i) for i in np.argwhere(bad)[0])
             role = "the ego" if a == scene.ego_index else "agent"
-            raise ShapeError(f"Scene.fused: {role} id {fused.ids[a]!r} has {what} at history step {t} "
+            raise ShapeError(f"Scene.fused: {role} id {str(fused.ids[a])!r} has {what} at history step {t} "
                              f"(x, y = {xy[a, t, 0]:.6g}, {xy[a, t, 1]:.6g} m; speed {speed[a, t]:.6g} m/s)")
 
 
@@ -119,7 +119,7 @@ def check_plan_config(config) -> PlanConfig:
 
 
 def check_goal(goal_xy) -> None:
-    """``goal_xy``: None, [2] or [G,2] finite numbers [m] (the route's goal points)."""
+    """``goal_xy``: None, [2] or [G,2] finite numbers [m] within ``MAX_COORDINATE`` (the route's goal points)."""
     if goal_xy is None:
         return
     try:
@@ -131,6 +131,9 @@ def check_goal(goal_xy) -> None:
             or not np.all(np.isfinite(goal)):
         raise ShapeError(f"goal_xy must be 2 finite numbers [m] (or [G,2] for a set of goals), got shape "
                          f"{goal.shape}: {np.ravel(goal)[:6].tolist()}")
+    if np.any(np.abs(goal) > MAX_COORDINATE):
+        raise ShapeError(f"goal_xy must lie within +-{MAX_COORDINATE:g} m (a map frame), got "
+                         f"{np.ravel(goal)[:6].tolist()}")
 
 
 def check_plan_arguments(scene, predictor, config, goal_xy, differentiable) -> Predictor | None:

@@ -20,7 +20,8 @@ from coplan.types import AgentState, Scene
 from predictors.base import Predictor
 from predictors.named import PREDICTOR_NAMES, load_predictor
 
-DT_TOLERANCE = 1e-6  # [s] Scene.dt / time-grid steps this close to the lattice's step are the same step
+DT_TOLERANCE = 1e-6  # [s] a Scene.dt this close to the lattice's step is the same step
+GRID_TOLERANCE = 1e-3  # [s] the same for time-grid steps (epoch timestamps ~1.6e9 s carry ~2e-7 s of rounding)
 MAX_SPEED = 150.0  # [m/s] (540 km/h) beyond any road user: a faster track is a data error, not traffic
 MIN_LOOKAHEAD, MAX_LOOKAHEAD = 1.0, 5000.0  # [m] the route lengths PlanConfig.route_lookahead may ask for
 MAX_COORDINATE = 1e8  # [m] |x|, |y| beyond any map frame (UTM northings are < 1e7 m)
@@ -73,7 +74,7 @@ def check_scene_step(scene: Scene, config: PlanConfig) -> None:
     stamps = np.asarray(scene.fused.timestamps, dtype=np.float64)
     if stamps.size > 1:
         steps = np.diff(stamps)
-        bad = np.flatnonzero(~(np.abs(steps - step) <= 1e3 * DT_TOLERANCE))
+        bad = np.flatnonzero(~(np.abs(steps - step) <= GRID_TOLERANCE))
         if bad.size:
             i = int(bad[0])
             raise ShapeError(f"Scene.fused.timestamps must step by Scene.dt = {float(dt):g} s, but history steps "

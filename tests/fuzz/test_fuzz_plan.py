@@ -325,16 +325,19 @@ def _check_plan(case, comtp_random):
                         ("total", result.total), ("candidates", result.candidates.states),
                         ("predictions", result.predictions.trajectories)):
         assert np.isfinite(array).all(), f"NaN/inf in PlanResult.{name}"
-    if config.refine == "osqp" and result.solver.converged and result.solver.solver == "osqp":
+    if config.refine == "osqp" and result.solver.converged and result.solver.solver == "osqp" \
+            and config.deadline_ms is None:  # a deadline makes the prediction stage depend on the clock
         # the warm, cached refiner's plan must be the one a refiner that never saw another problem gives
         key = ("osqp", config.refine_config)
         stages._REFINERS.pop(key, None)
         fresh_value, fresh_error, _ = _call(lambda: coplan.plan(scene, predictor, config, goal_xy=goal))
         assert fresh_error is None, fresh_error
+        assert fresh_value.chosen_index == result.chosen_index  # the same candidate: only the refiner's state differs
         # both polished (exact active-set solutions, residual ~1e-10): the same plan; otherwise OSQP's tolerances
         # (eps 1e-4, relative to the data's scale) leave a few cm: a stale solution of another problem is metres off
         exact = max(result.solver.residual, fresh_value.solver.residual) < 1e-6
         tol = 1e-3 if exact else 0.5
+        OUTCOMES["plan", "compared with a fresh refiner (polished)" if exact else "compared with a fresh refiner"] += 1
         np.testing.assert_allclose(result.trajectory.xy, fresh_value.trajectory.xy, atol=tol,
                                    err_msg="a warm refiner's plan differs from a fresh one's: stale solution?")
 

@@ -270,7 +270,8 @@ def plan_cases(draw, scene):
         col = draw(st.sampled_from([AgentState.X, AgentState.Y, AgentState.HEADING, AgentState.VX, AgentState.VY]))
         step = draw(st.sampled_from([-1, -1, -2, 0]))
         delta = draw(EXTREME if wrong == "state" else SMALL)
-        states[r, step, col] = delta if col == AgentState.HEADING else states[r, step, col] + delta
+        with np.errstate(invalid="ignore", over="ignore"):  # inf + -inf: the NaN is the point
+            states[r, step, col] = delta if col == AgentState.HEADING else states[r, step, col] + delta
         what.append(f"row {r} step {step} {AgentState(col).name} {'=' if col == AgentState.HEADING else '+='} {delta!r}")
     if wrong == "validity":
         r = draw(st.integers(0, len(keep) - 1))

@@ -4,6 +4,7 @@
     import coplan
     result = coplan.plan(scene)                       # constant-velocity predictor, OSQP refinement
     result = coplan.plan(scene, predictor=my_predictor, config=coplan.PlanConfig(refine="casadi"))
+    result = coplan.plan(scene, predictor="comtp")     # a built-in predictor by name ("cv", "comtp")
     result = coplan.plan(scene, config=coplan.PlanConfig(lattice=LatticeConfig.compact()))   # ~32 candidates
     result.trajectory          # Trajectory [25,6] the refined plan (PlanState columns)
     result.predictions         # Prediction [C,A,K,25,2]: the others' futures under each candidate

@@ -6,9 +6,11 @@ from typing import TYPE_CHECKING, Literal, overload
 
 import numpy as np
 
+from coplan.errors import ConfigError
 from coplan.planning.config import PlanConfig
 from coplan.planning.stages import (assemble_result, check_drivable, refine_problem, refiner_for, run_stages,
                                     skip_reason)
+from coplan.planning.validate import check_plan_arguments
 from coplan.types import PlanResult, Scene
 from predictors.base import Predictor
 
@@ -34,8 +36,9 @@ def plan(scene: Scene, predictor: Predictor | None = None, config: PlanConfig = 
 
     Args:
         scene: the current scene (global frame), e.g. a ``Sample.scene`` or a simulator step.
-        predictor: any ``predictors.base.Predictor``; default constant velocity (6 modes).
-        config: ``PlanConfig``.
+        predictor: any ``predictors.base.Predictor``, or the name of a built-in one
+            (``predictors.named.PREDICTOR_NAMES``: "cv", "comtp"); default constant velocity (6 modes).
+        config: ``PlanConfig``; ``Scene.dt`` must equal its ``lattice.dt`` [s].
         goal_xy: [2] a point [m] to route towards, or [G,2] a set of goal points (the route
             takes the one it reaches at least cost; ``coplan.route.ego_route``): it chooses the
             branch at forks and the lane changes; a goal off the lane graph is projected to the
@@ -55,8 +58,16 @@ def plan(scene: Scene, predictor: Predictor | None = None, config: PlanConfig = 
         (``solver.fallback_reason`` says so). ``result.safety`` holds what the safety layer did.
     Raises:
         RouteError: the ego is off the map or has no route.
-        ShapeError: a malformed scene or NaN predictions.
+        ShapeError: a malformed scene (a ``Scene.dt`` or time grid other than the lattice's
+            step), a goal that is not [2] / [G,2] finite, or NaN predictions.
+        ConfigError: a config that is not a valid ``PlanConfig`` (e.g. ``deadline_ms`` NaN, inf
+            or <= 0), an unknown predictor name (the message lists the built-in ones).
+    Arguments are checked before any work (``coplan.planning.validate``).
     """
+    predictor = check_plan_arguments(scene, predictor, config, goal_xy, differentiable)
+    if previous is not None and not isinstance(previous, PlanResult):
+        raise ConfigError(f"plan: previous must be the PlanResult of the previous call or None, got "
+                          f"{type(previous).__name__}")
     if differentiable:
         from coplan.planning.differentiable import plan_differentiable
 

@@ -283,18 +283,18 @@ def speed(args) -> dict:
             times.append(time.perf_counter() - t)
         return 1000 * np.asarray(times[1:])  # the first call warms up
 
-    shared_ms = timed(lambda: predictor.encode_shared(sample.scene))
-    shared = predictor.encode_shared(sample.scene)
-    out["encode_shared"] = {"p50_ms": float(np.median(shared_ms)), "p95_ms": float(np.percentile(shared_ms, 95))}
-    print(f"  shared part (graph, encoders, candidate-independent fusion), once per scene: "
-          f"p50 {np.median(shared_ms):.1f} ms")
-    # The planner's path: the draft of every candidate (no refinement CNN), then the 3 best in full.
     # A fresh Scene object per call, so the predictor's last-scene encoding is not reused.
     import dataclasses as _dc
 
     def fresh():
         return _dc.replace(sample.scene)
 
+    shared_ms = timed(lambda: predictor.encode_shared(fresh()))
+    shared = predictor.encode_shared(sample.scene)
+    out["encode_shared"] = {"p50_ms": float(np.median(shared_ms)), "p95_ms": float(np.percentile(shared_ms, 95))}
+    print(f"  shared part (graph, encoders, candidate-independent fusion), once per scene: "
+          f"p50 {np.median(shared_ms):.1f} ms")
+    # The planner's path: the draft of every candidate (no refinement CNN), then the 3 best in full.
     decode_draft = {}
     for kind in ("draft", "full"):
         for c in (1, 8, 32, 64, 127, 241):

@@ -13,7 +13,8 @@ data), ``coplan.plan`` runs with the shipped Co-MTP (``predictors.load_pretraine
 Printed per way: the share of scenes whose chosen candidate equals the reference's (with its Wilson 95 %
 interval), the regret (the reference's total score of the reference choice minus its total score of
 this way's choice: 0 when they agree, > 0 when the cheaper way chose a candidate the full prediction
-scores lower), its mean and p95, and the p50 / p95 of the whole plan() call [ms]. One torch thread.
+scores lower; undefined, and counted, when one of the two chose a creep candidate the other's set lacks),
+its mean and p95, and the p50 / p95 of the whole plan() call [ms]. One torch thread.
 """
 from __future__ import annotations
 
@@ -94,21 +95,29 @@ def main() -> None:
             skipped += 1
             continue
         ref = results["full"]
+        ref_states = ref.candidates.states
         for w, r in results.items():
-            chosen[w].append(r.chosen_index == ref.chosen_index)
-            regret[w].append(float(ref.total[ref.chosen_index] - ref.total[r.chosen_index]))
+            mine = r.candidates.states[r.chosen_index]
+            chosen[w].append(np.allclose(mine, ref_states[ref.chosen_index]))
+            # A way can add a creep candidate (coplan.planning.creep) the reference does not have: its regret
+            # is not defined on the reference's scores.
+            same_slot = r.chosen_index < len(ref.total) and np.allclose(mine, ref_states[r.chosen_index])
+            regret[w].append(float(ref.total[ref.chosen_index] - ref.total[r.chosen_index]) if same_slot else np.nan)
     n = len(chosen["full"])
     print(f"{n} scenes planned ({skipped} without a route); candidates per scene: "
           f"{ref.candidates.states.shape[0]} (last scene)\n")
-    print("| way | same choice as full | 95 % CI | regret mean | regret p95 | plan p50 [ms] | plan p95 [ms] |")
-    print("|---|---|---|---|---|---|---|")
+    print("| way | same choice as full | 95 % CI | regret mean | regret p95 | regret undefined (a creep) "
+          "| plan p50 [ms] | plan p95 [ms] |")
+    print("|---|---|---|---|---|---|---|---|")
     for w in ways:
         k = int(np.sum(chosen[w]))
         lo, hi = wilson(k, n)
         reg = np.asarray(regret[w])
+        undefined = int(np.isnan(reg).sum())
+        reg = reg[~np.isnan(reg)]
         ms = 1000 * np.asarray(times[w])
         print(f"| {w} | {k / n:.3f} ({k}/{n}) | {lo:.3f}-{hi:.3f} | {reg.mean():.4f} | {np.percentile(reg, 95):.4f} "
-              f"| {np.median(ms):.1f} | {np.percentile(ms, 95):.1f} |")
+              f"| {undefined} | {np.median(ms):.1f} | {np.percentile(ms, 95):.1f} |")
 
 
 if __name__ == "__main__":

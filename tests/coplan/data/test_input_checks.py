@@ -184,7 +184,7 @@ def test_a_stray_timestamp_0_in_a_tracks_first_row_is_a_data_format_error(root):
     with pytest.raises(DataFormatError, match=rf"10001\.csv, line {line}, field 'timestamp'.*span"):
         ds.load("10001", "train")
     fragment = ds.load("10001", "train", validate=False)  # the sample builder bounds the span itself
-    with pytest.raises(DataFormatError, match=rf"10001\.csv, line \d+, field 'timestamp'.*at most 20 s"):
+    with pytest.raises(DataFormatError, match=r"10001\.csv, line \d+, field 'timestamp'.*at most 20 s"):
         build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id)))
 
 

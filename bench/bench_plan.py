@@ -99,7 +99,7 @@ def comtp_predictor():
 def run_config(scene, predictor, config, calls: int, cold: bool = False) -> dict:
     """Timed plan() calls; ``cold``: forget the QP warm start before each call (as a new scene would)."""
     import coplan
-    from coplan.planning.stages import refiner_for
+    from coplan.api.stages import refiner_for
 
     coplan.plan(scene, predictor, config)  # warm-up: OSQP workspace, CasADi NLP, torch kernels
     wall, cpu, stages, iters, fallbacks, count = [], [], {k: [] for k in STAGES}, [], 0, 0
@@ -123,7 +123,7 @@ def run_config(scene, predictor, config, calls: int, cold: bool = False) -> dict
 def differentiable_timing(scene, config, calls: int) -> dict:
     import torch
 
-    from coplan.planning.differentiable import plan_differentiable
+    from coplan.api.differentiable import plan_differentiable
 
     g = torch.as_tensor(np.random.default_rng(0).normal(size=(25, 2)))
     plan_differentiable(scene, config=config)
@@ -170,7 +170,7 @@ def main() -> None:
 
     import coplan
     from coplan.candidates import LatticeConfig
-    from coplan.planning import CreepConfig, SafetyConfig
+    from coplan.api import CreepConfig, SafetyConfig
     from planners.scoring import ScoringConfig
     from predictors.baselines import ConstantVelocity
 

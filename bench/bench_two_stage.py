@@ -99,7 +99,7 @@ def main() -> None:
         for w, r in results.items():
             mine = r.candidates.states[r.chosen_index]
             chosen[w].append(np.allclose(mine, ref_states[ref.chosen_index]))
-            # A way can add a creep candidate (coplan.planning.creep) the reference does not have: its regret
+            # A way can add a creep candidate (coplan.api.creep) the reference does not have: its regret
             # is not defined on the reference's scores.
             same_slot = r.chosen_index < len(ref.total) and np.allclose(mine, ref_states[r.chosen_index])
             regret[w].append(float(ref.total[ref.chosen_index] - ref.total[r.chosen_index]) if same_slot else np.nan)

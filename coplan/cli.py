@@ -331,8 +331,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from coplan.demo import run_demo
-    from coplan.planning.report import format_score_table, scene_truth_metrics
+    from coplan.api.demo import run_demo
+    from coplan.api.report import format_score_table, scene_truth_metrics
     from predictors.named import predictor_label
     from coplan.resources import demo_manifest
     from coplan.types import Tag
@@ -402,8 +402,8 @@ def _cmd_benchmark_closed_loop(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from coplan.benchmark import markdown_tables, per_row_timings, run_closed_loop_benchmark, update_readme
-    from coplan.planning import PlanConfig
+    from coplan.api.benchmark import markdown_tables, per_row_timings, run_closed_loop_benchmark, update_readme
+    from coplan.api import PlanConfig
     from coplan.sim.closed_loop import ClosedLoopConfig
 
     if args.from_json:

@@ -616,7 +616,7 @@ class SolverInfo:
 
 @dataclass(frozen=True)
 class PredictionInfo:
-    """How ``coplan.plan`` predicted the others under its C candidates (``coplan.planning.prediction``).
+    """How ``coplan.plan`` predicted the others under its C candidates (``coplan.api.prediction``).
 
     Fields:
         conditioned  [C] bool: the predictor was conditioned on the candidate (False: the row is the
@@ -635,7 +635,7 @@ class PredictionInfo:
 @dataclass(frozen=True)
 class SafetyInfo:
     """What the safety layer, the creep and the hysteresis of ``coplan.plan`` did (``planners.safety``,
-    ``coplan.planning.creep``).
+    ``coplan.api.creep``).
 
     Fields:
         envelope_gated   [C] bool: the kinematic envelope gated the candidate

@@ -10,7 +10,7 @@
   sensor and V2X models and the data path (``coplan.sim.online.scene_from_truth``), with
   or without the infrastructure;
 * ``true_future``: the others' ground-truth futures at the planner's 5 Hz steps, to score a
-  plan against what really happened (``coplan.planning.report.truth_metrics``);
+  plan against what really happened (``coplan.api.report.truth_metrics``);
 * ``dataset_root`` / ``fragment_samples``: a simulated TFD dataset (``--data`` or a fresh one)
   and the samples of each of its fragments.
 
@@ -285,7 +285,7 @@ class Comparison:
     focus_status: str  # "hidden" / "seen" / "absent": the focus agent in the V2X scene now
     scenes: dict  # "V2X" / "vehicle-only" -> Scene
     results: dict  # -> PlanResult
-    metrics: dict  # -> coplan.planning.report.truth_metrics dict
+    metrics: dict  # -> coplan.api.report.truth_metrics dict
     focus_distance: dict  # -> [m] smallest true distance of the plan to the focus agent
 
 
@@ -294,7 +294,7 @@ def compare_v2x(run: Run, context, frames, predictor, config, goal_xy, focus: st
     """Plan each frame with V2X and vehicle-only (``coplan.data.intentions.vehicle_only`` of the
     same sensed scene) and score both plans against the run's ground truth."""
     import coplan
-    from coplan.planning.report import truth_metrics
+    from coplan.api.report import truth_metrics
     from coplan.data.intentions import vehicle_only
     from coplan.viz import hidden_from_vehicle
 

@@ -5,7 +5,7 @@ candidates, ``coplan.plan`` -> ``PlanResult.predictions`` [C,A,K,F,2]). On one s
 bundled ``coplan demo`` scene by default) this script takes two candidates of the lattice,
 a *yielding* one (the shortest path among the kinematically feasible ones) and a *going*
 one (the longest such path), and measures, per predicted agent, how far its predicted modes move
-between the two (``coplan.planning.report.prediction_shift``: mean and max over modes and steps of the
+between the two (``coplan.api.report.prediction_shift``: mean and max over modes and steps of the
 displacement of mode k, and the shift of the probability-weighted mean endpoint). It also
 measures the spread of the most affected agent's predicted endpoint over *all* candidates.
 
@@ -42,7 +42,7 @@ def pick_candidates(result, candidates) -> tuple[int, int]:
 
 def main(argv=None) -> int:
     import coplan
-    from coplan.planning.report import prediction_shift
+    from coplan.api.report import prediction_shift
     from coplan.candidates import generate_candidates
     from coplan.geometry import hold_last_valid
     from coplan.route import ego_route

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 import coplan
-from coplan.planning.differentiable import plan_differentiable
+from coplan.api.differentiable import plan_differentiable
 from coplan.candidates import LatticeConfig
 from coplan.errors import CoplanError
 from planners.refine.problem import CostWeight

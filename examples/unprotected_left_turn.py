@@ -10,7 +10,7 @@ the same sensor draws (``examples/_common.scene_at``): with V2X (the vehicle's v
 with the infrastructure's tracks, plus the infrastructure's intentions) and vehicle-only
 (``coplan.data.intentions.vehicle_only``: everything the infrastructure contributed removed),
 plans both, and scores each plan against what the others really did next (SUMO's ground
-truth: ``coplan.planning.report.truth_metrics``). It prints one row per instant and plan and draws the
+truth: ``coplan.api.report.truth_metrics``). It prints one row per instant and plan and draws the
 instant where the hidden car is nearest: (a) what each sensor sees, (b) the V2X plan,
 (c) the vehicle-only plan, with the hidden car's true future.
 

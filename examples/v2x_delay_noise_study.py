@@ -8,7 +8,7 @@ and the infrastructure's intentions are the ones made ``delay`` seconds earlier,
 same way (``predictors.data.SampleSet(link=...)``). The ego plans at the same instant of each
 scene (raw frame 45, 4.5 s into the fragment) and each plan is scored against what every
 other road user really did next: the cooperative view of the fragment, the simulator's
-ground truth of everyone either sensor saw (``coplan.planning.report.truth_metrics``): closest approach,
+ground truth of everyone either sensor saw (``coplan.api.report.truth_metrics``): closest approach,
 collisions (oriented boxes), nuPlan time to collision, progress.
 
     python examples/v2x_delay_noise_study.py                  # shipped Co-MTP checkpoint
@@ -79,7 +79,7 @@ def cooperative_truth(fragment, frame: int, steps: int = 25, stride: int = 2):
 
 def main(argv=None) -> int:
     import coplan
-    from coplan.planning.report import truth_metrics
+    from coplan.api.report import truth_metrics
     from coplan.candidates import LatticeConfig
     from coplan.data import TFDDataset
     from coplan.data.v2x import V2XLinkConfig

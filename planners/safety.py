@@ -36,7 +36,7 @@ Three parts, each with its own switch:
   route crosses another lane, or another lane merges into it, within ``occlusion_range`` ahead
   (``conflict_lanes``), the approach of that lane is sighted from the ego's sensor through the
   boxes of what the vehicle sees now (``scene.vehicle``: a parked truck hides what is behind it;
-  a ``Sight``: ``coplan.planning.VehicleSight``, the 2.5-D test of ``coplan.sim.sensors.visible_fraction``
+  a ``Sight``: ``coplan.api.VehicleSight``, the 2.5-D test of ``coplan.sim.sensors.visible_fraction``
   with ``PlanConfig.sensor``'s range, mount height and visible fraction; it is passed in, as
   ``planners`` does not import ``coplan.sim``). From the first point the ego cannot see, a train of
   phantom cars drives towards the conflict at ``phantom_speed``, ``phantom_spacing`` metres apart
@@ -45,7 +45,7 @@ Three parts, each with its own switch:
   whole plan is gated, whether or not its braking response could still stop: a phantom never goes
   away while the view stays blocked, so a plan that keeps its options against it would end in a
   hard brake at the zone; instead the ego slows early, stops short of the zone and creeps to where
-  it sees (``coplan.planning.creep``). **Coverage
+  it sees (``coplan.api.creep``). **Coverage
   assumption**: when the scene holds fresh infrastructure data (an infrastructure track valid
   within ``infrastructure_max_age`` of now, and a V2X delay no larger), the roadside unit (pole-
   mounted at the junction, coplan.sim's: 6 m up, 120 m range) is taken to see every conflict zone
@@ -89,7 +89,7 @@ PHANTOM_SIZE = (4.6, 1.85, 1.5)  # [m] length, width, height of a phantom car
 
 # What the ego's sensor sees: (observer_xy [2], target_corners [N,4,2], target_heights [N] [m],
 # occluder_corners [M,4,2], occluder_heights [M] [m]) -> [N] bool, True where the target is seen
-# (in range and not hidden by the occluders). ``coplan.planning.VehicleSight`` is the planner's.
+# (in range and not hidden by the occluders). ``coplan.api.VehicleSight`` is the planner's.
 Sight = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 _REAR_END = (CollisionType.ACTIVE_FRONT, CollisionType.STOPPED_TRACK)
 
@@ -152,7 +152,7 @@ class SafetyConfig:
     infrastructure_max_age: [s] infrastructure data this fresh clears the zones (coverage assumption)
 
     What the ego's sensor sees is not a field here: the occlusion check is given a ``Sight``
-    (``coplan.planning`` passes ``VehicleSight(PlanConfig.sensor)``).
+    (``coplan.api`` passes ``VehicleSight(PlanConfig.sensor)``).
     """
 
     envelope: bool = True
@@ -513,7 +513,7 @@ def occluded_zones(scene: Scene, route: Route, config: SafetyConfig, horizon: fl
     """
     if not callable(sight):
         raise ConfigError(f"occluded_zones needs a sight function (planners.safety.Sight, e.g. "
-                          f"coplan.planning.VehicleSight()), got {type(sight).__name__}")
+                          f"coplan.api.VehicleSight()), got {type(sight).__name__}")
     lanes = conflict_lanes(scene, route, config)
     if not lanes:
         return []

@@ -286,7 +286,7 @@ def test_refined_plans_stay_near_their_candidates_heading_in_a_closed_loop_turn(
     from coplan.sim.closed_loop import ClosedLoopConfig, EgoDriver, Scenario, run_episode
     from coplan.sim.traffic import DemandConfig, EgoSpec
     from coplan.data.v2x import V2XLinkConfig
-    from coplan.planning.stages import reset_refiners
+    from coplan.api.stages import reset_refiners
 
     cfg = coplan.PlanConfig()
     # a fresh episode starts from fresh planner state (issue 14): otherwise the QP's workspace is whatever

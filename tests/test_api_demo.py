@@ -1,10 +1,10 @@
 """The demo/example helpers: predictor by name (predictors.named), the score table, truth metrics and
-prediction shift (coplan.planning.report)."""
+prediction shift (coplan.api.report)."""
 import numpy as np
 import pytest
 
 import coplan
-from coplan.planning.report import (format_score_table, prediction_shift, scene_truth_metrics, score_table_rows,
+from coplan.api.report import (format_score_table, prediction_shift, scene_truth_metrics, score_table_rows,
                                     truth_metrics)
 from predictors.named import load_predictor, predictor_label
 from coplan.errors import ConfigError

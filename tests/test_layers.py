@@ -4,8 +4,9 @@ Layers, each importing only from lower ones (and layer 3's groups never from one
   1. the core: coplan.types, geometry, config, errors, candidates, route
   2. coplan.data
   3. coplan.sim | predictors | planners
-  4. coplan.api and coplan.planning (the public face: the only place the three groups meet)
-  5. the CLI and the commands it runs (coplan.cli, coplan.demo, coplan.benchmark), bench/, examples/
+  4. coplan.api (the public face, with the demo and the closed-loop benchmark: the only place the three
+     groups meet)
+  5. the CLI (coplan.cli), bench/, examples/
 Every import counts, at module level or inside a function (a lazy import is a dependency too);
 only imports under ``if TYPE_CHECKING:`` are left out.
 """
@@ -19,8 +20,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("coplan", "predictors", "planners")
 CORE = {"coplan.types", "coplan.geometry", "coplan.config", "coplan.errors", "coplan.candidates", "coplan.route"}
-FACE = ("coplan.api", "coplan.planning")
-COMMANDS = ("coplan.cli", "coplan.__main__", "coplan.demo", "coplan.benchmark")
+FACE = ("coplan.api",)
+COMMANDS = ("coplan.cli", "coplan.__main__")
 
 
 def _modules() -> dict[str, Path]:

@@ -1,4 +1,4 @@
-"""Stage 3 of coplan.plan (coplan.planning.prediction): drafts, two-stage scoring and the deadline."""
+"""Stage 3 of coplan.plan (coplan.api.prediction): drafts, two-stage scoring and the deadline."""
 import time
 from pathlib import Path
 
@@ -8,7 +8,7 @@ import pytest
 import coplan
 from coplan.candidates import generate_candidates
 from coplan.data import TFDDataset, build_samples, segment_map
-from coplan.planning.prediction import LatencyModel, default_predictor
+from coplan.api.prediction import LatencyModel, default_predictor
 from coplan.route import ego_route
 from coplan.types import Prediction
 from predictors.base import DraftPredictor

@@ -1,4 +1,4 @@
-"""coplan.benchmark: the closed-loop rows, fresh state per episode, confidence intervals, the tables, the CLI."""
+"""coplan.api.benchmark: the closed-loop rows, fresh state per episode, confidence intervals, the tables, the CLI."""
 from __future__ import annotations
 
 import dataclasses
@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coplan.benchmark import (CLOSED_LOOP_ROWS, README_BEGIN, README_END, TIMING_KEY, Unconditioned,
+from coplan.api.benchmark import (CLOSED_LOOP_ROWS, README_BEGIN, README_END, TIMING_KEY, Unconditioned,
                               closed_loop_planner, deterministic_record, markdown_tables, plan_config_for,
                               run_closed_loop_benchmark, update_readme)
 from coplan.data import TFDDataset, build_samples, segment_map
 from coplan.errors import ConfigError
-from coplan.planning import PlanConfig
+from coplan.api import PlanConfig
 from planners.closed_loop_metrics import CI_COLUMNS
 from predictors.baselines import ConstantVelocity
 from predictors.oracle import GroundTruthFuture

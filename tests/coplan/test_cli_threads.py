@@ -90,7 +90,7 @@ def test_demo_runs_with_the_threads_asked(clean_threads, tmp_path):
 
 
 def test_closed_loop_benchmark_passes_threads_to_its_workers(clean_threads, tmp_path, monkeypatch):
-    import coplan.benchmark
+    import coplan.api.benchmark
 
     seen = {}
 
@@ -107,7 +107,7 @@ def test_closed_loop_benchmark_passes_threads_to_its_workers(clean_threads, tmp_
         seen.update(kwargs)
         return Fake()
 
-    monkeypatch.setattr(coplan.benchmark, "run_closed_loop_benchmark", fake)
+    monkeypatch.setattr(coplan.api.benchmark, "run_closed_loop_benchmark", fake)
     assert main(["benchmark", "closed-loop", "--scenarios", "1", "--threads", "2", "--out", str(tmp_path)]) == 0
     assert seen["torch_threads"] == 2 and torch.get_num_threads() == 2
 

@@ -306,7 +306,7 @@ def plan_cases(draw, scene):
 
 
 def _check_plan(case, comtp_random):
-    from coplan.planning import stages
+    from coplan.api import stages
 
     scene, predictor_key, config_kwargs, goal, differentiable = case
     predictor = {"default": None, "comtp_random": comtp_random}.get(predictor_key, predictor_key)

@@ -9,8 +9,8 @@ import pytest
 
 import coplan
 from coplan.candidates import CandidateKind
-from coplan.planning.config import CreepConfig
-from coplan.planning.stages import check_drivable, run_stages
+from coplan.api.config import CreepConfig
+from coplan.api.stages import check_drivable, run_stages
 from coplan.types import PlanState, SolverInfo, Trajectory
 from planners.metrics import drivable_area_compliance
 from planners.scoring import Metric
@@ -105,7 +105,7 @@ def test_a_refined_plan_leaving_the_drivable_area_is_rejected(roads):
 
 
 def test_a_chosen_candidate_leaving_the_map_is_replaced_before_refinement(roads):
-    from coplan.planning.stages import confirm_on_map
+    from coplan.api.stages import confirm_on_map
 
     scene = roads.make_scene(roads.Agent.constant("ego", (0.0, 0.0), 0.0, 8.0))
     config = coplan.PlanConfig(refine="none")
@@ -169,7 +169,7 @@ def test_hysteresis_keeps_the_previous_choice_unless_another_is_clearly_better(r
 
 
 def test_the_closed_loop_planner_holds_the_previous_result_of_its_episode(roads):
-    from coplan.benchmark import ClosedLoopPlanFn
+    from coplan.api.benchmark import ClosedLoopPlanFn
 
     scene = roads.make_scene(roads.Agent.constant("ego", (0.0, 0.0), 0.0, 8.0))
     fn = ClosedLoopPlanFn(None, coplan.PlanConfig(refine="none"))
@@ -208,7 +208,7 @@ def test_plan_differentiable_runs_with_the_safety_layer(roads):
 
 def test_plan_differentiable_creeps_with_a_torch_predictor(roads):
     torch = pytest.importorskip("torch")
-    from coplan.planning.differentiable import TorchPrediction, plan_differentiable
+    from coplan.api.differentiable import TorchPrediction, plan_differentiable
 
     cv = ConstantVelocity(num_modes=3)
 

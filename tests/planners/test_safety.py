@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import coplan
-from coplan.planning import VehicleSight
+from coplan.api import VehicleSight
 from coplan.candidates import CandidateKind, generate_candidates
 from coplan.errors import ConfigError, ShapeError
 from coplan.route import ego_route

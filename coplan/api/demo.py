@@ -4,7 +4,7 @@ from __future__ import annotations
 import time
 from typing import Callable
 
-from coplan.planning import PlanConfig, plan
+from coplan.api import PlanConfig, plan
 from coplan.resources import demo_scene
 from predictors.named import load_predictor
 

@@ -18,7 +18,7 @@ safety setting asked for (``safety``: "on" is the shipped planner with its safet
 given). Row e (SUMO drives) has no planner and runs once (safety "-").
 
 **Reproducible.** Every episode starts from fresh planner state: the process's refiners are
-dropped (``coplan.planning.reset_refiners``: OSQP keeps its workspace, adapted step size and warm
+dropped (``coplan.api.reset_refiners``: OSQP keeps its workspace, adapted step size and warm
 start across calls, which made an episode depend on the episodes run before it in the same
 worker), the driver and its planner function are built anew and a Co-MTP predictor is a fresh
 copy of the loaded one (its last-scene encoding cache), and no ``deadline_ms`` is allowed (a
@@ -50,7 +50,7 @@ from tqdm import tqdm
 
 from coplan.data.v2x import V2XLinkConfig
 from coplan.errors import ConfigError, CoplanError, ShapeError
-from coplan.planning import PlanConfig, default_predictor, plan, reset_refiners
+from coplan.api import PlanConfig, default_predictor, plan, reset_refiners
 from coplan.sim.closed_loop import (CATEGORIES, ClosedLoopConfig, EgoDriver, make_scenarios, network_files,
                                     online_context, run_episode)
 from coplan.types import AgentState, Prediction, Scene, Trajectory

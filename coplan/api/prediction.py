@@ -31,9 +31,9 @@ import numpy as np
 
 from coplan.candidates import CandidateSet
 from coplan.errors import ShapeError
-from coplan.planning.config import PlanConfig
+from coplan.api.config import PlanConfig
 from coplan.route import Route
-from coplan.planning.sight import VehicleSight
+from coplan.api.sight import VehicleSight
 from coplan.types import Prediction, PredictionInfo, Scene, Trajectory
 from planners.safety import SafetyGates
 from planners.scoring import ScoreTable, candidate_safety, score_candidates

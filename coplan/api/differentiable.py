@@ -25,8 +25,8 @@ import numpy as np
 import torch
 
 from coplan.errors import ConfigError, ShapeError
-from coplan.planning.config import PlanConfig
-from coplan.planning.stages import assemble_result, refine_problem, refiner_for, run_stages, skip_reason
+from coplan.api.config import PlanConfig
+from coplan.api.stages import assemble_result, refine_problem, refiner_for, run_stages, skip_reason
 from coplan.types import PlanResult, Prediction, Scene, SolverInfo, Trajectory
 from planners.differentiable import frenet_to_cartesian, refine_differentiable
 from planners.refine.osqp import QPRefiner
@@ -205,7 +205,7 @@ def plan_differentiable(scene: Scene, predictor: Predictor | None = None, config
                          f"{type(weights).__name__} {list(getattr(weights, 'shape', []))}")
     dtype, best = weights.dtype, stages.best
     if torch_pred:
-        # a creep (appended after the lattice) carries the emergency stop's prediction (coplan.planning.creep)
+        # a creep (appended after the lattice) carries the emergency stop's prediction (coplan.api.creep)
         row = best if best < torch_pred[0].trajectories.shape[0] else stages.candidates.emergency_index
         trajectories = torch_pred[0].trajectories[row]
         probabilities = torch_pred[0].probabilities[row]

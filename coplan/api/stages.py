@@ -4,11 +4,11 @@
 1. ``route``: the ego's route through the lane graph (``coplan.route.ego_route``);
 2. ``candidates``: the quintic/quartic Frenet lattice (``coplan.candidates.generate_candidates``);
 3. ``prediction``: the others under the candidates, in one batched predictor call (drafted then the
-   best few in full, two-stage, or degraded to the deadline: ``coplan.planning.prediction``);
+   best few in full, two-stage, or degraded to the deadline: ``coplan.api.prediction``);
    before it, ``safety``: the safety layer's gates of the candidates (``planners.safety``: kinematic
    envelope, occluded conflict zones; they do not depend on the prediction);
 4. ``scoring``: gates x weighted average (``planners.scoring``); when every candidate is gated,
-   ``creep``: slow creep candidates are scored too (``coplan.planning.creep``); with a previous plan,
+   ``creep``: slow creep candidates are scored too (``coplan.api.creep``); with a previous plan,
    the hysteresis keeps its choice unless another candidate is clearly better (``keep_previous``);
    ``map_check``: the chosen candidate is confirmed inside the map's drivable area (``confirm_on_map``);
 5. ``refinement``: OSQP QP or CasADi NLP of the best candidate against its predicted agents
@@ -21,7 +21,7 @@ The emergency stop is in every candidate set (``generate_candidates`` appends it
 conditions it; the deadline's prior-only path scores it; a creep set is added to it, never instead):
 ``run_stages`` checks that exactly one is there.
 
-``run_stages`` runs 0-4; ``coplan.planning.plan`` and ``plan_differentiable`` run stage 5 their
+``run_stages`` runs 0-4; ``coplan.api.pipeline.plan`` and ``plan_differentiable`` run stage 5 their
 own way and close with ``assemble_result``.
 """
 from __future__ import annotations
@@ -36,9 +36,9 @@ import numpy as np
 
 from coplan.candidates import CandidateKind, CandidateSet, generate_candidates
 from coplan.errors import CoplanError, ConfigError, ShapeError
-from coplan.planning import creep
-from coplan.planning.config import PlanConfig
-from coplan.planning.prediction import layer_gates, predict_and_score
+from coplan.api import creep
+from coplan.api.config import PlanConfig
+from coplan.api.prediction import layer_gates, predict_and_score
 from coplan.route import Route, ego_route
 from coplan.types import (AgentState, PlanResult, PlanState, Prediction, PredictionInfo, SafetyInfo, Scene,
                           SolverInfo, Trajectory)
@@ -245,7 +245,7 @@ def confirm_on_map(scene: Scene, stages: Stages, config: PlanConfig) -> None:
 
 
 def _creep(scene: Scene, stages: Stages, config: PlanConfig) -> None:
-    """Offer creep candidates (``coplan.planning.creep``); one that passes every gate replaces the
+    """Offer creep candidates (``coplan.api.creep``); one that passes every gate replaces the
     emergency stop or the standstill, and the result lists the creeps after the lattice."""
     cands, table = stages.candidates, stages.table
     targets = creep.creep_targets(scene, stages.route, stages.gates, config.lattice, distance=config.creep.distance,

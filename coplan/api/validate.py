@@ -15,7 +15,7 @@ from functools import lru_cache
 import numpy as np
 
 from coplan.errors import ConfigError, ShapeError
-from coplan.planning.config import PlanConfig
+from coplan.api.config import PlanConfig
 from coplan.types import AgentState, Scene
 from predictors.base import Predictor
 from predictors.named import PREDICTOR_NAMES, load_predictor

@@ -17,7 +17,7 @@ REFINERS = ("osqp", "casadi", "none")
 
 @dataclass(frozen=True)
 class CreepConfig:
-    """Creeping instead of holding when every candidate is gated (``coplan.planning.creep``).
+    """Creeping instead of holding when every candidate is gated (``coplan.api.creep``).
 
     enabled:  creep on (False: the emergency stop or the standstill holds the ego, as before)
     speed:    [m/s] top speed of a creep (about: the quintic stops peak at it from rest)
@@ -58,7 +58,7 @@ class PlanConfig:
     obstacle_top_k: modes per predicted agent handed to the refiner as obstacles
     obstacle_min_probability: [-] modes less likely than this are not obstacles
     deadline_ms:    [ms] budget of the whole call: the prediction stage conditions fewer candidates,
-                    then only the prior, when the predictor would not fit (``coplan.planning.prediction``,
+                    then only the prior, when the predictor would not fit (``coplan.api.prediction``,
                     ``PlanResult.prediction_info.degraded``); when the budget is spent before
                     refinement, the best scored candidate is returned unrefined and
                     ``solver.fallback_reason`` says so
@@ -74,9 +74,9 @@ class PlanConfig:
                     following rule of ``ScoringConfig.following`` stays)
     sensor:         the ego's vehicle sensor (``coplan.sim.sensors.VehicleSensorConfig``: range,
                     mount height, visible fraction) that the safety layer's occluded conflict zones
-                    are sighted with (``coplan.planning.VehicleSight``)
+                    are sighted with (``coplan.api.VehicleSight``)
     creep:          ``CreepConfig``: when every candidate is gated, creep slowly towards the stop
-                    line / the edge of the conflict instead of holding (``coplan.planning.creep``)
+                    line / the edge of the conflict instead of holding (``coplan.api.creep``)
     hysteresis_margin: [-] with ``plan(..., previous=...)`` the candidate closest to the previous
                     plan's continuation is kept unless another's total score is higher by more than
                     this (totals are in [0, 1]); 0 always takes the best

@@ -117,7 +117,8 @@ from coplan.types import AgentState, LaneRelation, LaneType, LightColor, MapData
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RouteError", "RouteWarning", "RouteConfig", "LaneChange", "Route", "ego_route", "smooth_reference"]
+__all__ = ["RouteError", "RouteWarning", "RouteConfig", "LaneChange", "Route", "ego_route", "polyline_crossings",
+           "smooth_reference"]
 
 _JOINT_TOL = 0.05  # [m] consecutive segments whose end/start points are closer than this share the joint
 _EPS = 1e-9
@@ -292,7 +293,7 @@ def _segment_lengths(lanes: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.diff(lanes, axis=1), axis=-1).sum(axis=1)
 
 
-def _crossings(route: np.ndarray, route_s: np.ndarray, others: np.ndarray) -> list[np.ndarray]:
+def polyline_crossings(route: np.ndarray, route_s: np.ndarray, others: np.ndarray) -> list[np.ndarray]:
     """Arc lengths [m] where each polyline of ``others`` [P,M,2] crosses ``route`` [N,2].
 
     One vectorised segment-segment intersection over all [N-1] x [P*(M-1)] pairs; returns
@@ -992,7 +993,7 @@ def ego_route(scene: Scene, *, goal_xy: np.ndarray | None = None, lookahead: flo
     closed = m.polygon_type[near] != PolygonType.STOP_LINE
     outlines = np.concatenate([m.polygons[near], m.polygons[near, :1]], axis=1)  # closing edge ...
     outlines[~closed, -1] = m.polygons[near[~closed], -1]  # ... zero length for the open stop lines
-    cuts = dict(zip(near.tolist(), _crossings(pts_frame, s_vertices, outlines)))
+    cuts = dict(zip(near.tolist(), polyline_crossings(pts_frame, s_vertices, outlines)))
 
     stop_s, stop_color = None, None
     stop_lines = sorted(float(x) for pi in near[~closed] for x in cuts[int(pi)])

@@ -75,7 +75,7 @@ import numpy as np
 
 from coplan.errors import ConfigError, ShapeError
 from coplan.geometry import box_corners, polyline_lengths, relative_heading
-from coplan.route import Route
+from coplan.route import Route, polyline_crossings
 from coplan.types import AgentState, AgentType, LaneRelation, PlanState, Prediction, Scene, Tag
 from planners.metrics import CollisionType, collision_probability
 
@@ -374,25 +374,6 @@ class _LaneLinks:
         return sorted(set(self._dst[self._src == i].tolist()))
 
 
-def _polyline_crossings(route: np.ndarray, route_s: np.ndarray, others: np.ndarray) -> list[np.ndarray]:
-    """Route arc lengths [m] where each polyline of ``others`` [P,M,2] crosses ``route`` [N,2] (arc
-    lengths ``route_s`` [N]): P sorted arrays, one vectorised segment-segment test over all pairs.
-    Zero-length edges (padding) never cross."""
-    p0, r = route[:-1], np.diff(route, axis=0)  # [S,2]
-    q0, e = others[:, :-1].reshape(-1, 2), np.diff(others, axis=1).reshape(-1, 2)  # [P*E,2]
-    denom = r[:, None, 0] * e[None, :, 1] - r[:, None, 1] * e[None, :, 0]  # [S,PE]
-    qp = q0[None] - p0[:, None]
-    ok = np.abs(denom) > 1e-12
-    safe = np.where(ok, denom, 1.0)
-    t = (qp[..., 0] * e[None, :, 1] - qp[..., 1] * e[None, :, 0]) / safe  # along the route segment
-    u = (qp[..., 0] * r[:, None, 1] - qp[..., 1] * r[:, None, 0]) / safe  # along the other edge
-    hit = ok & (t >= -1e-9) & (t <= 1 + 1e-9) & (u >= -1e-9) & (u <= 1 + 1e-9)
-    si, ei = np.nonzero(hit)
-    s_all = route_s[si] + np.clip(t[si, ei], 0.0, 1.0) * (route_s[si + 1] - route_s[si])
-    owner = ei // (others.shape[1] - 1)
-    return [np.unique(np.round(s_all[owner == k], 6)) for k in range(others.shape[0])]
-
-
 def _foot_arc(lane: np.ndarray, point: np.ndarray) -> float:
     """Arc length [m] along a lane polyline [W,2] of the point's foot on it."""
     a, ab = lane[:-1] - point, np.diff(lane, axis=0)
@@ -411,25 +392,24 @@ def _lane_path(scene: Scene, lane: int, meet_arc: float, reach: float, links: _L
     Returns (path [N,2], path_s [N], meet_s)."""
     pred, succ, seg_len = links.pred, links.succ, links.lengths
     lanes = scene.map.lane_segments
-    before, length, cur, seen = [], meet_arc, lane, {lane}
-    while length < reach:
-        nxt = [p for p in pred(cur) if p not in seen and p not in on_route]
-        if not nxt:
-            break
-        cur = nxt[0]
-        seen.add(cur)
-        before.append(cur)
-        length += float(seg_len[cur])
-    meet_s = length
-    after, length, cur = [], float(seg_len[lane]) - meet_arc, lane
-    while length < reach:
-        nxt = [s for s in succ(cur) if s not in seen]
-        if not nxt:
-            break
-        cur = nxt[0]
-        seen.add(cur)
-        after.append(cur)
-        length += float(seg_len[cur])
+    seen = {lane}
+
+    def walk(step, length: float, blocked=frozenset()) -> tuple[list[int], float]:
+        """Lanes from ``lane`` along ``step`` (pred / succ; the first not yet seen nor blocked) until
+        ``reach`` metres; returns them and the length reached."""
+        out, cur = [], lane
+        while length < reach:
+            nxt = [x for x in step(cur) if x not in seen and x not in blocked]
+            if not nxt:
+                break
+            cur = nxt[0]
+            seen.add(cur)
+            out.append(cur)
+            length += float(seg_len[cur])
+        return out, length
+
+    before, meet_s = walk(pred, meet_arc, on_route)
+    after, length = walk(succ, float(seg_len[lane]) - meet_arc)
     pts = np.concatenate(lanes[before[::-1] + [lane] + after])  # joints twice: dropped below
     keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])
     start = int(np.cumsum(keep)[lanes.shape[1] * len(before)]) - 1  # where ``lane`` starts in the joined path
@@ -471,7 +451,7 @@ def conflict_lanes(scene: Scene, route: Route, config: SafetyConfig) -> list[tup
                     dtype=np.int64)
     found: dict[int, tuple[int, str, float, float]] = {}
     if near.size:
-        for lane, cuts in zip(near.tolist(), _polyline_crossings(pts, ss, m.lane_segments[near])):
+        for lane, cuts in zip(near.tolist(), polyline_crossings(pts, ss, m.lane_segments[near])):
             cuts = cuts[cuts > route.ego_s]
             if not cuts.size:
                 continue

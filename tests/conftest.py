@@ -6,6 +6,17 @@ import pytest
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "tfd_mini"
 
 
+@pytest.fixture(scope="module")
+def scene():
+    """The scene of sample 10 of the fixture's train/10001 (a fresh one per test module, which may
+    define its own ``scene``)."""
+    from coplan.data import TFDDataset, build_samples, segment_map
+
+    ds = TFDDataset(FIXTURE)
+    fragment = ds.load("10001", "train")
+    return build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id))).sample(10).scene
+
+
 @pytest.fixture(scope="session")
 def fixture_samples():
     """The 80 samples of the hand-made TFD fixture (4 fragments x 20), train then val; built once."""

@@ -1,23 +1,13 @@
 """coplan.plan / coplan.predict_conditioned on real (fixture) scenes."""
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import coplan
-from coplan.data import TFDDataset, build_samples, segment_map
 from coplan.errors import ConfigError, RouteError, ShapeError
 from coplan.types import AgentState, PlanResult, PlanState as PlanStateCols, Prediction
 
-FIXTURE = Path(__file__).resolve().parent / "fixtures" / "tfd_mini"
-
-
-@pytest.fixture(scope="module")
-def scene():
-    ds = TFDDataset(FIXTURE)
-    fragment = ds.load("10001", "train")
-    return build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id))).sample(10).scene
 
 
 @pytest.mark.parametrize("refine", ["none", "osqp", "casadi"])

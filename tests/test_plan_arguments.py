@@ -1,6 +1,5 @@
 """coplan.plan's arguments (issue 15): each bad one is refused with its name; a scene with only the ego plans."""
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,19 +7,10 @@ import pytest
 import coplan
 import coplan.route
 from coplan.candidates import LatticeConfig
-from coplan.data import TFDDataset, build_samples, segment_map
 from coplan.errors import ConfigError, ShapeError
 from coplan.types import AgentState
 
-FIXTURE = Path(__file__).resolve().parent / "fixtures" / "tfd_mini"
 COMPACT = coplan.PlanConfig(lattice=LatticeConfig.compact(), refine="none")
-
-
-@pytest.fixture(scope="module")
-def scene():
-    ds = TFDDataset(FIXTURE)
-    fragment = ds.load("10001", "train")
-    return build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id))).sample(10).scene
 
 
 def ego_only(scene):

@@ -1,26 +1,16 @@
 """Stage 3 of coplan.plan (coplan.api.prediction): drafts, two-stage scoring and the deadline."""
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import coplan
 from coplan.candidates import generate_candidates
-from coplan.data import TFDDataset, build_samples, segment_map
 from coplan.api.prediction import LatencyModel, default_predictor
 from coplan.route import ego_route
 from coplan.types import Prediction
 from predictors.base import DraftPredictor
 
-FIXTURE = Path(__file__).resolve().parent / "fixtures" / "tfd_mini"
-
-
-@pytest.fixture(scope="module")
-def scene():
-    ds = TFDDataset(FIXTURE)
-    fragment = ds.load("10001", "train")
-    return build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id))).sample(10).scene
 
 
 class Drafting:

@@ -2,24 +2,14 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from coplan.data import TFDDataset, build_samples, segment_map
 from coplan.errors import ConfigError, ShapeError
 from predictors.base import Predictor, predicted_agents
 from predictors.oracle import GroundTruthFuture
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "tfd_mini"
-
-
-@pytest.fixture(scope="module")
-def scene():
-    ds = TFDDataset(FIXTURE)
-    fragment = ds.load("10001", "train")
-    return build_samples(fragment, segment_map(ds.hdmap(fragment.intersect_id))).sample(10).scene
 
 
 def test_the_oracle_returns_the_true_future_with_probability_one(scene):
